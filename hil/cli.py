@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -18,18 +19,50 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     demo = sub.add_parser(
         "demo",
-        help="the main job: learn and evaluate a balancing policy",
-        description="Collect random-policy episodes on the simulated LSPI inverted pendulum, "
-        "train CRPI (K-means) and RPI (random subset) on them, and print how long each "
-        "learned policy balances the pole.",
+        help="the main job: balance the cart-pole and drive the P3-AT on the emulator",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Start the built-in emulator (firmware-sim serve --slcan-pty) and run the "
+        "controller against it over python-can's slcan interface, with the CRPI policies that "
+        "ship in the package: the cart-pole balances for 20 s in real time, then the P3-AT "
+        "drives from (0, 0, 0) to the path y = 1 m. Both runs are recorded (CAN log, rerun "
+        "run.rrd, summary.json) and a short summary is printed.",
+        epilog="exit codes: 0 both runs met their goal, 1 a run did not (the summary says "
+        "which), 2 bad arguments\n\n"
+        "--pendulum (or the older --episodes/--runs) instead compares CRPI with RPI on the "
+        "LSPI inverted pendulum in pure simulation.",
     )
     demo.add_argument(
-        "--episodes", type=int, default=100, help="random training episodes per learning run [100]"
+        "--lockstep",
+        action="store_true",
+        help="the emulator advances one period per Sync: the same runs, as fast as possible",
     )
-    demo.add_argument("--runs", type=int, default=5, help="independent learning runs [5]")
-    demo.add_argument("--seed", type=int, default=0, help="first seed [0]")
+    demo.add_argument(
+        "--train",
+        action="store_true",
+        help="train the policies now from random episodes instead of loading the shipped ones",
+    )
+    demo.add_argument("--out", type=Path, help="the folder for both recordings [logs/<time>-demo]")
+    demo.add_argument(
+        "--cartpole-seconds", type=float, default=20.0, help="cart-pole run length [20]"
+    )
+    demo.add_argument(
+        "--p3at-seconds",
+        type=float,
+        default=60.0,
+        help="P3-AT run limit; it ends 3 s after reaching the path [60]",
+    )
+    demo.add_argument("--seed", type=int, default=0, help="emulator (and training) seed [0]")
     demo.add_argument("--json", action="store_true", help="print the result as one JSON line")
-    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    demo.add_argument(
+        "--pendulum",
+        action="store_true",
+        help="instead: CRPI against RPI on the simulated LSPI inverted pendulum",
+    )
+    demo.add_argument(
+        "--episodes", type=int, help="--pendulum: random training episodes per run [100]"
+    )
+    demo.add_argument("--runs", type=int, help="--pendulum: independent learning runs [5]")
     from hil.run import add_parser
 
     add_parser(sub)
@@ -44,8 +77,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.run import run
 
             return run(args)
-        if args.episodes < 1 or args.runs < 1:
-            raise ValueError("--episodes and --runs must be at least 1")
         from hil.demo import main_demo
 
         return main_demo(args)

@@ -73,6 +73,9 @@ class EstimatorLike(Protocol):
 
     def policy_state(self) -> np.ndarray: ...
 
+    @property
+    def state(self) -> np.ndarray: ...
+
 
 class PolicyLike(Protocol):
     def act(self, state: Any) -> int: ...
@@ -104,6 +107,8 @@ class LoopConfig:
     max_e2e_errors: int = 10  # FAULT when crc/sync errors in the window exceed this
     warmup_cycles: int = 2  # valid frames read INACTIVE before going ACTIVE
     warn_interval: float = 5.0  # seconds between repeated overrun warnings
+    status_interval: float = 2.0  # seconds between progress lines on the log (0: none)
+    after_goal: float | None = None  # p3at: stop this many seconds after reaching the path
 
 
 @dataclass
@@ -186,6 +191,8 @@ class Controller:
         self._last_warn = -math.inf
         self._balanced_run = 0
         self._t0 = 0.0
+        self._last_status = 0
+        self._last_pstate: np.ndarray | None = None
 
     # ------------------------------------------------------------------ control
     def request_stop(self, code: ExitCode = ExitCode.INTERRUPTED) -> None:
@@ -320,10 +327,10 @@ class Controller:
         if self.state in (LoopState.INACTIVE, LoopState.ACTIVE):
             try:
                 if self._valid_frames == 0:
-                    if measured is not None:
+                    if measured is not None:  # the first frame starts the filter
                         self.estimator.reset(measured)
                         self._valid_frames = 1
-                    est = None
+                        est = np.asarray(self.estimator.state)
                 else:
                     est = self.estimator.step(measured, self.last_command)
                     if measured is not None:
@@ -353,6 +360,7 @@ class Controller:
                 self.stats.latencies_ms.append((time.monotonic_ns() - sync_ns) / 1e6)
                 self.stats.active_cycles += 1
                 self._outcome(pstate, self.stats.active_cycles)
+                self._last_pstate = pstate
         if self.state is not LoopState.ACTIVE:
             self._send_command(self._zero_command(), False, sync)
         if self.recorder is not None:
@@ -372,6 +380,7 @@ class Controller:
         try:
             start = time.monotonic_ns()
             self._t0 = start / 1e9
+            self._last_status = start
             k = 0
             scheduled = start
             while True:
@@ -382,6 +391,11 @@ class Controller:
                 if self._stop_request is not None:
                     self.exit_code = self._stop_request
                     break
+                if cfg.after_goal is not None and "cycles_to_path" in self.outcome:
+                    if self.stats.active_cycles - self.outcome["cycles_to_path"] >= round(
+                        cfg.after_goal / cfg.period
+                    ):
+                        break
                 if self.state is LoopState.FAULT:
                     break
                 if realtime:
@@ -394,6 +408,9 @@ class Controller:
                     deadline = now + int(cfg.lockstep_timeout * 1e9)
                 self.cycle(k, now, deadline)
                 k += 1
+                if cfg.status_interval > 0 and now - self._last_status > cfg.status_interval * 1e9:
+                    self._last_status = now
+                    self.log(self.status_line(now - start))
                 scheduled += period_ns
                 if realtime:
                     late = time.monotonic_ns() - scheduled
@@ -427,6 +444,23 @@ class Controller:
                 return
             if left > 300_000:
                 time.sleep((left - 200_000) / 1e9)
+
+    def status_line(self, elapsed_ns: int) -> str:
+        """One progress line: where the run is, the state, and the counters."""
+        s = self.stats
+        parts = [f"{self.task.name} {self.state.value}", f"cycle {s.cycles}"]
+        parts.append(f"{elapsed_ns / 1e9:.1f} s")
+        if self._last_pstate is not None:
+            parts.append(
+                " ".join(
+                    f"{n}={v:+.3f}"
+                    for n, v in zip(self.task.state_names, self._last_pstate, strict=True)
+                )
+            )
+        for key, value in sorted(self.outcome.items()):
+            parts.append(f"{key} {value:g}" if isinstance(value, float) else f"{key} {value}")
+        parts.append(f"overruns {s.overruns} stale {s.missing} crc {s.crc_errors}")
+        return " | ".join(parts)
 
     def summary(self) -> dict[str, Any]:
         s = self.stats

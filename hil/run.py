@@ -62,10 +62,67 @@ def request_realtime() -> str:
     return "running with SCHED_FIFO priority 50"
 
 
+MEASURED_SIGNALS = {
+    "cartpole": ["cart_position", "pole_angle"],
+    "p3at": ["x", "y", "theta"],
+}
+
+
+def execute(
+    task: Task,
+    policy: Any,
+    *,
+    interface: str | None,
+    channel: str | None,
+    config: LoopConfig,
+    record: Path | None,
+    metadata: dict[str, Any] | None = None,
+    log: Any = None,
+    signals: bool = True,
+) -> dict[str, Any]:
+    """One recorded controller run: open the recording and the bus, warm up, run the loop,
+    close everything. Returns the summary (with ``record``, the run folder, when recorded);
+    a bus that cannot be opened gives a summary with ``error`` and exit code 4."""
+    from hil.estimation import make_estimator
+
+    estimator = make_estimator(task.name, config.period)
+    recorder = None
+    if record is not None:
+        from hil.recording import RunRecorder
+
+        recorder = RunRecorder(
+            record,
+            task.name,
+            list(estimator.state_names),
+            MEASURED_SIGNALS[task.name],
+            metadata={"mode": config.mode, "period": config.period, **(metadata or {})},
+        )
+        recorder.warm_up()
+    try:
+        bus = open_bus(interface, channel)
+    except ConnectionError as exc:
+        summary: dict[str, Any] = {"error": str(exc), "exit_code": int(ExitCode.NO_LINK)}
+        if recorder is not None:
+            summary["record"] = str(recorder.close(summary))
+        return summary
+    try:
+        policy.act(estimator.policy_state())  # warm up the policy's code paths
+        controller = Controller(
+            bus, task, policy, estimator, config=config, recorder=recorder, log=log
+        )
+        if signals:
+            install_signal_handlers(controller)
+        summary = controller.run()
+    finally:
+        bus.shutdown()
+    if recorder is not None:
+        summary["record"] = str(recorder.close(summary))
+    return summary
+
+
 def run(args: argparse.Namespace) -> int:
     from crpi import load_policy
     from crpi.errors import CRPIError
-    from hil.estimation import make_estimator
 
     task = get_task(args.task)
     try:
@@ -81,41 +138,27 @@ def run(args: argparse.Namespace) -> int:
         raise RunError(f"--duration must be > 0, got {args.duration}")
     if args.rt:
         print(f"hil run: {request_realtime()}", file=sys.stderr)
-    estimator = make_estimator(task.name, args.period)
-    recorder = None
+    record = None
     if not args.no_record:
-        from hil.recording import RunRecorder, default_run_folder
+        from hil.recording import default_run_folder
 
-        folder = Path(args.record) if args.record else default_run_folder(task.name)
-        recorder = RunRecorder(
-            folder,
-            task.name,
-            list(estimator.state_names),
-            ["cart_position", "pole_angle"] if task.name == "cartpole" else ["x", "y", "theta"],
-            metadata={"policy": str(args.policy), "mode": args.mode, "period": args.period},
-        )
-        recorder.warm_up()
-    try:
-        bus = open_bus(args.interface, args.channel)
-    except ConnectionError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        if recorder is not None:
-            recorder.close({"error": str(exc), "exit_code": int(ExitCode.NO_LINK)})
-        return int(ExitCode.NO_LINK)
-    try:
-        policy.act(estimator.policy_state())  # warm up the policy's code paths
-        config = LoopConfig(
-            period=args.period, mode=args.mode, cycles=args.cycles, duration=args.duration
-        )
-        controller = Controller(bus, task, policy, estimator, config=config, recorder=recorder)
-        install_signal_handlers(controller)
-        print(f"hil run: {task.name}, {args.mode}, period {args.period} s", file=sys.stderr)
-        summary = controller.run()
-    finally:
-        bus.shutdown()
-    if recorder is not None:
-        folder_out = recorder.close(summary)
-        summary["record"] = str(folder_out)
+        record = Path(args.record) if args.record else default_run_folder(task.name)
+    config = LoopConfig(
+        period=args.period, mode=args.mode, cycles=args.cycles, duration=args.duration
+    )
+    print(f"hil run: {task.name}, {args.mode}, period {args.period} s", file=sys.stderr)
+    summary = execute(
+        task,
+        policy,
+        interface=args.interface,
+        channel=args.channel,
+        config=config,
+        record=record,
+        metadata={"policy": str(args.policy)},
+    )
+    if "error" in summary:
+        print(f"error: {summary['error']}", file=sys.stderr)
+        return int(summary["exit_code"])
     print(json.dumps(summary), flush=True)
     return int(summary["exit_code"])
 

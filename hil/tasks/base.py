@@ -26,6 +26,11 @@ class Task:
         The DBC message that carries the actuator command.
     measurement_message : str
         The DBC message the node answers each Sync with.
+    train_settings : dict
+        The ``crpi.train`` overrides measured to work on this task (the shipped policies
+        use them).
+    explore_episodes : int
+        How many random-policy episodes the shipped policy was trained on.
     """
 
     name: str
@@ -36,6 +41,8 @@ class Task:
     max_episode_steps: int | None
     command_message: str
     measurement_message: str
+    train_settings: dict[str, Any]
+    explore_episodes: int
 
     @property
     def n_actions(self) -> int:

@@ -5,7 +5,12 @@ State (x, x_dot, theta, theta_dot): cart position (m) and velocity, pole angle f
 transition that leaves that region is absorbing. gamma 0.95, control period 0.05 s.
 
 Our choices (the paper gives no numbers): three force levels, -8, 0 and +8 N, and
-exploration episodes starting uniformly within +-0.05 of (0, 0, 0, 0) in every component.
+exploration episodes starting uniformly in the box ``start_spread`` around (0, 0, 0, 0):
+|x| <= 0.3 m, |x_dot| <= 0.3 m/s, |theta| <= 0.15 rad, |theta_dot| <= 0.3 rad/s. The paper
+says only "near (0, 0, 0, 0)". We first used +-0.05 in every component: random episodes then
+last about 7.5 steps, the cart never travels far enough for the position limit to be seen,
+and no method we tried learned a policy that balanced for more than ~70 steps
+(docs/learning-cartpole.md). The wider box puts the track limits into the data.
 """
 
 from __future__ import annotations
@@ -29,7 +34,11 @@ class CartPoleTask(Task):
     measurement_message = "CartPoleEncoders"
     angle_limit = math.pi / 15
     position_limit = 0.4
-    start_spread = 0.05
+    start_spread = (0.3, 0.3, 0.15, 0.3)
+    # The CRPI settings measured to balance this task (docs/learning-cartpole.md): the
+    # paper's rig setting (K = 400, 10 neighbours, 30 PVFs) does not, here.
+    train_settings: dict[str, Any] = {"n_subset": 600, "n_neighbors": 20, "n_features": 100}  # noqa: RUF012
+    explore_episodes = 3000
 
     def __init__(self, forces: tuple[float, ...] = (-8.0, 0.0, 8.0)) -> None:
         self.forces = tuple(float(f) for f in forces)
@@ -48,7 +57,8 @@ class CartPoleTask(Task):
         return not self.inside(state)
 
     def initial_state(self, rng: np.random.Generator) -> NDArray[np.float64]:
-        return rng.uniform(-self.start_spread, self.start_spread, size=4)
+        spread = np.asarray(self.start_spread)
+        return rng.uniform(-spread, spread)
 
     def policy_state(self, plant_state: NDArray[np.float64]) -> NDArray[np.float64]:
         return np.asarray(plant_state, dtype=np.float64)[:4].copy()

@@ -40,6 +40,9 @@ class P3atTask(Task):
     gains: tuple[tuple[float, float], ...] = ((27.0, 117.0), (10.8, 126.0), (9.0, 135.0))
     start_low = (0.0, -1.0, -math.pi / 18)
     start_high = (1.0, 6.0, 10 * math.pi / 18)
+    # The paper's setting: graph subset Z1 = 342, 20 neighbours, 30 PVFs, 23,550 samples.
+    train_settings: dict[str, Any] = {"n_subset": 342, "n_neighbors": 20, "n_features": 30}  # noqa: RUF012
+    explore_episodes = 2355
 
     def __init__(self) -> None:
         self.action_names = tuple(f"kp={kp:g} kd={kd:g}" for kp, kd in self.gains)

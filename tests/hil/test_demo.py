@@ -5,8 +5,14 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections import Counter
+from pathlib import Path
 
+import can
 import pytest
+from rerun.chunk import RrdReader
+
+from hil.protocol import Codec
 
 
 def run_hil(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess[str]:
@@ -50,4 +56,76 @@ def test_demo_bad_arguments_exit_2_without_traceback(
 def test_help_explains_demo(cli_env: dict[str, str]) -> None:
     proc = run_hil(["demo", "--help"], cli_env)
     assert proc.returncode == 0
-    assert "inverted pendulum" in proc.stdout
+    for words in ("firmware-sim serve", "--lockstep", "P3-AT", "exit codes", "inverted pendulum"):
+        assert words in proc.stdout, words
+
+
+def rrd_state_rows(path: Path, task: str) -> dict[str, int]:
+    rows: Counter[str] = Counter()
+    for chunk in RrdReader(path).stream():
+        if not chunk.is_static and chunk.entity_path.startswith(f"/{task}/state/"):
+            rows[chunk.entity_path] += chunk.num_rows
+    return dict(rows)
+
+
+def test_demo_lockstep_balances_2000_cycles_and_reaches_the_path(
+    tmp_path: Path, cli_env: dict[str, str]
+) -> None:
+    """The README's main job, cross-process over the SLCAN pty, with the shipped policies:
+    2,000 lockstep cycles of cart-pole inside the paper's reward region, then the P3-AT
+    from (0, 0, 0) to the path. Both runs are recorded and read back."""
+    out = tmp_path / "demo"
+    args = ["demo", "--lockstep", "--cartpole-seconds", "100", "--json", "--out", str(out)]
+    proc = run_hil(args, cli_env)
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads(proc.stdout)
+    assert res["ok"] is True and res["mode"] == "lockstep"
+    cp, p3 = res["runs"]["cartpole"], res["runs"]["p3at"]
+    assert cp["cycles"] == 2000 and cp["exit_code"] == 0 and cp["state"] == "stopped"
+    assert cp["outcome"]["cycles_balanced"] == cp["active_cycles"] >= 1990
+    assert cp["stale_cycles"] == 0 and cp["crc_errors"] == 0
+    assert "cycles_to_path" in p3["outcome"] and p3["exit_code"] == 0
+    # It ran on past the path for the documented 3 s, and stayed on it.
+    assert p3["active_cycles"] - p3["outcome"]["cycles_to_path"] == 60
+    codec = Codec()
+    for task, summary in res["runs"].items():
+        folder = out / task
+        assert json.loads((folder / "summary.json").read_text())["cycles"] == summary["cycles"]
+        frames = list(can.LogReader(str(folder / "can.log")))
+        syncs = [m for m in frames if m.arbitration_id == codec.frame_id("Sync")]
+        assert len(syncs) == summary["cycles"]
+        rows = rrd_state_rows(folder / "run.rrd", task)
+        assert rows and set(rows.values()) == {summary["cycles"]}, rows
+
+
+def test_demo_prints_a_human_summary_and_where_the_recordings_are(
+    tmp_path: Path, cli_env: dict[str, str]
+) -> None:
+    out = tmp_path / "demo"
+    proc = run_hil(["demo", "--lockstep", "--cartpole-seconds", "5", "--out", str(out)], cli_env)
+    assert proc.returncode == 0, proc.stderr
+    assert "balanced 98 of 98 cycles" in proc.stdout
+    assert "reached the path y = 1 m from (0, 0, 0)" in proc.stdout
+    assert f"rerun {out}/cartpole/run.rrd {out}/p3at/run.rrd" in proc.stdout
+    assert "firmware-sim serve on /dev/pts/" in proc.stderr  # progress goes to stderr
+
+
+def test_demo_train_learns_policies_that_do_the_job(
+    tmp_path: Path, cli_env: dict[str, str]
+) -> None:
+    out = tmp_path / "demo"
+    args = ["demo", "--lockstep", "--train", "--cartpole-seconds", "25", "--json"]
+    proc = run_hil([*args, "--out", str(out)], cli_env)
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads(proc.stdout)
+    assert res["ok"] is True
+    assert proc.stderr.count("trained CRPI") == 2
+
+
+@pytest.mark.parametrize(
+    "args", [["--cartpole-seconds", "0"], ["--p3at-seconds", "-1"], ["--episodes", "0"]]
+)
+def test_demo_bad_run_lengths_exit_2(args: list[str], cli_env: dict[str, str]) -> None:
+    proc = run_hil(["demo", *args], cli_env)
+    assert proc.returncode == 2 and proc.stderr.startswith("error:")
+    assert "Traceback" not in proc.stderr

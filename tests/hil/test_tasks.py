@@ -43,11 +43,15 @@ def test_cartpole_actions_are_force_levels_and_bad_actions_are_refused():
             CARTPOLE.command(bad, np.zeros(4))
 
 
-def test_cartpole_exploration_starts_near_zero():
+def test_cartpole_exploration_starts_fill_the_documented_box():
     rng = np.random.default_rng(0)
-    starts = np.array([CARTPOLE.initial_state(rng) for _ in range(500)])
-    assert starts.shape == (500, 4) and np.all(np.abs(starts) <= 0.05)
-    assert np.all(starts.std(axis=0) > 0.02)
+    starts = np.array([CARTPOLE.initial_state(rng) for _ in range(2000)])
+    box = np.array([0.3, 0.3, 0.15, 0.3])
+    assert starts.shape == (2000, 4) and np.all(np.abs(starts) <= box)
+    # Uniform in the box: each component's std is near half-width / sqrt(3).
+    np.testing.assert_allclose(starts.std(axis=0), box / np.sqrt(3), rtol=0.1)
+    # Every start is inside the task's region, so no episode begins absorbed.
+    assert not any(CARTPOLE.absorbing(s) for s in starts)
 
 
 def test_p3at_pd_law_and_saturation():

@@ -1,0 +1,36 @@
+"""The policies that ship with the package, used by ``hil demo``.
+
+``cartpole.npz`` and ``p3at.npz`` are CRPI (K-means) policies trained on random-policy
+episodes of the emulator's plants, drawn from each task's exploration distribution, with the
+task's ``train_settings``. Regenerate them, byte for byte the same on the same library
+versions, with::
+
+    python -m hil.policies.build
+
+(``docs/demo.md`` lists what each was trained on and how well it does.)
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+__all__ = ["SHIPPED", "shipped_policy_path"]
+
+SHIPPED = {"cartpole": "cartpole.npz", "p3at": "p3at.npz"}
+
+
+def shipped_policy_path(task: str) -> Path:
+    """The shipped policy file of ``task``; FileNotFoundError if the package lacks it."""
+    try:
+        name = SHIPPED[task]
+    except KeyError:
+        raise ValueError(
+            f"no shipped policy for task {task!r}; there are {', '.join(SHIPPED)}"
+        ) from None
+    path = Path(str(resources.files(__package__).joinpath(name)))
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"the shipped policy {path} is missing; rebuild it with python -m hil.policies.build"
+        )
+    return path
