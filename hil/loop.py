@@ -35,7 +35,15 @@ from typing import Any, Protocol
 import can
 import numpy as np
 
-from hil.protocol import Codec, E2EReceiver, E2ESender, E2EStatus, NodeState, ProtocolError
+from hil.protocol import (
+    NODE_IDS,
+    Codec,
+    E2EReceiver,
+    E2ESender,
+    E2EStatus,
+    NodeState,
+    ProtocolError,
+)
 from hil.tasks import Task
 
 
@@ -101,7 +109,7 @@ class LoopConfig:
     cycles: int | None = None
     duration: float | None = None
     deadline_fraction: float = 0.6  # realtime: wait for the answer until this part of the period
-    lockstep_timeout: float = 0.5  # lockstep: how long to wait for an answer
+    lockstep_timeout: float = 1.0  # lockstep: how long to wait for an answer
     max_missing: int = 2  # FAULT when no valid frame for more than this many cycles
     e2e_window: int = 100
     max_e2e_errors: int = 10  # FAULT when crc/sync errors in the window exceed this
@@ -246,6 +254,8 @@ class Controller:
                 _, hb = self.codec.decode(msg)
             except ProtocolError:
                 return
+            if int(hb["node_id"]) != NODE_IDS[self.task.name]:
+                return  # another node's heartbeat: not ours to act on
             self.stats.heartbeats += 1
             if int(hb["state"]) == NodeState.FAULT and self.state is LoopState.ACTIVE:
                 self.stats.node_faults += 1

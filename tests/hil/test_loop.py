@@ -144,3 +144,94 @@ def test_policy_for_the_wrong_task_is_refused():
     P.state_dim, P.task, P.n_actions = 2, None, 5
     with pytest.raises(RunError, match="actions"):
         check_policy(P(), P3AT)
+
+
+def sim_control(bus: can.BusABC, command: int, **values: float) -> None:
+    """A SimControl frame to the emulated node (the fields of other commands zeroed)."""
+    fields = {
+        2: ("state_0", "state_1"),
+        3: ("state_2", "state_3"),
+        5: ("drop_percent", "corrupt_percent", "delay_ms", "silent"),
+    }.get(command, ())
+    bus.send(CODEC.encode("SimControl", {"command": command, **dict.fromkeys(fields, 0), **values}))
+
+
+def test_late_answers_are_counted_as_stale_and_never_used(rig):
+    """Answers delayed past the deadline arrive during the next cycle with the previous
+    Sync's counter: each is dropped as a sync error, the cycle counts as stale, and after
+    more than 2 cycles without a valid frame the loop faults with a zero command."""
+    bus, node = rig
+    c = controller(bus, cycles=1000, lockstep_timeout=0.05)
+    t = threading.Thread(target=c.run)
+    t.start()
+    while c.stats.active_cycles < 20:
+        time.sleep(0.01)
+    seen = c.stats.active_cycles
+    sim_control(bus, 5, delay_ms=80)
+    t.join(30)
+    s = c.summary()
+    assert s["state"] == "fault" and "no valid frame for 3 cycles" in s["fault_reason"]
+    assert s["sync_errors"] >= 1 and s["stale_cycles"] >= 3
+    # At most the 2 predict-only cycles the contract allows acted after the delay began
+    # (plus the cycle in flight when the SimControl frame arrived).
+    assert s["active_cycles"] - seen <= 3
+    time.sleep(0.2)
+    assert node.adapter.command == (0.0,)
+
+
+def test_a_state_outside_the_safe_range_faults_before_anything_moves(rig):
+    bus, node = rig
+    sim_control(bus, 2, state_0=0.47, state_1=0.0)  # the cart 3 cm from the track end
+    sim_control(bus, 3, state_2=0.0, state_3=0.0)
+    time.sleep(0.05)
+    s = controller(bus, cycles=100).run()
+    assert s["state"] == "fault" and s["exit_code"] == ExitCode.FAULT
+    assert s["fault_reason"].startswith("unsafe state: x = 0.47")
+    assert s["active_cycles"] == 0  # never enabled
+    time.sleep(0.1)
+    assert node.state is not NodeState.ACTIVE and node.adapter.command == (0.0,)
+
+
+def test_a_node_fault_in_heartbeat_stops_the_loop(rig):
+    bus, node = rig
+    c = controller(bus, cycles=100_000)
+    t = threading.Thread(target=c.run)
+    t.start()
+    while c.stats.active_cycles < 10:
+        time.sleep(0.01)
+    # Sent from the node's side of the bus. Another node's FAULT is not ours: ignored.
+    hb = {"state": int(NodeState.FAULT), "faults": 1}
+    node.bus.send(CODEC.encode("Heartbeat", {"node_id": 2, **hb}))
+    time.sleep(0.2)
+    assert c.state is LoopState.ACTIVE and c.stats.heartbeats > 0
+    node.bus.send(CODEC.encode("Heartbeat", {"node_id": 1, **hb}))
+    t.join(10)
+    s = c.summary()
+    assert s["state"] == "fault" and "node reports FAULT" in s["fault_reason"]
+    time.sleep(0.1)
+    assert node.adapter.command == (0.0,)
+
+
+@pytest.mark.parametrize(
+    "state, reason",
+    [
+        (np.array([0.0, np.nan, 0.0, 0.0]), "non-finite"),
+        (np.array([0.0, 0.0, np.inf, 0.0]), "non-finite"),
+        (np.array([-0.46, 0.0, 0.0, 0.0]), "x = -0.460"),
+        (np.array([0.0, 0.0, 0.8, 0.0]), "theta = 0.800"),
+    ],
+)
+def test_safety_check_names_what_is_wrong(state, reason):
+    c = Controller(
+        can.Bus(interface="virtual", channel=f"safe-{next(_channels)}"),
+        CARTPOLE,
+        FeedbackPolicy(),
+        make_estimator("cartpole"),
+        log=lambda s: None,
+    )
+    try:
+        got = c._safe(state)
+    finally:
+        c.bus.shutdown()
+    assert got is not None and reason in got
+    assert c._safe(np.zeros(4)) is None
