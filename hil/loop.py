@@ -9,11 +9,17 @@ Each cycle (DESIGN.md section 3, ros2_control's read/update/write):
 3. **write**: turn the action into the task's command and send it, ``enable = 1`` only while
    ACTIVE.
 
-Frames are taken off the bus by python-can's :class:`can.Notifier` thread into a queue. That
-gives latest-value semantics and stays correct on ``slcan``, whose ``recv(timeout=0)`` returns
-None on an ack line even with frames queued behind it (the notifier simply ignores those
-Nones). Deadlines are absolute (``time.monotonic_ns``); an overrun is counted, the missed
-cycles are skipped, and the warning is rate-limited. The real-time path never raises: every
+Two ways to take frames off the bus (``LoopConfig.reader``). ``direct`` (the default): the
+loop's own thread calls ``bus.recv(timeout)`` with the time left to the deadline, and keeps
+reading until the frame answering this cycle's Sync arrives, so older frames are consumed and
+never mistaken for it. ``thread``: python-can's :class:`can.Notifier` thread moves frames into
+a queue that the loop drains the same way. Both give latest-value semantics and stay correct
+on ``slcan``, whose ``recv(timeout=0)`` returns None on an ack line even with frames queued
+behind it: neither ever calls ``recv(0)``, and a None before the deadline only means "read
+on". ``direct`` saves a thread hand-off per frame (docs/loop.md has the measurements).
+
+Deadlines are absolute (``time.monotonic_ns``); an overrun is counted, the missed cycles are
+skipped, and the warning is rate-limited. The real-time path never raises: every
 failure becomes a state (FAULT or STOPPED) and the loop sends a zero command with
 ``enable = 0`` before it returns.
 """
@@ -115,6 +121,7 @@ class LoopConfig:
     max_e2e_errors: int = 10  # FAULT when crc/sync errors in the window exceed this
     warmup_cycles: int = 2  # valid frames read INACTIVE before going ACTIVE
     warn_interval: float = 5.0  # seconds between repeated overrun warnings
+    reader: str = "direct"  # or "thread": a can.Notifier thread feeds a queue
     status_interval: float = 2.0  # seconds between progress lines on the log (0: none)
     after_goal: float | None = None  # p3at: stop this many seconds after reaching the path
 
@@ -267,10 +274,20 @@ class Controller:
             left = (deadline_ns - time.monotonic_ns()) / 1e9
             if left <= 0:
                 return None
-            try:
-                msg = self._queue.get(timeout=left)
-            except queue.Empty:
-                return None
+            if self.config.reader == "direct":
+                try:
+                    got = self.bus.recv(timeout=left)
+                except (can.CanError, OSError, ValueError) as exc:
+                    self._fault(f"cannot read from the bus: {exc}")
+                    return None
+                if got is None:
+                    continue  # an ack line or a timeout: the deadline check decides
+                msg = got
+            else:
+                try:
+                    msg = self._queue.get(timeout=left)
+                except queue.Empty:
+                    return None
             if self.recorder is not None and not msg.is_error_frame:
                 self.recorder.can_frame(msg, rx=True)
             if msg.arbitration_id != self.meas_id or msg.is_extended_id or msg.is_error_frame:
@@ -382,7 +399,13 @@ class Controller:
     def run(self) -> dict[str, Any]:
         """Run until the cycle or duration limit, a fault, or a stop request."""
         cfg = self.config
-        notifier = can.Notifier(self.bus, [_QueueListener(self._queue)], timeout=0.005)
+        if cfg.reader not in ("direct", "thread"):
+            raise ValueError(f"reader must be 'direct' or 'thread', got {cfg.reader!r}")
+        notifier = (
+            can.Notifier(self.bus, [_QueueListener(self._queue)], timeout=0.005)
+            if cfg.reader == "thread"
+            else None
+        )
         period_ns = round(cfg.period * 1e9)
         realtime = cfg.mode == "realtime"
         gc.collect()
@@ -441,7 +464,8 @@ class Controller:
             if self.state is not LoopState.FAULT:
                 self.state = LoopState.STOPPED
             self.send_stop()
-            notifier.stop(timeout=1.0)
+            if notifier is not None:
+                notifier.stop(timeout=1.0)
             gc.unfreeze()
         return self.summary()
 
