@@ -1,10 +1,11 @@
 """The loop's own figures over the full stack: SLCAN pty, Kalman filter, policy, recording.
 
     python -m benchmarks.loop [--minutes 10] [--hog] [--lockstep-cycles 5000] [--quick]
+                              [--task p3at|cartpole] [--reader direct|thread]
 
-Starts ``firmware-sim serve --plant p3at --slcan-pty`` in a subprocess, trains a small crpi
-policy for the P3-AT task from Gymnasium samples, and runs :class:`hil.loop.Controller` against
-the node twice: in realtime for ``--minutes`` (period error, overruns, Sync -> command
+Starts ``firmware-sim serve --plant TASK --slcan-pty`` in a subprocess, loads the task's
+shipped CRPI policy (``hil.policies``), and runs :class:`hil.loop.Controller` against the
+node twice: in realtime for ``--minutes`` (period error, overruns, Sync -> command
 latency) and in lockstep for ``--lockstep-cycles`` (throughput). ``--hog`` runs a busy loop on
 another core during the realtime run. Prints one JSON object; writes its table to
 docs/RESULTS.md.
@@ -17,7 +18,6 @@ import multiprocessing
 import os
 import tempfile
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -31,43 +31,33 @@ def _hog(stop_at: float) -> None:  # pragma: no cover - runs in a child process
         x += 1
 
 
-def train_p3at_policy(path: Path) -> Path:
-    import crpi
-    from firmware_sim.envs import random_episodes
-
-    s = crpi.Samples(**random_episodes("crpi-hil/P3at-v0", 300), n_actions=3)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        policy, _ = crpi.train(s, "crpi-kmeans", seed=0, task="p3at")
-    policy.save(path)
-    return path
-
-
-def one_run(policy_path: Path, mode: str, folder: Path, **limits: Any) -> dict[str, Any]:
+def one_run(task_name: str, mode: str, folder: Path, reader: str, **limits: Any) -> dict[str, Any]:
     from crpi import load_policy
     from hil.estimation import make_estimator
     from hil.loop import Controller, LoopConfig
+    from hil.policies import shipped_policy_path
     from hil.recording import RunRecorder
-    from hil.run import open_bus
-    from hil.tasks import P3AT
+    from hil.run import MEASURED_SIGNALS, open_bus
+    from hil.tasks import get_task
 
+    task = get_task(task_name)
     env = {**os.environ, "PYTHONPATH": str(ROOT), "CI": os.environ.get("CI", "true")}
-    with ServeProcess.slcan("p3at", mode=mode, env=env, ready_timeout=30) as node:
-        policy = load_policy(policy_path)
-        est = make_estimator("p3at")
-        rec = RunRecorder(folder, "p3at", list(est.state_names), ["x", "y", "theta"])
+    with ServeProcess.slcan(task.name, mode=mode, env=env, ready_timeout=30) as node:
+        policy = load_policy(shipped_policy_path(task.name))
+        est = make_estimator(task.name)
+        rec = RunRecorder(folder, task.name, list(est.state_names), MEASURED_SIGNALS[task.name])
         rec.warm_up()
         bus = open_bus("slcan", node.channel)
         try:
             policy.act(est.policy_state())
             c = Controller(
                 bus,
-                P3AT,
+                task,
                 policy,
                 est,
                 recorder=rec,
                 log=lambda s: None,
-                config=LoopConfig(mode=mode, **limits),
+                config=LoopConfig(mode=mode, reader=reader, status_interval=0, **limits),
             )
             t0 = time.perf_counter()
             summary = c.run()
@@ -88,26 +78,36 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lockstep-cycles", type=int, default=5000)
     ap.add_argument("--hog", action="store_true", help="a busy loop on another core")
     ap.add_argument("--quick", action="store_true", help="0.5 minutes and 1000 lockstep cycles")
+    ap.add_argument("--task", choices=("p3at", "cartpole"), default="p3at")
+    ap.add_argument("--reader", choices=("direct", "thread"), default="direct")
     ap.add_argument("--no-write", action="store_true", help="do not touch docs/ or results/")
     args = ap.parse_args(argv)
     minutes = 0.5 if args.quick else args.minutes
     cycles = 1000 if args.quick else args.lockstep_cycles
     with tempfile.TemporaryDirectory() as tmp:
-        policy = train_p3at_policy(Path(tmp) / "p3at.npz")
-        lock = one_run(policy, "lockstep", Path(tmp) / "lockstep", cycles=cycles)
+        policy = args.task
+        lock = one_run(policy, "lockstep", Path(tmp) / "lockstep", args.reader, cycles=cycles)
         hog = None
         if args.hog:
             hog = multiprocessing.Process(target=_hog, args=(time.time() + minutes * 60 + 30,))
             hog.start()
         try:
-            real = one_run(policy, "realtime", Path(tmp) / "realtime", duration=minutes * 60)
+            real = one_run(
+                policy, "realtime", Path(tmp) / "realtime", args.reader, duration=minutes * 60
+            )
         finally:
             if hog is not None:
                 hog.terminate()
                 hog.join()
     result = {
         "benchmark": "loop",
-        "params": {"minutes": minutes, "lockstep_cycles": cycles, "hog": args.hog},
+        "params": {
+            "minutes": minutes,
+            "lockstep_cycles": cycles,
+            "hog": args.hog,
+            "task": args.task,
+            "reader": args.reader,
+        },
         "realtime": {
             k: real[k]
             for k in (
@@ -138,6 +138,8 @@ def main(argv: list[str] | None = None) -> int:
             "python -m benchmarks.loop"
             + (" --quick" if args.quick else "")
             + (" --hog" if args.hog else "")
+            + (f" --task {args.task}" if args.task != "p3at" else "")
+            + (f" --reader {args.reader}" if args.reader != "direct" else "")
         )
         pe, lat = r["period_error_ms"], r["latency_ms"]
         title = "## The loop over the full stack" + (
@@ -146,8 +148,8 @@ def main(argv: list[str] | None = None) -> int:
         lines = [
             title,
             "",
-            f"Made by `{cmd}`: P3-AT node behind the SLCAN pty in a subprocess, Kalman "
-            "filter, a crpi policy, both recordings.",
+            f"Made by `{cmd}`: the {args.task} node behind the SLCAN pty in a subprocess, "
+            f"Kalman filter, the shipped CRPI policy, both recordings, reader {args.reader}.",
             "",
             "| measurement | value | target |",
             "|---|---|---|",
