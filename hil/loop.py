@@ -137,6 +137,7 @@ class LoopStats:
     sync_errors: int = 0
     repeated: int = 0
     e_stops: int = 0
+    send_errors: int = 0
     heartbeats: int = 0
     node_faults: int = 0
     period_errors_ms: list[float] = field(default_factory=list)
@@ -202,6 +203,7 @@ class Controller:
         self._queue: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
         self._errors: collections.deque[int] = collections.deque(maxlen=self.config.e2e_window)
         self._missing_run = 0
+        self._send_fail_run = 0
         self._valid_frames = 0
         self._last_warn = -math.inf
         self._balanced_run = 0
@@ -229,11 +231,19 @@ class Controller:
 
     # ------------------------------------------------------------------ I/O
     def _send(self, msg: can.Message) -> bool:
+        """Send one frame. A failure is counted; more than ``max_missing`` in a row is a
+        FAULT. One failure alone is not: pyserial (under python-can's ``slcan``) raises
+        "Write timeout" when a write took longer than its timeout even though every byte
+        went out, which a scheduling stall of the process causes."""
         try:
-            self.bus.send(msg, timeout=0.01)
+            self.bus.send(msg, timeout=self.config.period)
         except can.CanError as exc:
-            self._fault(f"cannot send on the bus: {exc}")
+            self.stats.send_errors += 1
+            self._send_fail_run += 1
+            if self._send_fail_run > self.config.max_missing:
+                self._fault(f"cannot send on the bus ({self._send_fail_run} times in a row): {exc}")
             return False
+        self._send_fail_run = 0
         if self.recorder is not None:
             self.recorder.can_frame(msg, rx=False)
         return True
@@ -330,9 +340,8 @@ class Controller:
     def cycle(self, k: int, sync_ns: int, deadline_ns: int) -> None:
         sync = self.counter
         self.counter = (self.counter + 1) & 0xFF
-        if not self._send(self.codec.encode("Sync", {"counter": sync})):
-            return
-        values = self._read(sync, deadline_ns)
+        sent = self._send(self.codec.encode("Sync", {"counter": sync}))
+        values = self._read(sync, deadline_ns) if sent else None
         measured = None
         if values is None:
             self.stats.missing += 1
@@ -517,6 +526,7 @@ class Controller:
             "lost_frames": self.rx.lost,
             "stale_cycles": s.missing,
             "e_stops": s.e_stops,
+            "send_errors": s.send_errors,
             "heartbeats": s.heartbeats,
             "outcome": dict(self.outcome),
         }

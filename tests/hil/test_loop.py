@@ -235,3 +235,55 @@ def test_safety_check_names_what_is_wrong(state, reason):
         c.bus.shutdown()
     assert got is not None and reason in got
     assert c._safe(np.zeros(4)) is None
+
+
+class FlakyBus(can.BusABC):
+    """A python-can ``virtual`` bus whose ``send()`` raises on the calls ``fails(n)`` picks,
+    as python-can's slcan does when pyserial reports a write timeout."""
+
+    def __init__(self, channel: str, fails) -> None:
+        self.inner = can.Bus(interface="virtual", channel=channel)
+        self.fails = fails
+        self.calls = 0
+        super().__init__(channel=channel)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.calls += 1
+        if self.fails(self.calls):
+            raise can.CanOperationError("Could not write to serial device")
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None):
+        return self.inner.recv(timeout), True
+
+    def shutdown(self) -> None:
+        self.inner.shutdown()
+        super().shutdown()
+
+
+@pytest.mark.parametrize(
+    "fails, faulted",
+    [
+        (lambda n: n in (41, 100, 101), False),  # isolated failures: counted, run goes on
+        (lambda n: n > 60, True),  # the bus is gone: FAULT on the 3rd failure in a row
+    ],
+)
+def test_send_failures_are_counted_and_only_a_run_of_them_faults(fails, faulted):
+    channel = f"flaky-{next(_channels)}"
+    node = NodeFirmware(can.Bus(interface="virtual", channel=channel), "cartpole", seed=0)
+    t = threading.Thread(target=node.serve, kwargs={"max_seconds": 60})
+    t.start()
+    bus = FlakyBus(channel, fails)
+    try:
+        s = controller(bus, cycles=200).run()
+    finally:
+        node.stop()
+        t.join(5)
+        bus.shutdown()
+        node.bus.shutdown()
+    if faulted:
+        assert s["state"] == "fault" and "3 times in a row" in s["fault_reason"]
+        assert s["send_errors"] >= 3 and s["cycles"] < 40
+    else:
+        assert s["state"] == "stopped" and s["exit_code"] == ExitCode.OK
+        assert s["send_errors"] == 3 and s["cycles"] == 200
