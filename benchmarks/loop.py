@@ -121,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
                 "fault_reason",
                 "exit_code",
                 "e_stops",
+                "send_errors",
+                "sync_errors",
             )
         },
         "lockstep": {
@@ -161,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{lat['p99']:.2f} / {lat['max']:.2f} ms | p99 < 2 ms |",
             f"| lockstep throughput ({lk['cycles']} cycles) | {lk['cycles_per_s']:.0f} "
             "cycles/s | >= 500 |",
+            f"| stale cycles, send errors | {r['stale_cycles']}, {r['send_errors']} | 0 |",
             f"| realtime run ended | {r['state']}"
             + (f": {r['fault_reason']}" if r["fault_reason"] else "")
             + " | the full duration |",

@@ -27,7 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
         "drives from (0, 0, 0) to the path y = 1 m. Both runs are recorded (CAN log, rerun "
         "run.rrd, summary.json) and a short summary is printed.",
         epilog="exit codes: 0 both runs met their goal, 1 a run did not (the summary says "
-        "which), 2 bad arguments\n\n"
+        "which), 2 bad arguments, 130/143 stopped by SIGINT/SIGTERM (the stop command was "
+        "sent)\n\n"
         "--pendulum (or the older --episodes/--runs) instead compares CRPI with RPI on the "
         "LSPI inverted pendulum in pure simulation.",
     )

@@ -33,6 +33,7 @@ import numpy as np
 CARTPOLE_SECONDS = 20.0
 P3AT_SECONDS = 60.0  # the upper bound; the run ends AFTER_GOAL s after reaching the path
 AFTER_GOAL = 3.0
+INTERRUPTED = (130, 143)  # hil.loop.ExitCode.INTERRUPTED, TERMINATED
 
 
 def demo_folder(root: str | Path = "logs") -> Path:
@@ -137,6 +138,8 @@ def run_demo(
             seed=seed,
             log=say,
         )
+        if runs[task_name].get("exit_code") in INTERRUPTED:
+            break  # Ctrl-C or SIGTERM: the stop command went out; do not start the next run
     return {"folder": str(folder), "mode": "lockstep" if lockstep else "realtime", "runs": runs}
 
 
@@ -284,4 +287,7 @@ def main_demo(args: Any) -> int:
     )
     res["ok"] = demo_ok(res)
     print(json.dumps(res) if args.json else format_summary(res), flush=True)
+    for summary in res["runs"].values():
+        if summary.get("exit_code") in INTERRUPTED:
+            return int(summary["exit_code"])
     return 0 if res["ok"] else 1

@@ -113,6 +113,10 @@ def execute(
         if signals:
             install_signal_handlers(controller)
         summary = controller.run()
+    except BaseException as exc:
+        if recorder is not None:  # what was recorded stays; say how the run ended
+            recorder.close({"error": f"{type(exc).__name__}: {exc}", "exit_code": None})
+        raise
     finally:
         bus.shutdown()
     if recorder is not None:

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import select
+import signal
 import subprocess
 import sys
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -129,3 +132,38 @@ def test_demo_bad_run_lengths_exit_2(args: list[str], cli_env: dict[str, str]) -
     proc = run_hil(["demo", *args], cli_env)
     assert proc.returncode == 2 and proc.stderr.startswith("error:")
     assert "Traceback" not in proc.stderr
+
+
+def test_sigint_stops_the_demo_after_sending_the_stop_command(
+    tmp_path: Path, cli_env: dict[str, str]
+) -> None:
+    out = tmp_path / "demo"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil.cli", "demo", "--json", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=cli_env,
+    )
+    assert proc.stderr is not None
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # the first progress line: the cart-pole is running
+        if (
+            select.select([proc.stderr], [], [], 1.0)[0]
+            and "cartpole active" in proc.stderr.readline()
+        ):
+            break
+    proc.send_signal(signal.SIGINT)
+    stdout, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    res = json.loads(stdout)
+    assert list(res["runs"]) == ["cartpole"]  # the P3-AT run never started
+    assert res["runs"]["cartpole"]["exit_code"] == 130
+    codec = Codec()
+    commands = [
+        codec.decode(m)[1]
+        for m in can.LogReader(str(out / "cartpole" / "can.log"))
+        if not m.is_rx and m.arbitration_id == codec.frame_id("CartPoleCommand")
+    ]
+    assert commands[-1]["enable"] == 0 and commands[-1]["force"] == 0.0
+    assert any(c["enable"] == 1 for c in commands)
