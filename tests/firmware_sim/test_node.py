@@ -13,6 +13,7 @@ import pytest
 
 from firmware_sim.node import NodeFirmware
 from hil.protocol import Codec, E2EReceiver, E2ESender, E2EStatus, FaultBits, NodeState
+from hil.tasks import CARTPOLE
 
 CODEC = Codec()
 _channels = itertools.count()
@@ -191,7 +192,8 @@ def test_reset_random_uses_the_exploration_distribution_and_seed():
         finally:
             h.close()
     np.testing.assert_array_equal(starts[0], starts[1])
-    assert np.all(np.abs(starts[0]) <= 0.05)
+    assert np.all(np.abs(starts[0]) <= np.asarray(CARTPOLE.start_spread))
+    assert not np.array_equal(starts[0], np.zeros(4))
 
 
 def test_p3at_odometry_answers_and_drives():
