@@ -41,6 +41,7 @@ from typing import Any, Protocol
 import can
 import numpy as np
 
+from hil.estimation import CycleFilter, signals_of
 from hil.protocol import (
     NODE_IDS,
     Codec,
@@ -204,7 +205,7 @@ class Controller:
         self._errors: collections.deque[int] = collections.deque(maxlen=self.config.e2e_window)
         self._missing_run = 0
         self._send_fail_run = 0
-        self._valid_frames = 0
+        self.filter = CycleFilter(estimator)
         self._last_warn = -math.inf
         self._balanced_run = 0
         self._t0 = 0.0
@@ -255,7 +256,11 @@ class Controller:
             self._fault(f"command out of range: {exc}")
             msg = self.sender.frame({**self._zero_command(), "enable": 0}, sync)
             enable = False
-        self.last_command = dict(signals) if enable else self._zero_command()
+        # The estimator's input is the command as the node decodes it (the frame's
+        # resolution), which is also what a replay of the CAN log sees.
+        self.last_command = (
+            signals_of(self.codec.decode(msg)[1]) if enable else self._zero_command()
+        )
         return self._send(msg)
 
     def send_stop(self) -> None:
@@ -351,33 +356,24 @@ class Controller:
         else:
             self._missing_run = 0
             self._errors.append(0)
-            measured = {
-                n: float(values[n])
-                for n in values
-                if n not in ("sync_counter", "alive_counter", "crc")
-            }
+            measured = signals_of(values)
         if sum(self._errors) > self.config.max_e2e_errors:
             self._fault(f"{sum(self._errors)} crc/sync errors in the last {len(self._errors)}")
         action: int | None = None
         est = None
         if self.state in (LoopState.INACTIVE, LoopState.ACTIVE):
             try:
-                if self._valid_frames == 0:
-                    if measured is not None:  # the first frame starts the filter
-                        self.estimator.reset(measured)
-                        self._valid_frames = 1
-                        est = np.asarray(self.estimator.state)
-                else:
-                    est = self.estimator.step(measured, self.last_command)
-                    if measured is not None:
-                        self._valid_frames += 1
+                est = self.filter.cycle(measured, self.last_command)
             except (ValueError, RuntimeError) as exc:
                 self._fault(f"estimator: {exc}")
         if est is not None and self.state is not LoopState.FAULT:
             reason = self._safe(np.asarray(est))
             if reason:
                 self._fault(f"unsafe state: {reason}")
-        if self.state is LoopState.INACTIVE and self._valid_frames > self.config.warmup_cycles:
+        if (
+            self.state is LoopState.INACTIVE
+            and self.filter.valid_frames > self.config.warmup_cycles
+        ):
             self.state = LoopState.ACTIVE
         if self.state is LoopState.ACTIVE and est is not None:
             try:
