@@ -63,12 +63,21 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=_METHOD_HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    tr.add_argument(
+    source = tr.add_mutually_exclusive_group(required=True)
+    source.add_argument(
         "--samples",
-        required=True,
         type=Path,
         metavar="FILE.npz",
         help="transitions: states, actions, rewards, next_states, absorbing [, episode]",
+    )
+    source.add_argument(
+        "--from-logs",
+        nargs="+",
+        type=Path,
+        metavar="PATH",
+        help="CAN logs or run folders recorded by hil run/collect or can_logger (any "
+        "can.LogReader format); the states are rebuilt with the controller's own filter, and "
+        "the task's train_settings are the defaults",
     )
     tr.add_argument("--method", default="crpi-kmeans", choices=list(METHODS))
     tr.add_argument(
@@ -122,7 +131,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="the size of the action set, when the data may miss the highest action",
     )
-    tr.add_argument("--task", help="task name to record in the policy file")
+    tr.add_argument(
+        "--task",
+        help="task name to record in the policy file; with --from-logs, the task the logs "
+        "must be of (default: read from the logs)",
+    )
     tr.add_argument("--seed", type=int, metavar="S", help="random seed for the subsampling")
     tr.add_argument(
         "--out",
@@ -131,6 +144,19 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="POLICY.npz",
         help="where to write the policy (written atomically)",
     )
+
+    ex = sub.add_parser(
+        "extract",
+        help="turn CAN logs into a samples file",
+        description="Rebuild the controller's cycles from CAN logs (files or run folders, any "
+        "can.LogReader format) with the controller's own Kalman filter, read the actions from "
+        "the command frames, reward and absorbing from the task, episodes from resets, "
+        "faults and Sync counter gaps, and write the transitions as a samples .npz. Prints "
+        "one JSON line: what was read, counted and dropped.",
+    )
+    ex.add_argument("--from-logs", nargs="+", type=Path, required=True, metavar="PATH")
+    ex.add_argument("--task", choices=("cartpole", "p3at"), help="[read from the logs]")
+    ex.add_argument("--out", required=True, type=Path, metavar="SAMPLES.npz")
 
     info = sub.add_parser(
         "info", help="describe a policy file", description="Print a policy file's metadata as JSON."
@@ -143,7 +169,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from crpi.samples import Samples
     from crpi.train import train
 
-    samples = Samples.load(args.samples, n_actions=args.n_actions)
+    log_report = None
+    task_defaults: dict[str, Any] = {}
+    if args.from_logs is not None:
+        samples, log_report = _samples_from_logs(args.from_logs, args.task, args.n_actions)
+        args.task = log_report["task"]
+        from hil.tasks import get_task
+
+        task_defaults = dict(get_task(args.task).train_settings)
+    else:
+        samples = Samples.load(args.samples, n_actions=args.n_actions)
     overrides: dict[str, Any] = {
         "n_subset": args.n_subset,
         "n_neighbors": args.n_neighbors,
@@ -157,6 +192,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         "max_iter": args.max_iter,
         "rbf": args.rbf,
     }
+    for key, value in task_defaults.items():
+        if overrides.get(key) is None:
+            overrides[key] = value
     if args.no_constant:
         overrides["constant"] = False
     if not args.out.parent.is_dir():
@@ -176,7 +214,38 @@ def _cmd_train(args: argparse.Namespace) -> int:
         "converged",
         "seconds",
     )
-    print(json.dumps({k: info[k] for k in keys}))
+    out = {k: info[k] for k in keys}
+    if log_report is not None:
+        out["task"] = log_report["task"]
+        out["logs"] = {k: v for k, v in log_report.items() if k != "files"}
+    print(json.dumps(out))
+    return EXIT_OK
+
+
+def _samples_from_logs(paths: list[Path], task: str | None, n_actions: int | None) -> Any:
+    """Samples and the report from CAN logs. The log replay lives with the controller
+    (``hil.logs``: the same estimator and task code as the online loop); the learning
+    library itself never imports it."""
+    from crpi.samples import Samples
+    from hil.logs import extract
+    from hil.tasks import get_task
+
+    if task is not None:
+        get_task(task)  # ValueError for an unknown task
+    arrays, report = extract(paths, task)
+    for key in ("cut_files", "bad_crc", "unknown_ids", "late_answers", "sync_gaps"):
+        if report[key]:
+            print(f"warning: logs: {key} = {report[key]}", file=sys.stderr)
+    n = n_actions if n_actions is not None else get_task(report["task"]).n_actions
+    return Samples(**arrays, n_actions=n), report
+
+
+def _cmd_extract(args: argparse.Namespace) -> int:
+    samples, report = _samples_from_logs(args.from_logs, args.task, None)
+    if not args.out.parent.is_dir():
+        raise FileNotFoundError(f"the folder of --out {args.out} does not exist")
+    samples.save(args.out)
+    print(json.dumps({"out": str(args.out), **{k: v for k, v in report.items() if k != "files"}}))
     return EXIT_OK
 
 
@@ -196,6 +265,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "train":
             return _cmd_train(args)
+        if args.command == "extract":
+            return _cmd_extract(args)
         return _cmd_info(args)
     except (CRPIError, OSError, ValueError) as exc:
         if args.debug:

@@ -64,9 +64,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--episodes", type=int, help="--pendulum: random training episodes per run [100]"
     )
     demo.add_argument("--runs", type=int, help="--pendulum: independent learning runs [5]")
+    from hil.collect import add_parser as add_collect
     from hil.run import add_parser
 
     add_parser(sub)
+    add_collect(sub)
     return parser
 
 
@@ -78,6 +80,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.run import run
 
             return run(args)
+        if args.command == "collect":
+            from hil.collect import collect
+
+            return collect(args)
         from hil.demo import main_demo
 
         return main_demo(args)

@@ -92,6 +92,16 @@ class EstimatorLike(Protocol):
     def state(self) -> np.ndarray: ...
 
 
+class EpisodeHook(Protocol):
+    """Episodes within one run (``hil collect``): ``begin`` starts the next one (a SimControl
+    reset, or the operator's confirmation) and returns False when there is none left;
+    ``done`` says whether the episode is over at this state, after ``steps`` actions."""
+
+    def begin(self, controller: Controller) -> bool: ...
+
+    def done(self, state: np.ndarray, steps: int) -> bool: ...
+
+
 class PolicyLike(Protocol):
     def act(self, state: Any) -> int: ...
 
@@ -181,8 +191,13 @@ class Controller:
         config: LoopConfig | None = None,
         recorder: RecorderLike | None = None,
         log: Callable[[str], None] | None = None,
+        episodes: EpisodeHook | None = None,
     ) -> None:
         self.bus = bus
+        self.episodes = episodes
+        self._episode_steps = 0
+        self._episode_over = False
+        self._rebase = False
         self.task = task
         self.policy = policy
         self.estimator = estimator
@@ -366,7 +381,7 @@ class Controller:
                 est = self.filter.cycle(measured, self.last_command)
             except (ValueError, RuntimeError) as exc:
                 self._fault(f"estimator: {exc}")
-        if est is not None and self.state is not LoopState.FAULT:
+        if est is not None and self.state is not LoopState.FAULT and not self._episode_ends(est):
             reason = self._safe(np.asarray(est))
             if reason:
                 self._fault(f"unsafe state: {reason}")
@@ -393,6 +408,7 @@ class Controller:
                 self.stats.active_cycles += 1
                 self._outcome(pstate, self.stats.active_cycles)
                 self._last_pstate = pstate
+                self._episode_steps += 1
         if self.state is not LoopState.ACTIVE:
             self._send_command(self._zero_command(), False, sync)
         if self.recorder is not None:
@@ -400,6 +416,37 @@ class Controller:
                 k, (sync_ns / 1e9) - self._t0, None if est is None else est, measured, action
             )
         self.stats.cycles += 1
+        if self._episode_over:
+            self._episode_over = False
+            self._begin_episode()
+
+    def _episode_ends(self, est: np.ndarray) -> bool:
+        """With an episode hook, while ACTIVE: is the episode over at this (finite) state?
+        Then it is not acted on (a zero command goes out), the safety range is not checked
+        (the episode's end already stops the actuator), and the next episode begins after
+        this cycle is recorded."""
+        if self.episodes is None or self.state is not LoopState.ACTIVE:
+            return False
+        if not np.all(np.isfinite(est)):
+            return False  # a non-finite state is a FAULT, never an episode end
+        pstate = np.asarray(self.estimator.policy_state(), dtype=np.float64)
+        if not self.episodes.done(pstate, self._episode_steps):
+            return False
+        self.state = LoopState.INACTIVE
+        self.filter.restart()
+        self._episode_steps = 0
+        self._episode_over = True
+        return True
+
+    def _begin_episode(self) -> None:
+        assert self.episodes is not None
+        if not self.episodes.begin(self):
+            self._stop_request = ExitCode.OK
+        self._rebase = True  # a reset or a wait for the operator: restart the schedule
+
+    def send_frame(self, msg: can.Message) -> bool:
+        """Send (and record) one more frame, e.g. a SimControl reset from an episode hook."""
+        return self._send(msg)
 
     def run(self) -> dict[str, Any]:
         """Run until the cycle or duration limit, a fault, or a stop request."""
@@ -420,7 +467,10 @@ class Controller:
             self._t0 = start / 1e9
             self._last_status = start
             k = 0
-            scheduled = start
+            if self.episodes is not None:
+                self._begin_episode()
+            scheduled = time.monotonic_ns()
+            self._rebase = False
             while True:
                 if cfg.cycles is not None and self.stats.cycles >= cfg.cycles:
                     break
@@ -446,6 +496,9 @@ class Controller:
                     deadline = now + int(cfg.lockstep_timeout * 1e9)
                 self.cycle(k, now, deadline)
                 k += 1
+                if self._rebase:
+                    self._rebase = False
+                    scheduled = time.monotonic_ns()  # the next cycle at once, then on period
                 if cfg.status_interval > 0 and now - self._last_status > cfg.status_interval * 1e9:
                     self._last_status = now
                     self.log(self.status_line(now - start))

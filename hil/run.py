@@ -79,6 +79,7 @@ def execute(
     metadata: dict[str, Any] | None = None,
     log: Any = None,
     signals: bool = True,
+    episodes: Any = None,
 ) -> dict[str, Any]:
     """One recorded controller run: open the recording and the bus, warm up, run the loop,
     close everything. Returns the summary (with ``record``, the run folder, when recorded);
@@ -108,7 +109,14 @@ def execute(
     try:
         policy.act(estimator.policy_state())  # warm up the policy's code paths
         controller = Controller(
-            bus, task, policy, estimator, config=config, recorder=recorder, log=log
+            bus,
+            task,
+            policy,
+            estimator,
+            config=config,
+            recorder=recorder,
+            log=log,
+            episodes=episodes,
         )
         if signals:
             install_signal_handlers(controller)

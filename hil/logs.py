@@ -1,0 +1,359 @@
+"""Samples from recorded CAN logs: what ``crpi extract/train --from-logs`` and ``hil replay`` read.
+
+A log is whatever python-can's ``can.LogReader`` reads (asc, blf, log, csv, trc, mf4 and
+their .gz forms where python-can allows), recorded by ``hil run``/``hil collect`` or by any
+logger on the same bus (``can_logger``). Only frame ids and contents are used, never the
+direction, so a third party's log (where every frame is "received") works the same.
+
+The replay rebuilds the controller's cycles from the frames, in log order:
+
+* a ``Sync`` starts a cycle; a jump in its counter (frames lost, or another recording) is an
+  episode boundary;
+* the node's measurement frame that carries this Sync's counter and passes the E2E check
+  (crc, alive counter) is the cycle's measurement; one with a bad crc, another Sync's counter
+  (late) or a repeated alive counter is counted and not used, as the loop does;
+* the command frame with this Sync's counter is the cycle's command (``enable`` and actuator);
+* a ``SimControl`` reset (commands 0 and 3) and a ``Heartbeat`` FAULT from the node end the
+  episode; the filter starts again at the next measurement, as ``hil collect`` does.
+
+States come from :class:`hil.estimation.CycleFilter`, the loop's own per-cycle code, fed the
+same decoded measurements and commands, so they equal what the loop computed online. A sample
+is a pair of consecutive cycles of one episode, both measured, where the first sent an enabled
+command: (state, action, reward, next state, absorbing) with reward and absorbing from the
+task. The action is read back from the command: the force level for the cart-pole; for the
+P3-AT the gain set whose PD law gives the sent omega at that state (when several gain sets give
+the same, saturated omega, the transition is true for each, and one sample per gain set is
+emitted and counted as ``ambiguous_actions``).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from hil.estimation import CycleFilter, make_estimator, signals_of
+from hil.protocol import NODE_IDS, Codec, E2EReceiver, E2EStatus, NodeState, ProtocolError
+from hil.tasks import Task, get_task
+
+__all__ = ["LOG_SUFFIXES", "LogError", "ReplayCycle", "extract", "log_files", "replay_frames"]
+
+# What python-can 4.6 reads, with the compressed forms it accepts.
+LOG_SUFFIXES = (".asc", ".blf", ".csv", ".db", ".log", ".mf4", ".trc")
+
+
+class LogError(ValueError):
+    """A log that cannot give samples: reported as ``error: ...`` with exit code 2."""
+
+
+def _is_log(path: Path) -> bool:
+    name = path.name.lower()
+    if name.endswith(".gz"):
+        name = name[:-3]
+    return any(name.endswith(s) for s in LOG_SUFFIXES)
+
+
+def log_files(paths: Iterable[str | os.PathLike[str]]) -> list[Path]:
+    """The log files named, folders expanded (recursively, sorted)."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = sorted(f for f in p.rglob("*") if f.is_file() and _is_log(f))
+            if not found:
+                raise LogError(f"{p}: no CAN log in this folder ({', '.join(LOG_SUFFIXES)})")
+            out += found
+        elif p.is_file():
+            if not _is_log(p):
+                raise LogError(f"{p}: not a CAN log python-can reads ({', '.join(LOG_SUFFIXES)})")
+            out.append(p)
+        else:
+            raise LogError(f"{p}: no such file or folder")
+    return out
+
+
+@dataclass
+class ReplayCycle:
+    """One controller cycle as rebuilt from the log."""
+
+    sync: int
+    timestamp: float
+    episode: int
+    measured: dict[str, float] | None = None
+    command: dict[str, float] | None = None
+    enabled: bool = False
+    restart: bool = False  # an episode boundary before this cycle: the filter starts again
+    state: np.ndarray | None = None  # the filter's full estimate
+    policy_state: np.ndarray | None = None
+
+
+@dataclass
+class _Counts:
+    frames: int = 0
+    unknown_ids: int = 0
+    undecodable: int = 0
+    bad_crc: int = 0
+    late_answers: int = 0
+    repeated: int = 0
+    duplicate_answers: int = 0
+    cycles: int = 0
+    missing_answers: int = 0
+    sync_gaps: int = 0
+    resets: int = 0
+    node_faults: int = 0
+    filter_errors: int = 0
+    other_task_frames: int = 0
+    extra: dict[str, int] = field(default_factory=dict)
+
+
+def _task_of_frames(frames: Sequence[can.Message], codec: Codec) -> str | None:
+    votes = {
+        name: sum(1 for m in frames if m.arbitration_id == codec.frame_id(msg))
+        for name, msg in (("cartpole", "CartPoleEncoders"), ("p3at", "P3atOdometry"))
+    }
+    best = max(votes, key=lambda k: votes[k])
+    return best if votes[best] > 0 else None
+
+
+def _task_of_folder(path: Path) -> str | None:
+    meta = path.parent / "run.json"
+    try:
+        task = json.loads(meta.read_text()).get("task")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return task if task in NODE_IDS else None
+
+
+def replay_frames(
+    frames: Sequence[can.Message], task: Task, counts: _Counts | None = None
+) -> list[ReplayCycle]:
+    """The cycles of one log, with the filter's states (see the module doc)."""
+    c = counts if counts is not None else _Counts()
+    codec = Codec()
+    ids = {codec.frame_id(n): n for n in ("Sync", "SimControl", "Heartbeat")}
+    meas_id = codec.frame_id(task.measurement_message)
+    cmd_id = codec.frame_id(task.command_message)
+    other_ids = {
+        codec.frame_id(get_task(t).measurement_message) for t in NODE_IDS if t != task.name
+    } | {codec.frame_id(get_task(t).command_message) for t in NODE_IDS if t != task.name}
+    rx = E2EReceiver(codec, task.measurement_message)
+    cycles: list[ReplayCycle] = []
+    episode = 0
+    new_episode = False
+    cur: ReplayCycle | None = None
+    for msg in frames:
+        c.frames += 1
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            c.unknown_ids += 1
+            continue
+        fid = msg.arbitration_id
+        name = ids.get(fid)
+        if name == "Sync":
+            try:
+                counter = int(codec.decode(msg)[1]["counter"])
+            except ProtocolError:
+                c.undecodable += 1
+                continue
+            if cur is not None and counter != (cur.sync + 1) & 0xFF:
+                c.sync_gaps += 1
+                new_episode = True
+            if new_episode and cycles:
+                episode += 1
+            cur = ReplayCycle(
+                sync=counter, timestamp=float(msg.timestamp), episode=episode, restart=new_episode
+            )
+            new_episode = False
+            cycles.append(cur)
+        elif fid == meas_id:
+            if cur is None:
+                c.late_answers += 1
+                continue
+            status, values = rx.check(msg, expected_sync=cur.sync)
+            if status is E2EStatus.OK and values is not None:
+                if cur.measured is None:
+                    cur.measured = signals_of(values)
+                else:
+                    c.duplicate_answers += 1
+            elif status is E2EStatus.BAD_CRC:
+                c.bad_crc += 1
+            elif status is E2EStatus.WRONG_SYNC:
+                c.late_answers += 1
+            elif status is E2EStatus.REPEATED:
+                c.repeated += 1
+            else:
+                c.undecodable += 1
+        elif fid == cmd_id:
+            try:
+                _, values = codec.decode(msg)
+            except ProtocolError:
+                c.undecodable += 1
+                continue
+            if cur is not None and int(values["sync_counter"]) == cur.sync:
+                cur.command = signals_of(values)
+                cur.enabled = bool(values["enable"])
+        elif name == "SimControl":
+            try:
+                _, values = codec.decode(msg)
+            except ProtocolError:
+                c.undecodable += 1
+                continue
+            target = int(values.get("target_node", 0))
+            if int(values["command"]) in (0, 3) and target in (0, NODE_IDS[task.name]):
+                c.resets += 1
+                new_episode = True
+        elif name == "Heartbeat":
+            try:
+                _, hb = codec.decode(msg)
+            except ProtocolError:
+                c.undecodable += 1
+                continue
+            if int(hb["node_id"]) == NODE_IDS[task.name] and int(hb["state"]) == NodeState.FAULT:
+                if not new_episode:
+                    c.node_faults += 1
+                new_episode = True
+        elif fid in other_ids:
+            c.other_task_frames += 1
+        elif fid not in {m.frame_id for m in codec.db.messages}:
+            c.unknown_ids += 1
+    c.cycles += len(cycles)
+    # The filter, exactly as the loop runs it.
+    filt = CycleFilter(make_estimator(task.name, task.period))
+    zero = {"force": 0.0} if task.name == "cartpole" else {"v": 0.0, "omega": 0.0}
+    last_command: dict[str, float] = dict(zero)
+    for cyc in cycles:
+        if cyc.restart:
+            filt.restart()
+            last_command = dict(zero)
+        if cyc.measured is None:
+            c.missing_answers += 1
+        try:
+            est = filt.cycle(cyc.measured, last_command)
+        except (ValueError, RuntimeError):
+            c.filter_errors += 1
+            filt.restart()
+            est = None
+        if est is not None:
+            cyc.state = est
+            cyc.policy_state = np.asarray(filt.estimator.policy_state(), dtype=np.float64)
+        last_command = dict(cyc.command) if cyc.enabled and cyc.command is not None else dict(zero)
+    return cycles
+
+
+def _actions(task: Task, cyc: ReplayCycle, omega_lsb: float) -> list[int]:
+    """The actions that give ``cyc``'s command at its state (see the module doc)."""
+    assert cyc.command is not None and cyc.policy_state is not None and cyc.state is not None
+    if task.name == "cartpole":
+        force = cyc.command["force"]
+        forces = np.asarray(task.forces)  # type: ignore[attr-defined]
+        best = int(np.argmin(np.abs(forces - force)))
+        return [best] if abs(forces[best] - force) <= 1e-3 else []
+    y, y_rate = float(cyc.policy_state[0]), float(cyc.state[1])
+    omega = cyc.command["omega"]
+    return [
+        a
+        for a in range(task.n_actions)
+        if abs(task.omega(a, y, y_rate) - omega) <= omega_lsb  # type: ignore[attr-defined]
+    ]
+
+
+def extract(
+    paths: Sequence[str | os.PathLike[str]], task_name: str | None = None
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The samples (the arrays ``crpi.Samples`` takes) and a report of everything counted.
+
+    Raises :class:`LogError` for a missing or unreadable input, a log of another task than
+    ``task_name``, logs of two tasks mixed, or no usable cycle.
+    """
+    files = log_files(paths)
+    if not files:
+        raise LogError("no log given")
+    codec = Codec()
+    per_file: list[dict[str, Any]] = []
+    loaded: list[tuple[Path, list[can.Message]]] = []
+    tasks: set[str] = set()
+    from hil.recording import read_can_log
+
+    for f in files:
+        try:
+            frames, rep = read_can_log(f)
+        except (OSError, UnicodeError) as exc:
+            raise LogError(f"{f}: cannot read: {exc}") from None
+        found = _task_of_folder(f) or _task_of_frames(frames, codec)
+        rep["task"] = found
+        per_file.append(rep)
+        if found is None:
+            continue
+        if task_name is not None and found != task_name:
+            raise LogError(f"{f} is a log of task {found}, not {task_name}")
+        tasks.add(found)
+        loaded.append((f, frames))
+    if len(tasks) > 1:
+        raise LogError(f"the logs mix tasks ({', '.join(sorted(tasks))}); give one task's logs")
+    name = task_name or (tasks.pop() if tasks else None)
+    if name is None:
+        raise LogError(f"no frame of any task in {', '.join(map(str, files))}")
+    task = get_task(name)
+    omega_lsb = 0.0
+    if name == "p3at":
+        sig = codec.db.get_message_by_name("P3atCommand").get_signal_by_name("omega")
+        omega_lsb = float(sig.scale) * 1.0001
+    counts = _Counts()
+    rows: list[tuple[Any, ...]] = []
+    ambiguous = unmatched = 0
+    episode_offset = 0
+    for _, frames in loaded:
+        cycles = replay_frames(frames, task, counts)
+        for a, b in itertools.pairwise(cycles):
+            if a.episode != b.episode or not a.enabled or a.command is None:
+                continue
+            if a.measured is None or b.measured is None:
+                continue
+            if a.policy_state is None or b.policy_state is None:
+                continue
+            acts = _actions(task, a, omega_lsb)
+            if not acts:
+                unmatched += 1
+                continue
+            if len(acts) > 1:
+                ambiguous += 1
+            s2 = b.policy_state
+            for act in acts:
+                rows.append(
+                    (
+                        a.policy_state,
+                        act,
+                        task.reward(s2),
+                        s2,
+                        task.absorbing(s2),
+                        episode_offset + a.episode,
+                    )
+                )
+        if cycles:
+            episode_offset += cycles[-1].episode + 1
+    report: dict[str, Any] = {
+        "task": name,
+        "files": per_file,
+        "cut_files": [r["path"] for r in per_file if r["cut_off"]],
+        **{k: v for k, v in vars(counts).items() if k != "extra"},
+        "ambiguous_actions": ambiguous,
+        "unmatched_commands": unmatched,
+        "samples": len(rows),
+    }
+    if not rows:
+        raise LogError(
+            f"no usable cycle in {', '.join(map(str, files))} for task {name} "
+            f"({counts.cycles} cycles, {counts.missing_answers} without an answer, "
+            f"{counts.bad_crc} bad crc)"
+        )
+    names = ("states", "actions", "rewards", "next_states", "absorbing", "episode")
+    cols = list(zip(*rows, strict=True))
+    samples = {n: np.array(col) for n, col in zip(names, cols, strict=True)}
+    samples["episodes"] = np.asarray(len(np.unique(samples["episode"])))
+    report["episodes"] = int(samples.pop("episodes"))
+    return samples, report
