@@ -1,0 +1,202 @@
+"""Training from CAN logs: hil collect -> crpi train --from-logs -> hil run, over the SLCAN pty,
+and the log replay's honesty about its input."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from firmware_sim.process import ServeProcess
+from hil.logs import LogError, extract, replay_frames
+from hil.policies import shipped_policy_path
+from hil.recording import read_can_log
+from hil.tasks import get_task
+
+
+def cli(
+    module: str, *args: str, env: dict[str, str], timeout: float = 300
+) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", module, *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=timeout,
+    )
+
+
+def hil_run(task: str, policy: Path, channel: str, out: Path, cycles: int, env: dict[str, str]):
+    return cli(
+        "hil.cli", "run", "--task", task, "--policy", str(policy), "--interface", "slcan",
+        "--channel", channel, "--mode", "lockstep", "--cycles", str(cycles), "--record", str(out),
+        env=env,
+    )  # fmt: skip
+
+
+def collect(task: str, episodes: int, out: Path, env: dict[str, str], seed: int = 1):
+    with ServeProcess.slcan(task, seed=seed, env=env) as node:
+        return cli(
+            "hil.cli", "collect", "--task", task, "--episodes", str(episodes), "--interface",
+            "slcan", "--channel", node.channel, "--record", str(out), "--seed", str(seed),
+            "--quiet", env=env,
+        )  # fmt: skip
+
+
+def rrd_states(path: Path, task: str) -> dict[int, np.ndarray]:
+    """step -> the filtered state the loop logged, in the task filter's state order."""
+    from hil.estimation import make_estimator
+
+    names = list(make_estimator(task).state_names)
+    by_step: dict[int, dict[str, float]] = defaultdict(dict)
+    for chunk in RrdReader(path).stream():
+        prefix = f"/{task}/state/"
+        if chunk.is_static or not chunk.entity_path.startswith(prefix):
+            continue
+        name = chunk.entity_path[len(prefix) :]
+        batch = chunk.to_record_batch()
+        for step, value in zip(
+            batch.column("step").to_pylist(),
+            batch.column("Scalars:scalars").to_pylist(),
+            strict=True,
+        ):
+            by_step[step][name] = value[0]
+    return {s: np.array([v[n] for n in names]) for s, v in by_step.items() if len(v) == len(names)}
+
+
+@pytest.mark.parametrize("task", ["cartpole", "p3at"])
+def test_states_rebuilt_from_the_can_log_equal_the_online_states(
+    task: str, tmp_path: Path, cli_env: dict[str, str]
+) -> None:
+    env = {**cli_env, "CI": "true"}
+    with ServeProcess.slcan(task, seed=3, env=env) as node:
+        run = hil_run(task, shipped_policy_path(task), node.channel, tmp_path / "run", 300, env)
+    assert run.returncode == 0, run.stderr
+    online = rrd_states(tmp_path / "run" / "run.rrd", task)
+    assert len(online) == 300
+    frames, _ = read_can_log(tmp_path / "run" / "can.log")
+    cycles = replay_frames(frames, get_task(task))
+    assert len(cycles) == 300
+    diffs = [np.max(np.abs(c.state - online[k])) for k, c in enumerate(cycles)]
+    assert max(diffs) <= 1e-9, max(diffs)
+
+
+def test_collect_train_from_logs_run_balances_the_cartpole_10000_cycles(
+    tmp_path: Path, cli_env: dict[str, str]
+) -> None:
+    """The whole loop of issue 5 for the cart-pole: explore on the (emulated) rig, train
+    offline from the CAN log, deploy."""
+    env = {**cli_env, "CI": "true"}
+    logs = tmp_path / "explore"
+    proc = collect("cartpole", 3000, logs, env)
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["collect"]["episodes"] == 3000 and got["state"] == "stopped"
+    policy = tmp_path / "policy.npz"
+    train = cli(
+        "crpi.cli", "train", "--from-logs", str(logs), "--out", str(policy), "--seed", "0", env=env
+    )
+    assert train.returncode == 0, train.stderr
+    info = json.loads(train.stdout)
+    assert info["task"] == "cartpole" and info["logs"]["episodes"] == 3000
+    assert info["logs"]["samples"] == got["collect"]["samples"]
+    assert info["logs"]["bad_crc"] == 0 and info["logs"]["cut_files"] == []
+    with ServeProcess.slcan("cartpole", seed=5, env=env) as node:
+        run = hil_run("cartpole", policy, node.channel, tmp_path / "run", 10_000, env)
+    assert run.returncode == 0, run.stderr
+    s = json.loads(run.stdout.strip().splitlines()[-1])
+    assert s["cycles"] == 10_000 and s["state"] == "stopped"
+    assert s["outcome"]["cycles_balanced"] == s["active_cycles"] >= 9_990
+
+
+@pytest.fixture(scope="module")
+def small_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """60 recorded cart-pole exploration episodes."""
+    import os
+
+    env = dict(os.environ, CI="true")
+    root = Path(__file__).resolve().parents[2]
+    env["PYTHONPATH"] = str(root)
+    out = tmp_path_factory.mktemp("small") / "explore"
+    proc = collect("cartpole", 60, out, env)
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def test_extract_writes_samples_and_reports(small_log: Path, tmp_path: Path, cli_env) -> None:
+    out = tmp_path / "s.npz"
+    proc = cli("crpi.cli", "extract", "--from-logs", str(small_log), "--out", str(out), env=cli_env)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert report["task"] == "cartpole" and report["episodes"] == 60
+    with np.load(out) as z:
+        assert set(z.files) == {
+            "states",
+            "actions",
+            "rewards",
+            "next_states",
+            "absorbing",
+            "episode",
+        }
+        assert len(z["states"]) == report["samples"] and z["absorbing"].sum() == 60
+
+
+def test_a_truncated_log_is_read_up_to_the_cut_and_reported(
+    small_log: Path, tmp_path: Path
+) -> None:
+    raw = (small_log / "can.log").read_bytes()
+    cut = tmp_path / "cut" / "can.log"
+    cut.parent.mkdir()
+    cut.write_bytes(raw[: len(raw) // 2 + 7])  # ends inside a line
+    full, _ = extract([small_log])
+    half, report = extract([cut])
+    assert report["cut_files"] == [str(cut)]
+    assert 0 < len(half["states"]) < len(full["states"])
+
+
+def test_a_log_of_another_task_is_an_error(small_log: Path) -> None:
+    with pytest.raises(LogError, match="of task cartpole, not p3at"):
+        extract([small_log], "p3at")
+
+
+def test_garbled_and_empty_logs(small_log: Path, tmp_path: Path) -> None:
+    garbled = tmp_path / "g.log"
+    lines = (small_log / "can.log").read_text().splitlines()
+    garbled.write_text("\n".join(lines[:200] + ["this is not a frame"] * 5 + lines[200:400]) + "\n")
+    samples, report = extract([garbled])
+    (file_report,) = report["files"]
+    assert file_report["bad_lines"] == 5 and len(samples["states"]) > 0
+    empty = tmp_path / "e.log"
+    empty.write_text("")
+    with pytest.raises(LogError, match="no frame of any task"):
+        extract([empty])
+    text = tmp_path / "notes.txt"
+    text.write_text("frames?")
+    with pytest.raises(LogError, match="not a CAN log"):
+        extract([text])
+    with pytest.raises(LogError, match="no such file"):
+        extract([tmp_path / "missing.log"])
+
+
+def test_other_formats_give_the_same_samples(small_log: Path, tmp_path: Path) -> None:
+    """asc and gzipped asc, written by python-can from the recorded frames."""
+    frames, _ = read_can_log(small_log / "can.log")
+    ref, _ = extract([small_log])
+    for name in ("log.asc", "log.asc.gz"):
+        path = tmp_path / name
+        with can.Logger(str(path)) as writer:
+            for m in frames:
+                writer.on_message_received(m)
+        got, report = extract([path], "cartpole")
+        assert report["episodes"] == 60
+        np.testing.assert_allclose(got["states"], ref["states"], atol=1e-9)
+        np.testing.assert_array_equal(got["actions"], ref["actions"])
+    assert gzip.open(tmp_path / "log.asc.gz").read(1)
