@@ -69,6 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_parser(sub)
     add_collect(sub)
+    from hil.replay import add_parser as add_replay
+
+    add_replay(sub)
     return parser
 
 
@@ -84,6 +87,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.collect import collect
 
             return collect(args)
+        if args.command == "replay":
+            from hil.replay import main_replay
+
+            return main_replay(args)
         from hil.demo import main_demo
 
         return main_demo(args)

@@ -43,7 +43,16 @@ from hil.estimation import CycleFilter, make_estimator, signals_of
 from hil.protocol import NODE_IDS, Codec, E2EReceiver, E2EStatus, NodeState, ProtocolError
 from hil.tasks import Task, get_task
 
-__all__ = ["LOG_SUFFIXES", "LogError", "ReplayCycle", "extract", "log_files", "replay_frames"]
+__all__ = [
+    "LOG_SUFFIXES",
+    "LogError",
+    "ReplayCycle",
+    "action_of",
+    "extract",
+    "load_cycles",
+    "log_files",
+    "replay_frames",
+]
 
 # What python-can 4.6 reads, with the compressed forms it accepts.
 LOG_SUFFIXES = (".asc", ".blf", ".csv", ".db", ".log", ".mf4", ".trc")
@@ -262,6 +271,46 @@ def _actions(task: Task, cyc: ReplayCycle, omega_lsb: float) -> list[int]:
     ]
 
 
+def _omega_lsb(codec: Codec) -> float:
+    sig = codec.db.get_message_by_name("P3atCommand").get_signal_by_name("omega")
+    return float(sig.scale) * 1.0001
+
+
+def action_of(task: Task, cyc: ReplayCycle) -> int | None:
+    """The (lowest) action that gives the cycle's enabled command, or None."""
+    if not cyc.enabled or cyc.command is None or cyc.policy_state is None:
+        return None
+    acts = _actions(task, cyc, _omega_lsb(Codec()) if task.name == "p3at" else 0.0)
+    return acts[0] if acts else None
+
+
+def load_cycles(
+    path: str | os.PathLike[str], task_name: str | None = None
+) -> tuple[Task, list[ReplayCycle], dict[str, Any]]:
+    """One log file (or the one log of a run folder): its task, cycles and read report."""
+    from hil.recording import read_can_log
+
+    files = log_files([path])
+    if len(files) > 1:
+        raise LogError(f"{path} holds {len(files)} CAN logs; name one of them")
+    f = files[0]
+    try:
+        frames, report = read_can_log(f)
+    except (OSError, UnicodeError) as exc:
+        raise LogError(f"{f}: cannot read: {exc}") from None
+    found = _task_of_folder(f) or _task_of_frames(frames, Codec())
+    if found is None:
+        raise LogError(f"no frame of any task in {f}")
+    if task_name is not None and found != task_name:
+        raise LogError(f"{f} is a log of task {found}, not {task_name}")
+    task = get_task(found)
+    cycles = replay_frames(frames, task)
+    if not cycles:
+        raise LogError(f"no cycle (no Sync frame) in {f}")
+    report["path"] = str(f)
+    return task, cycles, report
+
+
 def extract(
     paths: Sequence[str | os.PathLike[str]], task_name: str | None = None
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -299,10 +348,7 @@ def extract(
     if name is None:
         raise LogError(f"no frame of any task in {', '.join(map(str, files))}")
     task = get_task(name)
-    omega_lsb = 0.0
-    if name == "p3at":
-        sig = codec.db.get_message_by_name("P3atCommand").get_signal_by_name("omega")
-        omega_lsb = float(sig.scale) * 1.0001
+    omega_lsb = _omega_lsb(codec) if name == "p3at" else 0.0
     counts = _Counts()
     rows: list[tuple[Any, ...]] = []
     ambiguous = unmatched = 0

@@ -270,6 +270,8 @@ class RunRecorder:
     rrd_flush_tick : float or None, optional
         Seconds between the rerun batcher's flushes to the file (rerun's default, 0.2 s, or
         ``RERUN_FLUSH_TICK_SECS`` when None).
+    start_unix : float or None, optional
+        The run's start as a Unix time; now by default.
     fsync_interval : float or None, optional
         Also fsync the CAN log at most this often (seconds) inside :meth:`cycle`, against
         power loss. None (default): fsync only at close; a kill of the process loses nothing
@@ -301,6 +303,7 @@ class RunRecorder:
         rrd_batch: int = 20,
         rrd_flush_tick: float | None = None,
         fsync_interval: float | None = None,
+        start_unix: float | None = None,
     ) -> None:
         self.folder = Path(folder)
         self.task_name = _check_name("task_name", task_name)
@@ -343,7 +346,9 @@ class RunRecorder:
         self._warm = False
         self._lock = threading.Lock()
         self._last_fsync = time.monotonic()
-        self._start_unix = time.time()
+        # The recording's start (rerun's recording start time; ``time`` counts from it);
+        # ``hil replay`` passes the log's first timestamp.
+        self._start_unix = time.time() if start_unix is None else float(start_unix)
         self._path_prev: tuple[float, float] | None = None
         self._x_range: list[float] | None = None
 

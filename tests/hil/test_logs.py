@@ -200,3 +200,61 @@ def test_other_formats_give_the_same_samples(small_log: Path, tmp_path: Path) ->
         np.testing.assert_allclose(got["states"], ref["states"], atol=1e-9)
         np.testing.assert_array_equal(got["actions"], ref["actions"])
     assert gzip.open(tmp_path / "log.asc.gz").read(1)
+
+
+def test_replay_writes_the_live_layout_with_one_row_per_cycle(
+    small_log: Path, tmp_path: Path, cli_env: dict[str, str]
+) -> None:
+    out = tmp_path / "replay.rrd"
+    proc = cli("hil.cli", "replay", str(small_log), "--out", str(out), env=cli_env)
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads(proc.stdout)
+    live = rrd_states(small_log / "run.rrd", "cartpole")
+    replayed = rrd_states(out, "cartpole")
+    assert res["cycles"] == len(replayed) == len(live)
+    assert max(np.max(np.abs(replayed[k] - live[k])) for k in live) <= 1e-9
+    # The same entities and a blueprint, as a live run.
+    live_entities = {c.entity_path for c in RrdReader(small_log / "run.rrd").stream()}
+    replay_entities = {c.entity_path for c in RrdReader(out).stream()}
+    assert replay_entities == live_entities
+    assert RrdReader(out).blueprints()
+    # The time timeline is the log's own clock: each cycle at its Sync's timestamp, counted
+    # from the first Sync.
+    import pyarrow as pa
+
+    from hil.protocol import Codec
+
+    sync_id = Codec().frame_id("Sync")
+    frames, _ = read_can_log(small_log / "can.log")
+    syncs = [m.timestamp for m in frames if m.arbitration_id == sync_id]
+    times: dict[int, int] = {}
+    for chunk in RrdReader(out).stream():
+        batch = chunk.to_record_batch()
+        if chunk.entity_path == "/cartpole/state/theta" and "time" in batch.schema.names:
+            steps = batch.column("step").to_pylist()
+            ns = batch.column("time").cast(pa.int64()).to_pylist()
+            times.update(zip(steps, ns, strict=True))
+    assert len(times) == len(syncs)
+    for k, t_ns in times.items():
+        assert abs(t_ns / 1e9 - (syncs[k] - syncs[0])) < 2e-6
+
+
+def test_replay_of_an_rrd_checks_it_and_bad_inputs_fail_cleanly(
+    small_log: Path, tmp_path: Path, cli_env: dict[str, str]
+) -> None:
+    proc = cli("hil.cli", "replay", str(small_log / "run.rrd"), env=cli_env)
+    assert proc.returncode == 0, proc.stderr
+    assert "/cartpole/state/theta" in json.loads(proc.stdout)["entities"]
+    fake = tmp_path / "fake.rrd"
+    fake.write_bytes(b"not a recording")
+    taken = tmp_path / "taken.rrd"
+    taken.write_bytes(b"")
+    for args in (
+        [str(fake)],
+        [str(small_log), "--out", str(taken)],
+        [str(tmp_path / "missing.log")],
+        [str(small_log), "--task", "p3at", "--out", str(tmp_path / "x.rrd")],
+    ):
+        proc = cli("hil.cli", "replay", *args, env=cli_env)
+        assert proc.returncode == 2, (args, proc.stdout, proc.stderr)
+        assert proc.stderr.startswith("error:") and "Traceback" not in proc.stderr
