@@ -1,9 +1,8 @@
 """The policies that ship with the package, used by ``hil demo``.
 
-``cartpole.npz`` and ``p3at.npz`` are CRPI (K-means) policies trained on random-policy
-episodes of the emulator's plants, drawn from each task's exploration distribution, with the
-task's ``train_settings``. Regenerate them, byte for byte the same on the same library
-versions, with::
+``cartpole.npz`` and ``p3at.npz`` are CRPI (K-means) policies trained, with each task's
+``train_settings``, from the exploration CAN logs shipped in ``logs/examples/`` (recorded by
+``hil collect`` against the emulator). Regenerate logs and policies with::
 
     python -m hil.policies.build
 
