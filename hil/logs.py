@@ -14,7 +14,9 @@ The replay rebuilds the controller's cycles from the frames, in log order:
   (late) or a repeated alive counter is counted and not used, as the loop does;
 * the command frame with this Sync's counter is the cycle's command (``enable`` and actuator);
 * a ``SimControl`` reset (commands 0 and 3) and a ``Heartbeat`` FAULT from the node end the
-  episode; the filter starts again at the next measurement, as ``hil collect`` does.
+  episode; the filter starts again at the next measurement, as ``hil collect`` does;
+* the same frame twice (a bus that echoes its own frames, as ``udp_multicast`` does, or a
+  duplicating proxy) is counted in ``duplicate_frames`` / ``repeated`` and used once.
 
 States come from :class:`hil.estimation.CycleFilter`, the loop's own per-cycle code, fed the
 same decoded measurements and commands, so they equal what the loop computed online. A sample
@@ -111,6 +113,7 @@ class _Counts:
     late_answers: int = 0
     repeated: int = 0
     duplicate_answers: int = 0
+    duplicate_frames: int = 0
     cycles: int = 0
     missing_answers: int = 0
     sync_gaps: int = 0
@@ -155,6 +158,8 @@ def replay_frames(
     cycles: list[ReplayCycle] = []
     episode = 0
     new_episode = False
+    last_reset: bytes | None = None
+    measured_since_reset = False
     cur: ReplayCycle | None = None
     for msg in frames:
         c.frames += 1
@@ -168,6 +173,9 @@ def replay_frames(
                 counter = int(codec.decode(msg)[1]["counter"])
             except ProtocolError:
                 c.undecodable += 1
+                continue
+            if cur is not None and counter == cur.sync:
+                c.duplicate_frames += 1  # the same Sync again (a bus that echoes, a proxy)
                 continue
             if cur is not None and counter != (cur.sync + 1) & 0xFF:
                 c.sync_gaps += 1
@@ -187,6 +195,7 @@ def replay_frames(
             if status is E2EStatus.OK and values is not None:
                 if cur.measured is None:
                     cur.measured = signals_of(values)
+                    measured_since_reset = True
                 else:
                     c.duplicate_answers += 1
             elif status is E2EStatus.BAD_CRC:
@@ -204,6 +213,9 @@ def replay_frames(
                 c.undecodable += 1
                 continue
             if cur is not None and int(values["sync_counter"]) == cur.sync:
+                if cur.command is not None:
+                    c.duplicate_frames += 1
+                    continue
                 cur.command = signals_of(values)
                 cur.enabled = bool(values["enable"])
         elif name == "SimControl":
@@ -214,6 +226,13 @@ def replay_frames(
                 continue
             target = int(values.get("target_node", 0))
             if int(values["command"]) in (0, 3) and target in (0, NODE_IDS[task.name]):
+                # The same reset again before any measurement since: an echo, not a
+                # second reset.
+                if bytes(msg.data) == last_reset and not measured_since_reset:
+                    c.duplicate_frames += 1
+                    continue
+                last_reset = bytes(msg.data)
+                measured_since_reset = False
                 c.resets += 1
                 new_episode = True
         elif name == "Heartbeat":

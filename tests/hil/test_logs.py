@@ -258,3 +258,81 @@ def test_replay_of_an_rrd_checks_it_and_bad_inputs_fail_cleanly(
         proc = cli("hil.cli", "replay", *args, env=cli_env)
         assert proc.returncode == 2, (args, proc.stdout, proc.stderr)
         assert proc.stderr.startswith("error:") and "Traceback" not in proc.stderr
+
+
+def test_collect_train_from_logs_run_reaches_the_p3at_path(
+    tmp_path: Path, cli_env: dict[str, str]
+) -> None:
+    """The same loop for the P3-AT, on 500 ten-step episodes from the paper's start box."""
+    env = {**cli_env, "CI": "true"}
+    logs = tmp_path / "explore"
+    proc = collect("p3at", 500, logs, env)
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    # At most 10 steps each; an episode that enters the band ends sooner.
+    assert got["collect"]["episodes"] == 500 and 4900 <= got["collect"]["samples"] <= 5000
+    policy = tmp_path / "policy.npz"
+    train = cli("crpi.cli", "train", "--from-logs", str(logs), "--out", str(policy), env=env)
+    assert train.returncode == 0, train.stderr
+    info = json.loads(train.stdout)
+    assert info["task"] == "p3at" and info["logs"]["episodes"] == 500
+    with ServeProcess.slcan("p3at", seed=5, env=env) as node:
+        run = hil_run("p3at", policy, node.channel, tmp_path / "run", 3000, env)
+    assert run.returncode == 0, run.stderr
+    s = json.loads(run.stdout.strip().splitlines()[-1])
+    assert "cycles_to_path" in s["outcome"], s["outcome"]
+
+
+def _netns_ok() -> str | None:
+    """None when a loopback-only network namespace can be made here, else why not."""
+    import shutil
+
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return "unshare or ip is not installed"
+    probe = subprocess.run(
+        ["unshare", "-n", "sh", "-c", "ip link set lo up && ip route add 224.0.0.0/4 dev lo"],
+        capture_output=True,
+        text=True,
+    )
+    if probe.returncode != 0:
+        return f"network namespaces are not allowed here: {probe.stderr.strip()[:200]}"
+    try:
+        import msgpack  # noqa: F401  (python-can's udp_multicast needs it)
+    except ImportError:
+        return "msgpack is not installed (python-can's udp_multicast needs it)"
+    return None
+
+
+def test_training_works_from_a_can_logger_recording(
+    tmp_path: Path, cli_env: dict[str, str]
+) -> None:
+    """Emulator, python-can's can_logger and hil collect share one udp_multicast bus,
+    confined to a network namespace with only a loopback device (with a route for
+    224.0.0.0/4). The third-party log gives the same samples as hil's own log."""
+    why = _netns_ok()
+    if why is not None:
+        pytest.skip(why)
+    result = tmp_path / "result.json"
+    driver = Path(__file__).with_name("_udp_driver.py")
+    proc = subprocess.run(
+        [
+            "unshare", "-n", "sh", "-c",
+            f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && "
+            f"exec {sys.executable} {driver} {result}",
+        ],
+        capture_output=True, text=True, env={**cli_env, "CI": "true"}, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads(result.read_text())
+    assert got["logger_started"] and got["collect_rc"] == 0, got
+    ours, _ = extract([tmp_path / "run"])
+    theirs, theirs_report = extract([tmp_path / "logger.asc"])
+    assert theirs_report["task"] == "cartpole" and theirs_report["episodes"] == 100
+    np.testing.assert_allclose(theirs["states"], ours["states"], atol=1e-9)
+    np.testing.assert_array_equal(theirs["actions"], ours["actions"])
+    train = cli(
+        "crpi.cli", "train", "--from-logs", str(tmp_path / "logger.asc"), "--out",
+        str(tmp_path / "p.npz"), "--n-subset", "100", "--n-features", "20", env=cli_env,
+    )  # fmt: skip
+    assert train.returncode == 0, train.stderr
+    assert json.loads(train.stdout)["logs"]["samples"] == len(ours["states"])

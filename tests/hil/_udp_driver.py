@@ -1,0 +1,49 @@
+"""Run inside a loopback-only network namespace by test_logs.py: the emulator, python-can's
+can_logger and hil collect on one udp_multicast bus. Writes a JSON result to argv[1]."""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from firmware_sim.process import ServeProcess
+
+GROUP = "239.74.163.2"
+out = Path(sys.argv[1])
+folder = out.parent
+bus = ["--interface", "udp_multicast", "--channel", GROUP]
+result: dict[str, object] = {}
+with ServeProcess(["--plant", "cartpole", *bus, "--mode", "lockstep", "--seed", "1"]) as node:
+    logger = subprocess.Popen(
+        [sys.executable, "-u", "-m", "can.logger", "-i", "udp_multicast", "-c", GROUP,
+         "-f", str(folder / "logger.asc")],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, bufsize=0,
+    )  # fmt: skip
+    assert logger.stdout is not None
+    # can_logger prints its bus and start lines once it listens (read unbuffered: a
+    # buffered reader would hide the second line from select()).
+    started = time.monotonic()
+    seen = b""
+    while b"Started" not in seen and time.monotonic() - started < 20:
+        if select.select([logger.stdout], [], [], 1.0)[0]:
+            seen += os.read(logger.stdout.fileno(), 4096)
+    result["logger_started"] = b"Started" in seen
+    time.sleep(0.5)
+    run = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "collect", "--task", "cartpole", "--episodes", "100",
+         *bus, "--record", str(folder / "run"), "--seed", "1", "--quiet"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    result["collect_rc"] = run.returncode
+    result["collect_stderr"] = run.stderr[-2000:]
+    time.sleep(0.5)
+    logger.send_signal(signal.SIGINT)
+    logger.communicate(timeout=20)
+    result["logger_rc"] = logger.returncode
+out.write_text(json.dumps(result))
