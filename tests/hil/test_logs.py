@@ -336,3 +336,64 @@ def test_training_works_from_a_can_logger_recording(
     )  # fmt: skip
     assert train.returncode == 0, train.stderr
     assert json.loads(train.stdout)["logs"]["samples"] == len(ours["states"])
+
+
+def test_unknown_ids_bad_crc_and_lost_syncs_are_counted(small_log: Path, tmp_path: Path) -> None:
+    from hil.protocol import Codec
+
+    codec = Codec()
+    frames, _ = read_can_log(small_log / "can.log")
+    ref, ref_report = extract([small_log])
+    meas_id, sync_id = codec.frame_id("CartPoleEncoders"), codec.frame_id("Sync")
+    edited: list[can.Message] = []
+    n_meas = n_sync = 0
+    for m in frames:
+        if m.arbitration_id == meas_id:
+            n_meas += 1
+            if n_meas == 50:  # one flipped bit: the crc must catch it
+                data = bytearray(m.data)
+                data[0] ^= 0x04
+                m = can.Message(
+                    arbitration_id=m.arbitration_id, data=data, timestamp=m.timestamp,
+                    is_extended_id=False, is_rx=True,
+                )  # fmt: skip
+        if m.arbitration_id == sync_id:
+            n_sync += 1
+            if n_sync == 120:
+                continue  # a lost Sync: a gap in the counter
+        edited.append(m)
+        if n_meas == 10 and m.arbitration_id == meas_id:
+            edited.append(can.Message(arbitration_id=0x321, data=b"\x00", is_extended_id=False))
+    path = tmp_path / "edited.asc"
+    with can.Logger(str(path)) as writer:
+        for m in edited:
+            writer.on_message_received(m)
+    got, report = extract([path], "cartpole")
+    assert report["bad_crc"] == 1 and report["unknown_ids"] == 1 and report["sync_gaps"] == 1
+    assert ref_report["bad_crc"] == ref_report["unknown_ids"] == ref_report["sync_gaps"] == 0
+    assert report["missing_answers"] == ref_report["missing_answers"] + 1  # the corrupt one
+    assert report["cycles"] == ref_report["cycles"] - 1  # the lost Sync
+    assert len(got["states"]) <= len(ref["states"])
+
+
+def test_manual_reset_waits_for_the_operator_between_episodes(
+    tmp_path: Path, cli_env: dict[str, str]
+) -> None:
+    env = {**cli_env, "CI": "true"}
+    with ServeProcess.slcan("p3at", seed=2, env=env) as node:
+        proc = subprocess.run(
+            [
+                sys.executable, "-m", "hil.cli", "collect", "--task", "p3at", "--episodes", "3",
+                "--interface", "slcan", "--channel", node.channel, "--manual-reset",
+                "--record", str(tmp_path / "run"), "--quiet",
+            ],
+            input="\n\n\n", capture_output=True, text=True, env=env, timeout=120,
+        )  # fmt: skip
+        stats = node.stop()[1]["stats"]
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.count("press Enter") == 3
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["collect"] == {"episodes": 3, "samples": 30, "mean_length": 10.0}
+    assert stats["resets"] == 0  # nothing reset the plant but the operator
+    _, report = extract([tmp_path / "run"])
+    assert report["samples"] >= 30 and report["resets"] == 0
