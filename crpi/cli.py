@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser(
         "train",
-        help="learn a policy from a samples file",
+        help="learn a policy from a samples file or CAN logs",
         description="Learn a policy from transitions and write it as a policy .npz. Prints "
         "one JSON line: method, samples, subset_size, features, lspi_iterations, converged, "
         "seconds.",

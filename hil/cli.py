@@ -1,5 +1,5 @@
-"""The ``hil`` command: ``demo`` (the main job) and ``run`` (one controller run); ``collect``
-and ``replay`` follow (see docs/architecture.md)."""
+"""The ``hil`` command: ``demo`` (the main job), ``run`` (one controller run), ``collect``
+(exploration episodes) and ``replay`` (a CAN log as a rerun recording)."""
 
 from __future__ import annotations
 

@@ -99,7 +99,12 @@ def add_parser(sub: Any) -> None:
     p = sub.add_parser(
         "replay",
         help="turn a CAN log into a rerun recording (or open an .rrd)",
-        description=__doc__.split("\n\n", 1)[1] if __doc__ else None,
+        description="Turn a CAN log (any can.LogReader format) or a run folder into a rerun "
+        "recording with the entities and blueprint of a live run, the log's own timestamps on "
+        "the time timeline and the cycle index on step. The states are rebuilt with the "
+        "controller's own Kalman filter. Writes the file and prints one JSON line; works "
+        "headless. Given an .rrd, checks that it reads back and lists its entities. --spawn "
+        "opens the result in the rerun viewer.",
     )
     p.add_argument("path", metavar="PATH", help="a CAN log, a run folder, or an .rrd")
     p.add_argument(
