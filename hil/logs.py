@@ -419,6 +419,5 @@ def extract(
     names = ("states", "actions", "rewards", "next_states", "absorbing", "episode")
     cols = list(zip(*rows, strict=True))
     samples = {n: np.array(col) for n, col in zip(names, cols, strict=True)}
-    samples["episodes"] = np.asarray(len(np.unique(samples["episode"])))
-    report["episodes"] = int(samples.pop("episodes"))
+    report["episodes"] = len(np.unique(samples["episode"]))
     return samples, report
