@@ -36,3 +36,15 @@ def test_dask_cluster_gives_the_same_results_as_joblib(monkeypatch, repo_root) -
     for s in summary.values():
         assert s["runs"] == 2 and len(s["median"]) == 2
         assert all(0 <= m <= 3000 for m in s["median"])
+
+
+def test_p3at_track_reports_steps_and_a_path_that_ends_on_the_goal() -> None:
+    from benchmarks.reproduce import P3AT_CAP, _Fixed, p3at_track
+
+    steps, path = p3at_track(_Fixed(0), seed=0)
+    assert steps is not None and 0 < steps < P3AT_CAP
+    assert len(path) == steps + 1 and path[0] == (0.0, 0.0)
+    assert abs(path[-1][1] - 1.0) < 0.005  # in the band at the end
+    assert path[-1][0] > 1.0  # it drove on along x at v = 0.2 m/s
+    slow, _ = p3at_track(_Fixed(2), seed=0)
+    assert slow is None or slow > steps  # the most damped gain set gets there later
