@@ -278,10 +278,6 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
-
-
 # ---------------------------------------------------------------------- 2. P3-AT tracking
 P3AT_CAP = 3000
 
@@ -403,3 +399,7 @@ def p3at_table(section: dict[str, Any], runs: int, cmd: str, figure_rel: str) ->
         lines.append(f"| {label} | {med} | {s['reached']}/{s['runs']} |")
     lines += ["", f"![P3-AT paths, seed 0]({figure_rel})", ""]
     return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
