@@ -48,3 +48,25 @@ def test_p3at_track_reports_steps_and_a_path_that_ends_on_the_goal() -> None:
     assert path[-1][0] > 1.0  # it drove on along x at v = 0.2 m/s
     slow, _ = p3at_track(_Fixed(2), seed=0)
     assert slow is None or slow > steps  # the most damped gain set gets there later
+
+
+@pytest.mark.slow
+def test_quick_reproduction_runs_and_prints_its_json(cli_env) -> None:
+    """The benchmark itself, as CI's slow marker runs it (about 4 minutes on 2 cores)."""
+    import json
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "benchmarks.reproduce", "--quick", "--no-write"],
+        capture_output=True,
+        text=True,
+        env=cli_env,
+        timeout=1800,
+    )
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["params"]["quick"] and out["params"]["runs"] == 10
+    for s in out["summary"].values():
+        assert s["runs"] == 10 and len(s["median"]) == len(out["params"]["episodes"])
+    assert set(out["p3at"]) >= {"crpi-kmeans Z=342", "rpi-random Z=692"}
