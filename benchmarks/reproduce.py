@@ -253,15 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         cmd = "python -m benchmarks.reproduce" + (" --quick" if args.quick else "")
         fig_dir = ROOT / "docs" / "figures"
         fig_dir.mkdir(parents=True, exist_ok=True)
-        p3at_figure(
-            section2, fig_dir / f"{name}-p3at.png", f"P3-AT from (0, 0, 0), seed 0: `{cmd}`"
-        )
-        update_section(
-            f"{name}-p3at", p3at_table(section2, p3_runs, cmd, f"figures/{name}-p3at.png")
-        )
         write_json(name, result)
-        fig_dir = ROOT / "docs" / "figures"
-        fig_dir.mkdir(parents=True, exist_ok=True)
         figure(
             result["summary"],
             fig_dir / f"{name}-pendulum.png",
@@ -269,6 +261,12 @@ def main(argv: list[str] | None = None) -> int:
             + (" --quick`" if args.quick else "`"),
         )
         update_section(name, table(result, f"figures/{name}-pendulum.png"))
+        p3at_figure(
+            section2, fig_dir / f"{name}-p3at.png", f"P3-AT from (0, 0, 0), seed 0: `{cmd}`"
+        )
+        update_section(
+            f"{name}-p3at", p3at_table(section2, p3_runs, cmd, f"figures/{name}-p3at.png")
+        )
     emit(
         {
             **{k: v for k, v in result.items() if k not in ("runs", "p3at")},
