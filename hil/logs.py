@@ -252,7 +252,7 @@ def replay_frames(
     c.cycles += len(cycles)
     # The filter, exactly as the loop runs it.
     filt = CycleFilter(make_estimator(task.name, task.period))
-    zero = {"force": 0.0} if task.name == "cartpole" else {"v": 0.0, "omega": 0.0}
+    zero = task.zero_command()
     last_command: dict[str, float] = dict(zero)
     for cyc in cycles:
         if cyc.restart:

@@ -233,9 +233,7 @@ class Controller:
         self._stop_request = code
 
     def _zero_command(self) -> dict[str, float]:
-        if self.task.name == "cartpole":
-            return {"force": 0.0}
-        return {"v": 0.0, "omega": 0.0}
+        return self.task.zero_command()
 
     def _fault(self, reason: str) -> None:
         if self.state is not LoopState.FAULT:

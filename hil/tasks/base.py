@@ -64,6 +64,10 @@ class Task:
         """The command message's actuator signals (without enable and E2E fields)."""
         raise NotImplementedError
 
+    def zero_command(self) -> dict[str, float]:
+        """The actuator signals of the stop command (sent with enable = 0)."""
+        raise NotImplementedError
+
     def reward(self, state: NDArray[np.float64]) -> float:
         raise NotImplementedError
 

@@ -47,6 +47,9 @@ class CartPoleTask(Task):
     def command(self, action: int, state: NDArray[np.float64]) -> dict[str, float]:
         return {"force": self.forces[self.check_action(action)]}
 
+    def zero_command(self) -> dict[str, float]:
+        return {"force": 0.0}
+
     def inside(self, state: NDArray[np.float64]) -> bool:
         return bool(abs(state[2]) <= self.angle_limit and abs(state[0]) <= self.position_limit)
 

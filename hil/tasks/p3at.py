@@ -60,6 +60,9 @@ class P3atTask(Task):
         y_rate = float(state[2]) if len(state) > 2 else self.v * math.sin(theta)
         return {"v": self.v, "omega": self.omega(action, y, y_rate)}
 
+    def zero_command(self) -> dict[str, float]:
+        return {"v": 0.0, "omega": 0.0}
+
     def absorbing(self, state: NDArray[np.float64]) -> bool:
         return bool(abs(state[0] - self.y_goal) < self.y_band and abs(state[1]) < self.theta_band)
 
