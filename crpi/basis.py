@@ -105,7 +105,7 @@ class PVFBasis(Basis):
                 f"eigenvectors must have shape ({k_v}, {self.eigenvalues.shape[0]}), "
                 f"got {self.eigenvectors.shape}"
             )
-        self.degrees = kernel.matrix().sum(axis=1)
+        self.degrees = kernel.weights().sum(axis=1)
         self._tree = cKDTree(kernel.vertices)
         lam = self.eigenvalues
         if self.extension == "nystrom" and self.laplacian != "combinatorial":
@@ -135,7 +135,7 @@ class PVFBasis(Basis):
         """Build the basis on ``states`` (the subset, raw units) with a fitted ``scaler``."""
         v = scaler.transform(as_2d_float("subset states", states, n_cols=scaler.n_dims))
         kernel = GraphKernel(v, n_neighbors, sigma)
-        vals, vecs, n_comp = smallest_eigenvectors(kernel.matrix(), n_features, laplacian)
+        vals, vecs, n_comp = smallest_eigenvectors(kernel.weights(), n_features, laplacian)
         return cls(
             scaler,
             kernel,
@@ -196,7 +196,9 @@ class PVFBasis(Basis):
         k = min(self.kernel.k, self.n_vertices)
         # A k-d tree finds the k nearest vertices and their exact distances (0 on a vertex),
         # several times faster than a dense distance matrix and a partial sort.
-        dist, idx = self._tree.query(z, k=k)
+        # Large batches (the training-time transform) use both cores; results do not
+        # depend on it.
+        dist, idx = self._tree.query(z, k=k, workers=-1 if z.shape[0] >= 1024 else 1)
         if k == 1:
             dist, idx = dist[:, None], idx[:, None]
         dk = dist * dist

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import copy
 import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from threadpoolctl import threadpool_limits
 
 from crpi._validation import as_2d_float, positive_float, positive_int
 from crpi.errors import ConvergenceWarning, DataError
@@ -135,6 +137,42 @@ def fuzzy_cmeans(
     seed : int or Generator, optional
         Draws a random U(0) when neither ``init`` nor ``init_centers`` is given.
     """
+    return _fuzzy_cmeans(
+        x,
+        n_clusters,
+        b=b,
+        tol=tol,
+        max_iter=max_iter,
+        init=init,
+        init_centers=init_centers,
+        seed=seed,
+        keep_u=True,
+    )
+
+
+def _fuzzy_cmeans(x: ArrayLike, n_clusters: int, **kw: Any) -> FCMResult:
+    """:func:`_fcm` with BLAS on one thread: its products are small ((block, d + 2) by
+    (d + 2, c)), a second thread gains little on them, and on a loaded machine OpenBLAS's
+    threads wait on each other (measured: 100 iterations on 25,000 x 2 points, c=100,
+    4.2 s with 2 threads and 2.7 s with 1, with the 2 cores shared). Results do not change."""
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _fcm(x, n_clusters, **kw)
+
+
+def _fcm(
+    x: ArrayLike,
+    n_clusters: int,
+    *,
+    b: float,
+    tol: float,
+    max_iter: int,
+    init: ArrayLike | None,
+    init_centers: ArrayLike | None,
+    seed: int | np.random.Generator | None,
+    keep_u: bool,
+) -> FCMResult:
+    """:func:`fuzzy_cmeans`; with ``keep_u=False`` the (c, N) final partition is not formed
+    (``u`` is then empty, shape (c, 0)) and memory stays O(N d + c d) throughout."""
     xa = as_2d_float("x", x)
     n, d = xa.shape
     c = positive_int("n_clusters", n_clusters)
@@ -149,24 +187,39 @@ def fuzzy_cmeans(
         raise DataError("give init or init_centers, not both")
 
     xx = np.einsum("ij,ij->i", xa, xa)
-    u = np.empty((n, c))  # stored transposed: (N, c) keeps the sum over k contiguous
+    # U(0) is never stored whole: it is read twice (for the first centres, and for the first
+    # change ||U(1) - U(0)||), so u0_rows makes any block of its rows, (N, c) transposed,
+    # from the given partition, from the initial centres, or by replaying the random stream.
+    u0: NDArray[np.float64] | None = None
+    v0: NDArray[np.float64] | None = None
+    rng: np.random.Generator | None = None
     if init is not None:
         u0 = np.asarray(init, dtype=np.float64)
         if u0.shape != (c, n):
             raise DataError(f"init must have shape ({c}, {n}), got {u0.shape}")
         if np.any(u0 < 0) or not np.all(np.isfinite(u0)):
             raise DataError("init must hold finite non-negative memberships")
-        u[:] = u0.T
-        u /= np.maximum(u.sum(axis=1, keepdims=True), _EPS)
     elif init_centers is not None:
         v0 = as_2d_float("init_centers", init_centers, n_cols=d)
         if v0.shape[0] != c:
             raise DataError(f"init_centers must have {c} rows, got {v0.shape[0]}")
-        _memberships_from_sq(_sq_distances(xa, xx, v0, np.empty((n, c))), b, u)
     else:
         rng = np.random.default_rng(seed)
-        u[:] = rng.random((n, c))
-        u /= u.sum(axis=1, keepdims=True)
+    replay = None if rng is None else copy.deepcopy(rng)
+
+    def u0_rows(s0: int, e0: int, out: NDArray[Any], gen: np.random.Generator | None) -> None:
+        """Rows s0:e0 of U(0) (transposed, rows summing to 1) into ``out``; random rows come
+        from ``gen``, which must be at row s0 of the stream."""
+        if u0 is not None:
+            out[:] = u0[:, s0:e0].T
+            out /= np.maximum(out.sum(axis=1, keepdims=True), _EPS)
+        elif v0 is not None:
+            _memberships_from_sq(_sq_distances(xa[s0:e0], xx[s0:e0], v0, out), b, out)
+        else:
+            if gen is None:  # pragma: no cover - an internal invariant
+                raise RuntimeError("U(0) rows asked without their random stream")
+            out[:] = gen.random((e0 - s0, c))
+            out /= out.sum(axis=1, keepdims=True)
 
     # The iteration keeps memberships unnormalised: u_ki = r_ki / S_i with
     # r_ki = d2_ki^(-1/(b-1)) and S_i = sum_k r_ki (eqs. 19-20). Everything the next steps
@@ -183,8 +236,7 @@ def fuzzy_cmeans(
     # No (N, c) array is kept between iterations: U(j-1), needed only for the change, is
     # recomputed block by block from the previous centres, in cache. That costs less than
     # streaming a stored copy through memory, and memory stays O(N + c) beyond U(0).
-    u0w = u  # U(0) itself, with S = 1
-    s_old = np.ones(n)
+    s_old = np.ones(n)  # U(0) is normalised: S = 1
     s_new = np.empty_like(s_old)
     blk = max(64, min(n, _BLOCK_ELEMS // c))
     bounds = [(s0, min(s0 + blk, n)) for s0 in range(0, n, blk)]
@@ -200,6 +252,7 @@ def fuzzy_cmeans(
     xw = xa
     rn_buf = np.empty((min(blk, n), c))
     ro_buf = np.empty_like(rn_buf)
+    u0_buf = np.empty_like(rn_buf)
     rhs_buf = np.empty((min(blk, n), d + 1))
     vaug_old = np.empty_like(vaug)
 
@@ -226,6 +279,7 @@ def fuzzy_cmeans(
     def sweep(from_u0: bool) -> tuple[float, float, float, NDArray[np.float64]]:
         """v(j) -> U(j), block by block: (J, the cross term U(j).U(j-1), sum U(j)^2, and
         the eq. 18 sums for v(j+1))."""
+        gen = copy.deepcopy(replay) if from_u0 else None
         jval = cross = sum_u2 = 0.0
         sums = np.zeros((c, d + 1), dtype=np.float64)
         for s0, e0 in bounds:
@@ -235,7 +289,11 @@ def fuzzy_cmeans(
             np.matmul(rn, ones_c, out=sn)
             jval += float(np.sum(sn ** (1.0 - b)))
             # U(j).U(j-1) row by row: (r_new . r_old)_i / (S_new_i S_old_i).
-            ro = u0w[s0:e0] if from_u0 else inv_sq_dist(s0, e0, vaug_old, ro_buf[:m])
+            if from_u0:
+                ro = ro_buf[:m]
+                u0_rows(s0, e0, ro, gen)
+            else:
+                ro = inv_sq_dist(s0, e0, vaug_old, ro_buf[:m])
             rowdot = np.einsum("ij,ij->i", rn, ro)
             cross += float(np.dot(rowdot, 1.0 / (sn * s_old[s0:e0])))
             rb = powb(rn, ro_buf[:m])
@@ -247,10 +305,13 @@ def fuzzy_cmeans(
         return jval, cross, sum_u2, sums
 
     sums0 = np.zeros((c, d + 1), dtype=np.float64)
+    sum_u2_old = 0.0
     for s0, e0 in bounds:
-        rb0 = powb(u0w[s0:e0], rn_buf[: e0 - s0])
+        ub = u0_buf[: e0 - s0]
+        u0_rows(s0, e0, ub, rng)
+        sum_u2_old += float(np.dot(ub.ravel(), ub.ravel()))
+        rb0 = powb(ub, rn_buf[: e0 - s0])
         accumulate(rb0, s_old[s0:e0], s0, sums0)
-    sum_u2_old = float(np.dot(u0w.ravel(), u0w.ravel()))
     objective: list[float] = []
     converged = False
     n_iter = 0
@@ -272,9 +333,14 @@ def fuzzy_cmeans(
         if n_iter == max_iter:
             break  # keep the centres that produced the final memberships
         centers = next_sums[:, :d] / np.maximum(next_sums[:, d], floor)[:, None]
-    # The final memberships, from the centres that produced them (one more pass).
-    u = np.empty((n, c))
-    _memberships_from_sq(_sq_distances(xa, xx, centers, np.empty((n, c))), b, u)
+    # The final memberships, from the centres that produced them (one more pass, block by
+    # block into the (c, N) result).
+    u_out = np.empty((c, n if keep_u else 0))
+    if keep_u:
+        for s0, e0 in bounds:
+            ub = u0_buf[: e0 - s0]
+            _memberships_from_sq(_sq_distances(xa[s0:e0], xx[s0:e0], centers, ub), b, ub)
+            u_out[:, s0:e0] = ub.T
     if not converged:
         warnings.warn(
             f"fuzzy C-means stopped at max_iter={max_iter} before the membership change fell "
@@ -284,7 +350,7 @@ def fuzzy_cmeans(
         )
     return FCMResult(
         centers=np.asarray(centers, dtype=np.float64),
-        u=u.T.copy(),
+        u=u_out,
         objective=objective,
         n_iter=n_iter,
         converged=converged,

@@ -72,6 +72,7 @@ class GraphKernel:
             raise DataError(f"the graph needs at least 2 vertices, got shape {v.shape}")
         k = positive_int("n_neighbors", n_neighbors)
         self.vertices = v
+        self._matrix: NDArray[np.float64] | None = None
         self.k = min(k, v.shape[0] - 1)
         self._vv = np.einsum("ij,ij->i", v, v)
         self._vt = np.ascontiguousarray(v.T)
@@ -127,9 +128,18 @@ class GraphKernel:
         return w, d2
 
     def matrix(self) -> NDArray[np.float64]:
-        """The dense weight matrix W (K, K) on the vertices, exactly symmetric."""
-        w, _ = self.rows(self.vertices)
-        return 0.5 * (w + w.T)
+        """The dense weight matrix W (K, K) on the vertices, exactly symmetric (a new array
+        that the caller may change)."""
+        return self.weights().copy()
+
+    def weights(self) -> NDArray[np.float64]:
+        """W as :meth:`matrix`, computed once and kept; this array is read-only (the basis
+        reads it for the eigenvectors and for the degrees)."""
+        if self._matrix is None:
+            w, _ = self.rows(self.vertices)
+            self._matrix = 0.5 * (w + w.T)
+            self._matrix.flags.writeable = False
+        return self._matrix
 
     def describe(self) -> dict[str, Any]:
         return {"n_neighbors": self.k, "sigma": self.sigma, "n_vertices": self.n_vertices}

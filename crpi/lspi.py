@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from crpi._validation import positive_float, positive_int
 from crpi.errors import ConvergenceWarning, DataError
@@ -27,7 +29,25 @@ __all__ = ["LSPIResult", "greedy_actions", "lspi", "lstdq", "solve_lstdq"]
 
 def greedy_actions(phi: NDArray[np.float64], weights: NDArray[np.float64]) -> NDArray[np.int64]:
     """argmax_a phi(s) . w_a for each row; ties go to the lowest action index."""
-    return np.asarray(np.argmax(phi @ weights.T, axis=1), dtype=np.int64)
+    # A contiguous (F, n_actions) right operand: BLAS is much slower on the transposed view.
+    q = phi @ np.ascontiguousarray(weights.T)
+    return np.asarray(np.argmax(q, axis=1), dtype=np.int64)
+
+
+# Rows per chunk of the LSTDQ sums: a gathered (chunk, F) block of 65,536 x 64 floats is 32 MB,
+# so the working memory stays small beside the features whatever the number of samples.
+DEFAULT_CHUNK = 65536
+
+
+def _grouped(keys: NDArray[np.int64], n_groups: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """A stable order that sorts ``keys`` (values in [0, n_groups], n_groups meaning "skip")
+    and the start of each group in it (n_groups + 2 offsets)."""
+    small = keys.astype(np.uint8 if n_groups < 255 else np.int64)
+    order = np.argsort(small, kind="stable")  # a radix sort for 8-bit keys
+    counts = np.bincount(small, minlength=n_groups + 1)
+    starts = np.zeros(n_groups + 2, dtype=np.intp)
+    np.cumsum(counts, out=starts[1:])
+    return order, starts
 
 
 class _LSTDQSystem:
@@ -36,12 +56,14 @@ class _LSTDQSystem:
     With block-stacked features, A's block (a, a') is
 
         A[a, a'] = [a = a'] sum_{i: a_i = a} phi_i phi_i^T
-                   - gamma sum_{i: a_i = a, pi(s'_i) = a'} phi_i phi'_i^T
+                   - gamma sum_{i: a_i = a, pi(s'_i) = a', s'_i live} phi_i phi'_i^T
 
     and b's block a is sum_{i: a_i = a} phi_i r_i. The first term and b do not depend on
     the policy, so they are computed once; each policy-iteration step only adds the
-    n_actions^2 small products of the second term. The (n, n_actions * F) stacked matrix is
-    never formed, so memory stays at the size of the features themselves.
+    n_actions^2 small products of the second term. Both are accumulated ``chunk_size`` rows
+    at a time: the rows of a chunk are sorted by their group (a, a') and each group's
+    contiguous block goes through one matrix product. Nothing of size n is copied: the
+    (n, n_actions * F) stacked matrix is never formed, and the features are only read.
     """
 
     def __init__(
@@ -52,39 +74,58 @@ class _LSTDQSystem:
         phi_next: NDArray[np.float64],
         absorbing: NDArray[np.bool_],
         n_actions: int,
+        chunk_size: int = DEFAULT_CHUNK,
     ) -> None:
         n, f = phi.shape
         if phi_next.shape != (n, f):
             raise DataError(f"phi_next must have shape {(n, f)}, got {phi_next.shape}")
+        cs = positive_int("chunk_size", chunk_size)
         self.n_actions, self.f = n_actions, f
-        live = ~np.asarray(absorbing, dtype=bool)
+        self.phi, self.phi_next = phi, phi_next
+        self.actions = actions
+        self.absorbing = np.asarray(absorbing, dtype=bool)
+        self.chunks = [(s, min(s + cs, n)) for s in range(0, n, cs)]
         p = n_actions * f
         self.a0 = np.zeros((p, p))
         self.b = np.zeros(p)
-        self.rows: list[NDArray[np.intp]] = []
-        self.phi_a: list[NDArray[np.float64]] = []
-        self.next_a: list[NDArray[np.float64]] = []
-        for a in range(n_actions):
-            idx = np.nonzero(actions == a)[0]
-            pa = phi[idx]
-            blk = slice(a * f, (a + 1) * f)
-            self.a0[blk, blk] = pa.T @ pa
-            self.b[blk] = pa.T @ rewards[idx]
-            self.rows.append(idx)
-            self.phi_a.append(pa)
-            # Next-state features are zero at absorbing transitions.
-            self.next_a.append(phi_next[idx] * live[idx, None])
+        for s, e in self.chunks:
+            order, starts = _grouped(actions[s:e], n_actions)
+            pc = phi[s:e][order]
+            rc = rewards[s:e][order]
+            for a in range(n_actions):
+                lo, hi = starts[a], starts[a + 1]
+                if hi > lo:
+                    blk = slice(a * f, (a + 1) * f)
+                    self.a0[blk, blk] += pc[lo:hi].T @ pc[lo:hi]
+                    self.b[blk] += pc[lo:hi].T @ rc[lo:hi]
+
+    def greedy(self, weights: NDArray[np.float64]) -> NDArray[np.int64]:
+        """The greedy action in every next state, chunk by chunk (0 where absorbing)."""
+        out = np.empty(self.phi.shape[0], dtype=np.int64)
+        for s, e in self.chunks:
+            out[s:e] = greedy_actions(self.phi_next[s:e], weights)
+        out[self.absorbing] = 0  # irrelevant: absorbing next-state features are zero
+        return out
 
     def matrix(self, next_actions: NDArray[np.int64], gamma: float) -> NDArray[np.float64]:
         a_mat = self.a0.copy()
-        f = self.f
-        for a in range(self.n_actions):
-            pol = next_actions[self.rows[a]]
-            for a2 in range(self.n_actions):
-                sel = pol == a2
-                if sel.any():
+        f, n_act = self.f, self.n_actions
+        n_groups = n_act * n_act
+        for s, e in self.chunks:
+            # Group (a, a') = a * n_actions + a'; absorbing rows go to the skipped group,
+            # since their next-state features are zero.
+            keys = self.actions[s:e] * n_act + next_actions[s:e]
+            keys[self.absorbing[s:e]] = n_groups
+            order, starts = _grouped(keys, n_groups)
+            live = order[: starts[n_groups]]
+            pc = self.phi[s:e][live]
+            qc = self.phi_next[s:e][live]
+            for g in range(n_groups):
+                lo, hi = starts[g], starts[g + 1]
+                if hi > lo:
+                    a, a2 = divmod(g, n_act)
                     a_mat[a * f : (a + 1) * f, a2 * f : (a2 + 1) * f] -= gamma * (
-                        self.phi_a[a][sel].T @ self.next_a[a][sel]
+                        pc[lo:hi].T @ qc[lo:hi]
                     )
         return a_mat
 
@@ -98,18 +139,22 @@ def lstdq(
     next_actions: NDArray[np.int64],
     n_actions: int,
     gamma: float,
+    *,
+    chunk_size: int = DEFAULT_CHUNK,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """LSTDQ's A (p, p) and b (p,), p = n_actions * F, for the policy ``next_actions``
-    (the action taken in each next state)."""
-    system = _LSTDQSystem(
-        phi,
-        np.asarray(actions, np.int64),
-        np.asarray(rewards, np.float64),
-        phi_next,
-        absorbing,
-        n_actions,
-    )
-    return system.matrix(np.asarray(next_actions, np.int64), gamma), system.b.copy()
+    (the action taken in each next state), summed ``chunk_size`` samples at a time."""
+    with _one_blas_thread():
+        system = _LSTDQSystem(
+            np.asarray(phi, np.float64),
+            np.asarray(actions, np.int64),
+            np.asarray(rewards, np.float64),
+            np.asarray(phi_next, np.float64),
+            absorbing,
+            n_actions,
+            chunk_size,
+        )
+        return system.matrix(np.asarray(next_actions, np.int64), gamma), system.b.copy()
 
 
 def solve_lstdq(
@@ -149,6 +194,7 @@ def lspi(
     max_iter: int = 20,
     tol: float = 1e-5,
     initial_weights: NDArray[np.float64] | None = None,
+    chunk_size: int = DEFAULT_CHUNK,
 ) -> LSPIResult:
     """Least-squares policy iteration on precomputed state features.
 
@@ -171,7 +217,13 @@ def lspi(
         policy on the next states repeats (the next LSTDQ would give the same weights).
     initial_weights : array of shape (n_actions, F), optional
         The first policy; zero weights (always action 0) by default.
+    chunk_size : int, default 65536
+        LSTDQ's sums and the greedy policy are computed this many samples at a time, so
+        the working memory beyond ``phi`` and ``phi_next`` (which are only read, never
+        copied) stays bounded; the result does not depend on it beyond rounding.
     """
+    phi = np.asarray(phi, dtype=np.float64)
+    phi_next = np.asarray(phi_next, dtype=np.float64)
     n, f = phi.shape
     n_act = positive_int("n_actions", n_actions)
     gamma = positive_float("gamma", gamma, allow_zero=True)
@@ -188,14 +240,42 @@ def lspi(
         raise DataError(f"initial_weights must have shape {(n_act, f)}, got {w.shape}")
     rew = np.asarray(rewards, dtype=np.float64)
     absb = np.asarray(absorbing, dtype=bool)
-    system = _LSTDQSystem(phi, acts, rew, phi_next, absb, n_act)
+    with _one_blas_thread():
+        return _lspi_loop(
+            phi_next, n_act, f, gamma, ridge, max_iter, tol, w, absb, acts, rew, phi, chunk_size
+        )
+
+
+def _one_blas_thread() -> Any:
+    """LSTDQ's products are many and mid-sized ((chunk, F) by (chunk, F)): a second BLAS
+    thread gains little on them, and on a loaded machine OpenBLAS's threads wait on each
+    other (measured here: a 3,300 x 82 product 80x slower with 2 threads than with 1 on a
+    shared 2-core box). So LSPI runs them on one thread; the results do not change."""
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def _lspi_loop(
+    phi_next: NDArray[np.float64],
+    n_act: int,
+    f: int,
+    gamma: float,
+    ridge: float,
+    max_iter: int,
+    tol: float,
+    w: NDArray[np.float64],
+    absb: NDArray[np.bool_],
+    acts: NDArray[np.int64],
+    rew: NDArray[np.float64],
+    phi: NDArray[np.float64],
+    chunk_size: int,
+) -> LSPIResult:
+    system = _LSTDQSystem(phi, acts, rew, phi_next, absb, n_act, chunk_size)
     changes: list[float] = []
     converged = False
     prev_policy: NDArray[np.int64] | None = None
     n_iter = 0
     for n_iter in range(1, max_iter + 1):  # noqa: B007 (n_iter is reported after the loop)
-        policy = greedy_actions(phi_next, w)
-        policy[absb] = 0  # irrelevant: absorbing next-state features are zero
+        policy = system.greedy(w)
         if prev_policy is not None and np.array_equal(policy, prev_policy):
             changes.append(0.0)
             converged = True

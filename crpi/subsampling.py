@@ -23,12 +23,13 @@ from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
 from sklearn.cluster import KMeans, MiniBatchKMeans
 from sklearn.metrics import pairwise_distances_argmin
 
 from crpi._validation import as_2d_float, positive_float, positive_int
 from crpi.errors import DataError
-from crpi.fcm import fuzzy_cmeans
+from crpi.fcm import _fuzzy_cmeans
 
 __all__ = [
     "SUBSAMPLERS",
@@ -95,21 +96,42 @@ class TrajectorySubsampler(Subsampler):
 
     name = "trajectory"
 
-    def __init__(self, delta: float = 0.1, *, max_subset: int = 5000) -> None:
+    def __init__(
+        self, delta: float = 0.1, *, max_subset: int = 5000, chunk_size: int = 16384
+    ) -> None:
         self.delta = delta
         self.max_subset = max_subset
+        self.chunk_size = chunk_size
 
     def _select(self, x: NDArray[np.float64]) -> NDArray[np.int64]:
         delta = positive_float("delta", self.delta)
         cap = positive_int("max_subset", self.max_subset)
-        remaining = np.arange(x.shape[0])
-        kept: list[int] = []
+        chunk = positive_int("chunk_size", self.chunk_size)
         d2 = delta * delta
-        while remaining.size and len(kept) < cap:
-            i = int(remaining[0])
-            kept.append(i)
-            diff = x[remaining] - x[i]
-            remaining = remaining[np.einsum("ij,ij->i", diff, diff) > d2]
+        kept: list[int] = []
+        # Samples go in chunks of ``chunk_size``, in order. A chunk's samples within delta of
+        # a sample kept from earlier chunks are dropped first, through a k-d tree of the
+        # kept samples (its nearest neighbour within a slightly wider radius, then the
+        # exact test below on that one); the greedy pass then runs on the chunk's rest only.
+        # The result is the greedy net of the whole sequence, at a cost of about
+        # N log(kept) + kept * chunk instead of kept * N.
+        for s0 in range(0, x.shape[0], chunk):
+            if len(kept) >= cap:
+                break
+            xc = x[s0 : s0 + chunk]
+            remaining = np.arange(xc.shape[0])
+            if kept:
+                kx = x[kept]
+                dist, near = cKDTree(kx).query(xc, k=1, distance_upper_bound=delta * 1.000001)
+                hit = np.flatnonzero(np.isfinite(dist))
+                diff = xc[hit] - kx[near[hit]]
+                close = hit[np.einsum("ij,ij->i", diff, diff) <= d2]
+                remaining = np.setdiff1d(remaining, close, assume_unique=True)
+            while remaining.size and len(kept) < cap:
+                i = int(remaining[0])
+                kept.append(s0 + i)
+                diff = xc[remaining] - xc[i]
+                remaining = remaining[np.einsum("ij,ij->i", diff, diff) > d2]
         return np.asarray(kept, dtype=np.int64)
 
 
@@ -199,6 +221,13 @@ class FCMSubsampler(Subsampler):
         T, the iteration limit.
     warm_start : bool, default True
         Start from the previous centres when fitted before with the same c and dimension.
+    subsample_above : int or None, default 100_000
+        With more samples than this, the centres are fitted on a seeded uniform random
+        subset of this many samples (then the subset of the graph is still the sample of
+        all the data nearest each centre), which bounds the time and memory of large fits;
+        None always fits on all samples. See docs/architecture.md.
+    seed : int or None
+        Seeds the random initial partition (and the random subset).
     """
 
     name = "fcm"
@@ -211,6 +240,7 @@ class FCMSubsampler(Subsampler):
         tol: float = 1e-4,
         max_iter: int = 300,
         warm_start: bool = True,
+        subsample_above: int | None = 100_000,
         seed: int | None = None,
     ) -> None:
         self.n_clusters = n_clusters
@@ -218,21 +248,34 @@ class FCMSubsampler(Subsampler):
         self.tol = tol
         self.max_iter = max_iter
         self.warm_start = warm_start
+        self.subsample_above = subsample_above
         self.seed = seed
 
     def _select(self, x: NDArray[np.float64]) -> NDArray[np.int64]:
         k = positive_int("n_clusters", self.n_clusters)
         prev = getattr(self, "cluster_centers_", None)
         warm = self.warm_start and prev is not None and prev.shape == (k, x.shape[1])
-        res = fuzzy_cmeans(
-            x,
+        n = x.shape[0]
+        fit_x = x
+        seed: int | np.random.Generator | None = self.seed
+        if self.subsample_above is not None:
+            limit = positive_int("subsample_above", self.subsample_above, minimum=k)
+            if n > limit:
+                rng = np.random.default_rng(self.seed)
+                fit_x = x[np.sort(rng.choice(n, size=limit, replace=False))]
+                seed = rng
+        res = _fuzzy_cmeans(
+            fit_x,
             k,
             b=self.b,
             tol=self.tol,
             max_iter=self.max_iter,
+            init=None,
             init_centers=prev if warm else None,
-            seed=self.seed,
+            seed=seed,
+            keep_u=False,
         )
+        self.fit_size_: int = int(fit_x.shape[0])
         self.cluster_centers_: NDArray[np.float64] = res.centers
         self.n_iter_: int = res.n_iter
         self.objective_: float = res.objective[-1]

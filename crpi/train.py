@@ -21,6 +21,7 @@ import warnings
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from crpi._validation import choice, positive_float, positive_int
 from crpi.basis import EXTENSIONS, Basis, PVFBasis, RBFBasis
@@ -66,6 +67,50 @@ def _subset_params(name: str, p: dict[str, Any], seed: int | None) -> dict[str, 
     if name == "trajectory":
         return {"delta": p["delta"]}
     return {"n_clusters": p["n_subset"], "seed": seed}
+
+
+# Samples per chunk when the features of all samples are evaluated and when LSTDQ's sums are
+# accumulated: the working memory beside the two feature arrays stays bounded for any N.
+CHUNK = 65536
+
+
+def _features(
+    basis: Basis, samples: Samples, constant: bool, chunk: int | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The features (n, F [+ 1]) of the states and of the next states, with the constant
+    column if asked, written chunk by chunk into the two arrays returned (no other copy of
+    size n is made).
+
+    Along a trajectory the next state of sample i is the state of sample i + 1; its features
+    are then copied rather than computed again. Absorbing next states get zero rows without
+    being evaluated: LSTDQ takes their features as zero.
+    """
+    cs = CHUNK if chunk is None else chunk
+    n, f = len(samples), basis.n_features
+    width = f + int(constant)
+    states, nxt, absorbing = samples.states, samples.next_states, samples.absorbing
+    phi = np.empty((n, width))
+    phi_next = np.empty((n, width))
+    for s in range(0, n, cs):
+        phi[s : s + cs, :f] = basis.transform(states[s : s + cs])
+    for s in range(0, n, cs):
+        e = min(s + cs, n)
+        same = np.zeros(e - s, dtype=bool)
+        stop = min(e, n - 1)  # sample n - 1 has no successor row
+        if stop > s:
+            same[: stop - s] = np.all(nxt[s:stop] == states[s + 1 : stop + 1], axis=1)
+        same &= ~absorbing[s:e]
+        rows = np.flatnonzero(same) + s
+        phi_next[rows, :f] = phi[rows + 1, :f]
+        todo = np.flatnonzero(~same & ~absorbing[s:e]) + s
+        if todo.size:
+            phi_next[todo, :f] = basis.transform(nxt[todo])
+        dead = np.flatnonzero(absorbing[s:e]) + s
+        phi_next[dead, :f] = 0.0
+    if constant:
+        phi[:, f] = 1.0
+        phi_next[:, f] = 1.0
+    return phi, phi_next
 
 
 def train(
@@ -169,12 +214,7 @@ def train(
             used["scale"] = [float(v) for v in np.ravel(used["scale"])]
 
     t1 = time.perf_counter()
-    phi = basis.transform(samples.states)
-    phi_next = basis.transform(samples.next_states)
-    if p["constant"]:
-        ones = np.ones((len(samples), 1))
-        phi = np.hstack([phi, ones])
-        phi_next = np.hstack([phi_next, ones])
+    phi, phi_next = _features(basis, samples, bool(p["constant"]))
     timings["features_s"] = time.perf_counter() - t1
     t2 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
@@ -190,6 +230,7 @@ def train(
             ridge=p["ridge"],
             max_iter=p["max_iter"],
             tol=p["tol"],
+            chunk_size=CHUNK,
         )
     for w in caught:  # hand every warning on, once, attributed to our caller
         warnings.warn(w.message, w.category, stacklevel=2)

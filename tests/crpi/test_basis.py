@@ -112,3 +112,25 @@ def test_rbf_grid_has_n_per_dim_to_the_d_centres_at_standardised_positions():
     # The centre at the data mean has feature exp(0) = 1 there.
     f = basis.transform(x.mean(axis=0)[None, :])[0]
     assert f.max() == pytest.approx(1.0, abs=1e-12)
+
+
+def test_large_batches_give_the_features_of_small_ones():
+    """Batches of 1024 rows and more query the k-d tree on both cores; the features must not
+    depend on the batch size."""
+    basis, x = fit_basis("knn", "normalized")
+    q = np.random.default_rng(5).uniform(-1, 1, (3000, 2)) * np.array([0.5, 4.0])
+    q[:60] = x  # on the vertices too
+    big = basis.transform(q, batch_size=3000)
+    small = basis.transform(q, batch_size=7)
+    np.testing.assert_array_equal(big, small)
+    assert np.abs(big).max() > 0.1
+
+
+def test_the_graph_weights_are_computed_once_and_kept_read_only():
+    basis, _ = fit_basis("nystrom", "normalized")
+    w = basis.kernel.weights()
+    assert w is basis.kernel.weights() and not w.flags.writeable
+    m = basis.kernel.matrix()
+    m[0, 0] = -1.0  # a copy: the kept weights do not change
+    assert w[0, 0] != -1.0
+    np.testing.assert_array_equal(basis.degrees, w.sum(axis=1))

@@ -158,3 +158,43 @@ def test_bad_arguments_raise_data_error(case):
     params = {"n_clusters": 4, **kwargs}
     with pytest.raises(crpi.DataError, match=word):
         fuzzy_cmeans(blobs(0), params.pop("n_clusters"), **params)
+
+
+# ------------------------------------------------------------------ bounded memory path
+def test_random_start_replayed_in_blocks_equals_the_partition_drawn_whole():
+    """U(0) is drawn block by block and drawn again for the first change; both must be the
+    partition one call rng.random((N, c)) gives (several blocks: c = 50 -> 1310 rows)."""
+    x = np.random.default_rng(3).normal(size=(4000, 2))
+    drawn = np.random.default_rng(5).random((4000, 50)).T
+    a = quiet_fcm(x, 50, seed=5, max_iter=15)
+    b = quiet_fcm(x, 50, init=drawn, max_iter=15)
+    assert a.n_iter == b.n_iter == 15
+    np.testing.assert_allclose(a.centers, b.centers, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(a.objective, b.objective, rtol=1e-9)
+    # The comparison can fail: another draw gives other centres.
+    c = quiet_fcm(x, 50, seed=6, max_iter=15)
+    assert np.abs(c.centers - a.centers).max() > 1e-3
+
+
+def test_the_centres_only_path_equals_the_full_one():
+    from crpi.fcm import _fuzzy_cmeans
+
+    x = np.random.default_rng(4).normal(size=(3000, 3))
+    full = quiet_fcm(x, 30, seed=1, max_iter=40)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", crpi.ConvergenceWarning)
+        lean = _fuzzy_cmeans(
+            x,
+            30,
+            b=2.0,
+            tol=1e-5,
+            max_iter=40,
+            init=None,
+            init_centers=None,
+            seed=1,
+            keep_u=False,
+        )
+    assert lean.u.shape == (30, 0) and full.u.shape == (30, 3000)
+    np.testing.assert_array_equal(lean.centers, full.centers)
+    # The (c, N) partition written block by block is the memberships of the final centres.
+    np.testing.assert_allclose(full.u, memberships(x, full.centers), rtol=1e-12, atol=1e-15)

@@ -12,6 +12,8 @@ are exactly (a multiple of) I - gamma P_pi and R, so it must return Q^pi exactly
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -192,3 +194,70 @@ def test_greedy_actions_break_ties_towards_the_lowest_index():
     phi = np.array([[1.0, 0.0], [0.0, 1.0]])
     weights = np.array([[1.0, 2.0], [1.0, 3.0], [0.5, 3.0]])
     np.testing.assert_array_equal(greedy_actions(phi, weights), [0, 1])
+
+
+# ------------------------------------------------------------------ chunked accumulation
+def random_transitions(seed: int, n: int = 500, f: int = 6, n_actions: int = 3):
+    rng = np.random.default_rng(seed)
+    phi = rng.normal(size=(n, f))
+    phi_next = rng.normal(size=(n, f))
+    actions = rng.integers(0, n_actions, n)
+    rewards = rng.normal(size=n)
+    absorbing = rng.random(n) < 0.1
+    next_actions = rng.integers(0, n_actions, n)
+    return phi, actions, rewards, phi_next, absorbing, next_actions
+
+
+def stacked_lstdq(phi, actions, rewards, phi_next, absorbing, next_actions, n_actions, gamma):
+    """LSTDQ's A and b written out with the (n, n_actions F) stacked features."""
+    n, f = phi.shape
+    big = np.zeros((n, n_actions * f))
+    big_next = np.zeros((n, n_actions * f))
+    for i in range(n):
+        big[i, actions[i] * f : (actions[i] + 1) * f] = phi[i]
+        if not absorbing[i]:
+            big_next[i, next_actions[i] * f : (next_actions[i] + 1) * f] = phi_next[i]
+    return big.T @ (big - gamma * big_next), big.T @ rewards
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 64, 499, 10**9], ids=lambda c: f"chunk{c}")
+def test_chunked_lstdq_equals_the_stacked_sums(chunk):
+    phi, a, r, phi_next, absorbing, next_actions = random_transitions(0)
+    a_ref, b_ref = stacked_lstdq(phi, a, r, phi_next, absorbing, next_actions, 3, GAMMA)
+    a_mat, b_vec = lstdq(phi, a, r, phi_next, absorbing, next_actions, 3, GAMMA, chunk_size=chunk)
+    np.testing.assert_allclose(a_mat, a_ref, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(b_vec, b_ref, rtol=1e-9, atol=1e-9)
+    # The comparison can fail: one changed sample in the last chunk moves A visibly.
+    phi2 = phi.copy()
+    phi2[-1] += 1.0
+    a_moved, _ = lstdq(phi2, a, r, phi_next, absorbing, next_actions, 3, GAMMA, chunk_size=chunk)
+    assert np.abs(a_moved - a_ref).max() > 1e-3
+
+
+def test_chunked_lspi_gives_the_weights_of_one_chunk():
+    phi, a, r, phi_next, absorbing, _ = random_transitions(1, n=2000)
+    phi[:, -1] = phi_next[:, -1] = 1.0  # a constant feature, as crpi.train adds
+    kw = {"gamma": 0.9, "ridge": 1e-6, "max_iter": 30, "tol": 1e-10}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", crpi.ConvergenceWarning)
+        whole = lspi(phi, a, r, phi_next, absorbing, 3, chunk_size=10**9, **kw)
+        parts = lspi(phi, a, r, phi_next, absorbing, 3, chunk_size=13, **kw)
+    assert whole.n_iter == parts.n_iter
+    np.testing.assert_allclose(parts.weights, whole.weights, rtol=1e-9, atol=1e-9)
+    assert np.abs(whole.weights).max() > 1e-3  # not a trivial (all-zero) solution
+
+
+def test_lspi_reads_its_features_without_changing_them():
+    phi, a, r, phi_next, absorbing, _ = random_transitions(2)
+    before = (phi.copy(), phi_next.copy())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", crpi.ConvergenceWarning)
+        lspi(phi, a, r, phi_next, absorbing, 3, chunk_size=50)
+    np.testing.assert_array_equal(phi, before[0])
+    np.testing.assert_array_equal(phi_next, before[1])
+
+
+def test_chunk_size_is_checked():
+    phi, a, r, phi_next, absorbing, _ = random_transitions(3, n=20)
+    with pytest.raises(crpi.DataError, match="chunk_size"):
+        lspi(phi, a, r, phi_next, absorbing, 3, chunk_size=0)

@@ -204,3 +204,50 @@ def test_no_warm_start_when_the_dimension_changes(kind):
 def test_kmeans_with_more_clusters_than_samples_raises_data_error():
     with pytest.raises(crpi.DataError, match="n_clusters"):
         KMeansSubsampler(n_clusters=10).fit(np.zeros((5, 2)))
+
+
+# ---------------------------------------------------------------------------- large-N paths
+def greedy_net(x: np.ndarray, delta: float, cap: int) -> list[int]:
+    """RPI's delta-net written as the plain definition: sample i is kept when no kept
+    sample before it lies within delta."""
+    kept: list[int] = []
+    for i in range(len(x)):
+        if len(kept) == cap:
+            break
+        if not kept or np.min(sq_dist(x[i : i + 1], x[kept])) > delta * delta:
+            kept.append(i)
+    return kept
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 100, 16384], ids=lambda c: f"chunk{c}")
+@pytest.mark.parametrize("cap", [15, 5000], ids=lambda c: f"cap{c}")
+def test_chunked_trajectory_net_is_the_greedy_net_of_the_whole_sequence(chunk, cap):
+    x = np.cumsum(np.random.default_rng(7).normal(0, 0.2, (1500, 3)), axis=0)
+    ref = greedy_net(x, 0.4, cap)
+    kept = TrajectorySubsampler(0.4, max_subset=cap, chunk_size=chunk).fit(x).subset_indices_
+    assert len(ref) > 10
+    np.testing.assert_array_equal(kept, ref)
+
+
+def test_fcm_fits_a_seeded_random_subset_above_the_limit():
+    x = blobs(3, n_per=100)  # 600 samples
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", crpi.ConvergenceWarning)
+        big = FCMSubsampler(6, seed=4, subsample_above=250).fit(x)
+        rng = np.random.default_rng(4)
+        pick = np.sort(rng.choice(len(x), size=250, replace=False))
+        ref = fuzzy_cmeans(x[pick], 6, tol=1e-4, seed=rng)
+        whole = FCMSubsampler(6, seed=4, subsample_above=None).fit(x)
+        default = FCMSubsampler(6, seed=4).fit(x)  # 600 samples: under the default limit
+    assert big.fit_size_ == 250 and whole.fit_size_ == default.fit_size_ == 600
+    np.testing.assert_allclose(big.cluster_centers_, ref.centers, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(default.cluster_centers_, whole.cluster_centers_)
+    # The subset's centres are other centres (the comparison above can fail), yet near.
+    assert np.abs(big.cluster_centers_ - whole.cluster_centers_).max() > 1e-6
+    # Graph vertices are still samples of the whole data, the nearest to each centre.
+    assert big.subset_indices_.max() < len(x)
+
+
+def test_fcm_subsample_limit_is_checked():
+    with pytest.raises(crpi.DataError, match="subsample_above"):
+        FCMSubsampler(6, subsample_above=3).fit(blobs(0))

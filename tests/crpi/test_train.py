@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import json
 import warnings
 
@@ -114,3 +115,54 @@ def test_crpi_kmeans_learns_to_balance_the_pendulum():
         steps = balance_steps([policy.act], np.random.default_rng(1000 + seed), max_steps=3000)
         successes += int(steps[0] == 3000)
     assert successes >= 4
+
+
+# ------------------------------------------------------------------ the chunked large-N path
+TRAIN_MODULE = importlib.import_module("crpi.train")
+
+
+def quiet_train(samples, method, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", crpi.ConvergenceWarning)
+        return crpi.train(samples, method, seed=0, **kw)
+
+
+@pytest.mark.parametrize("method", list(crpi.METHODS))
+def test_training_in_tiny_chunks_gives_the_policy_of_one_chunk(
+    trained_policies, pendulum_samples, method, monkeypatch
+):
+    ref, _ = trained_policies[method]
+    monkeypatch.setattr(TRAIN_MODULE, "CHUNK", 7)
+    tiny, info = quiet_train(pendulum_samples, method)
+    assert info["lspi_iterations"] == ref.training["lspi_iterations"]
+    np.testing.assert_allclose(tiny.weights, ref.weights, rtol=1e-9, atol=1e-9)
+
+
+def test_the_chunk_comparison_can_fail(trained_policies, pendulum_samples, monkeypatch):
+    """The same tiny-chunk training on samples with one reward changed gives other weights,
+    so the equality above is not vacuous."""
+    ref, _ = trained_policies["rpi-random"]
+    s = pendulum_samples
+    rewards = s.rewards.copy()
+    rewards[-1] += 1.0
+    moved = crpi.Samples(
+        s.states, s.actions, rewards, s.next_states, s.absorbing, s.episode, n_actions=s.n_actions
+    )
+    monkeypatch.setattr(TRAIN_MODULE, "CHUNK", 7)
+    other, _ = quiet_train(moved, "rpi-random")
+    assert np.abs(other.weights - ref.weights).max() > 1e-6
+
+
+def test_features_copy_successor_rows_and_zero_absorbing_ones(trained_policies, pendulum_samples):
+    policy, _ = trained_policies["crpi-kmeans"]
+    s = pendulum_samples
+    successors = np.all(s.next_states[:-1] == s.states[1:], axis=1)
+    assert successors.sum() > len(s) // 2  # the copying path is exercised
+    phi, phi_next = TRAIN_MODULE._features(policy.basis, s, True, chunk=5)
+    f = policy.basis.n_features
+    np.testing.assert_allclose(phi[:, :f], policy.basis.transform(s.states), rtol=0, atol=1e-12)
+    live = ~s.absorbing
+    direct = policy.basis.transform(s.next_states)
+    np.testing.assert_allclose(phi_next[live, :f], direct[live], rtol=0, atol=1e-12)
+    assert np.all(phi_next[s.absorbing, :f] == 0.0) and s.absorbing.any()
+    assert np.all(phi[:, f] == 1.0) and np.all(phi_next[:, f] == 1.0)
