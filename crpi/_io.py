@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -12,8 +14,20 @@ from numpy.typing import NDArray
 
 from crpi.errors import PolicyFileError
 
+__all__ = ["MAX_MAGNITUDE", "MAX_NPZ_BYTES", "atomic_savez", "load_npz"]
+
 _ZIP_MAGIC = b"PK\x03\x04"
 _NPY_MAGIC = b"\x93NUMPY"
+
+#: The largest absolute value accepted in a samples or policy file. States, rewards and
+#: weights far beyond any physical quantity only overflow later (squared distances pass
+#: 1.8e308 from |x| ~ 1e154 on), so they are refused at the edge, with the file's name.
+MAX_MAGNITUDE = 1e100
+
+#: The most bytes the arrays of one ``.npz`` may hold once uncompressed (4 GiB). A member
+#: whose header claims more than its zip entry holds is damaged; a zip bomb is refused before
+#: anything is allocated.
+MAX_NPZ_BYTES = 4 << 30
 
 
 def _umask() -> int:
@@ -33,7 +47,12 @@ def atomic_savez(path: str | os.PathLike[str], arrays: dict[str, NDArray[Any]]) 
     folder = target.parent if str(target.parent) else Path(".")
     if not folder.is_dir():
         raise PolicyFileError(f"cannot write {target}: folder {folder} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=folder)
+    if target.is_dir():
+        raise PolicyFileError(f"cannot write {target}: it is a folder")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=folder)
+    except OSError as exc:
+        raise PolicyFileError(f"cannot write {target}: {exc.strerror or exc}") from None
     try:
         with os.fdopen(fd, "wb") as fh:
             np.savez_compressed(fh, allow_pickle=False, **arrays)
@@ -72,6 +91,7 @@ def load_npz(path: str | os.PathLike[str], what: str) -> dict[str, NDArray[Any]]
         raise PolicyFileError(f"{what} file {p} is a bare .npy array, not an .npz archive")
     if not magic.startswith(_ZIP_MAGIC):
         raise PolicyFileError(f"{what} file {p} is not an .npz archive (no zip header)")
+    _check_members(p, what)
     try:
         with np.load(p, allow_pickle=False) as npz:
             return {name: npz[name] for name in npz.files}
@@ -81,6 +101,52 @@ def load_npz(path: str | os.PathLike[str], what: str) -> dict[str, NDArray[Any]]
                 f"{what} file {p} holds a pickled object; refusing to unpickle it"
             ) from None
         raise PolicyFileError(f"{what} file {p} is not a valid .npz archive: {exc}") from None
+    except Exception as exc:
+        # zipfile, zlib and numpy's header parser each raise their own types on a damaged
+        # file; all mean the same thing to the caller.
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise PolicyFileError(
+            f"{what} file {p} is damaged or truncated ({type(exc).__name__}: {reason})"
+        ) from None
+
+
+def _check_members(p: Path, what: str) -> None:
+    """Read each member's ``.npy`` header (never its data) and refuse, before numpy allocates
+    anything, a member that is not an array, one whose header claims more bytes than the zip
+    entry holds, and an archive that would exceed :data:`MAX_NPZ_BYTES` in memory."""
+    try:
+        with zipfile.ZipFile(p) as zf:
+            members = zf.infolist()
+            total = sum(m.file_size for m in members)
+            if total > MAX_NPZ_BYTES:
+                raise PolicyFileError(
+                    f"{what} file {p} would take {total / 2**30:.1f} GiB uncompressed; "
+                    f"the limit is {MAX_NPZ_BYTES / 2**30:.0f} GiB"
+                )
+            for m in members:
+                if m.is_dir() or not m.filename.endswith(".npy"):
+                    continue  # numpy ignores them; so do we
+                with zf.open(m) as fh:
+                    version = np.lib.format.read_magic(fh)
+                    if version == (1, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+                    elif version == (2, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+                    else:  # 3.0 (utf-8 field names): numpy's own reader checks it
+                        continue
+                if dtype.hasobject:
+                    raise PolicyFileError(
+                        f"{what} file {p} holds a pickled object ({m.filename[:-4]!r} has "
+                        f"dtype {dtype}); refusing to unpickle it"
+                    )
+                claimed = math.prod(shape) * dtype.itemsize
+                if claimed > m.file_size:
+                    raise PolicyFileError(
+                        f"{what} file {p} is damaged: {m.filename[:-4]!r} claims shape "
+                        f"{shape} ({claimed} bytes) but holds {m.file_size} bytes"
+                    )
+    except PolicyFileError:
+        raise
     except Exception as exc:
         # zipfile, zlib and numpy's header parser each raise their own types on a damaged
         # file; all mean the same thing to the caller.

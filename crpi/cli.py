@@ -165,10 +165,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _check_out(out: Path) -> None:
+    """Refuse an ``--out`` that cannot be written, before any work is done."""
+    if out.is_dir():
+        raise FileExistsError(f"--out {out} is a folder; name the file to write")
+    if not out.parent.is_dir():
+        raise FileNotFoundError(f"the folder of --out {out} does not exist")
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from crpi.samples import Samples
     from crpi.train import train
 
+    _check_out(args.out)
     log_report = None
     task_defaults: dict[str, Any] = {}
     if args.from_logs is not None:
@@ -197,8 +206,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
             overrides[key] = value
     if args.no_constant:
         overrides["constant"] = False
-    if not args.out.parent.is_dir():
-        raise FileNotFoundError(f"the folder of --out {args.out} does not exist")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         policy, info = train(samples, args.method, seed=args.seed, task=args.task, **overrides)
@@ -241,9 +248,8 @@ def _samples_from_logs(paths: list[Path], task: str | None, n_actions: int | Non
 
 
 def _cmd_extract(args: argparse.Namespace) -> int:
+    _check_out(args.out)
     samples, report = _samples_from_logs(args.from_logs, args.task, None)
-    if not args.out.parent.is_dir():
-        raise FileNotFoundError(f"the folder of --out {args.out} does not exist")
     samples.save(args.out)
     print(json.dumps({"out": str(args.out), **{k: v for k, v in report.items() if k != "files"}}))
     return EXIT_OK
@@ -257,6 +263,19 @@ def _cmd_info(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def error_line(exc: BaseException, known: tuple[type[BaseException], ...] = ()) -> str:
+    """The one line ``error: ...`` for an exception: its message for the expected kinds
+    (``known``), else its type as well; never more than one line."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    if isinstance(exc, MemoryError):
+        text = f"out of memory ({text}); the input asks for more than this machine has"
+    elif isinstance(exc, RecursionError):
+        text = f"input nested too deep ({text})"
+    elif not isinstance(exc, known):
+        text = f"{type(exc).__name__}: {text} (give --debug for the traceback)"
+    return f"error: {text}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from crpi.errors import CRPIError
 
@@ -268,14 +287,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "extract":
             return _cmd_extract(args)
         return _cmd_info(args)
-    except (CRPIError, OSError, ValueError) as exc:
-        if args.debug:
-            raise
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        if args.debug:
+            raise
+        print(error_line(exc, known=(CRPIError, OSError, ValueError)), file=sys.stderr)
+        return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from crpi._io import atomic_savez, load_npz
+from crpi._io import MAX_MAGNITUDE, atomic_savez, load_npz
 from crpi._validation import as_2d_float
 from crpi.basis import Basis, basis_from_arrays
 from crpi.errors import CRPIError, DataError, PolicyFileError
@@ -114,6 +114,8 @@ class Policy:
         z = self.basis.scaler.transform(x)
         q = self.basis.features_one(z[0]) @ self._wb
         q += self._wc
+        if not np.isfinite(q).all():
+            raise DataError(f"the policy's Q-values are not finite at state {x[0]!r}: {q!r}")
         return int(q.argmax())
 
     def __call__(self, states: ArrayLike) -> NDArray[np.int64]:
@@ -177,8 +179,9 @@ def load_policy(path: str | os.PathLike[str]) -> Policy:
         raise PolicyFileError(f"{path}: the 'metadata' entry is not a JSON string")
     try:
         meta = json.loads(str(raw))
-    except json.JSONDecodeError as exc:
-        raise PolicyFileError(f"{path}: the metadata is not valid JSON ({exc})") from None
+    except (json.JSONDecodeError, RecursionError) as exc:
+        reason = "nested too deep" if isinstance(exc, RecursionError) else str(exc)
+        raise PolicyFileError(f"{path}: the metadata is not valid JSON ({reason})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise PolicyFileError(
             f"{path} is not a crpi policy (format {meta.get('format')!r})"
@@ -190,6 +193,38 @@ def load_policy(path: str | os.PathLike[str]) -> Policy:
         raise PolicyFileError(
             f"{path} has policy format version {version!r}; this crpi reads version "
             f"{FORMAT_VERSION}"
+        )
+    for key in ("state_dim", "n_actions"):
+        value = meta.get(key)
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 10_000:
+            raise PolicyFileError(
+                f"{path}: metadata {key} must be an integer in [1, 10000], got {value!r}"
+            )
+    if not isinstance(meta.get("constant"), bool):
+        raise PolicyFileError(
+            f"{path}: metadata constant must be true or false, got {meta.get('constant')!r}"
+        )
+    if not isinstance(meta.get("basis"), dict):
+        raise PolicyFileError(
+            f"{path}: metadata basis must be an object, got {meta.get('basis')!r:.80}"
+        )
+    for name, arr in arrays.items():
+        if name == "metadata":
+            continue
+        if arr.dtype.kind not in "biuf":
+            raise PolicyFileError(f"{path}: array {name!r} has dtype {arr.dtype}, not numbers")
+        if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+            raise PolicyFileError(f"{path}: array {name!r} holds NaN or infinite values")
+        if arr.size and float(np.max(np.abs(arr))) > MAX_MAGNITUDE:
+            raise PolicyFileError(
+                f"{path}: array {name!r} holds values up to {float(np.max(np.abs(arr))):.3g}; "
+                f"beyond +-{MAX_MAGNITUDE:.0e} is refused"
+            )
+    scale = arrays.get("scaling_scale")
+    if scale is not None and scale.size and not np.all(scale >= 1 / MAX_MAGNITUDE):
+        raise PolicyFileError(
+            f"{path}: the state scaling factors must be >= {1 / MAX_MAGNITUDE:.0e}, "
+            f"got {np.array2string(scale, precision=3)}"
         )
     try:
         state_dim = int(meta["state_dim"])
@@ -205,9 +240,6 @@ def load_policy(path: str | os.PathLike[str]) -> Policy:
             raise PolicyFileError(
                 f"{path}: state scaling has {scaler.n_dims} dimensions, metadata says {state_dim}"
             )
-        for name, arr in arrays.items():
-            if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
-                raise PolicyFileError(f"{path}: array {name!r} holds NaN or infinite values")
         basis = basis_from_arrays(meta["basis"], arrays, scaler)
         if basis.state_dim != state_dim:
             raise PolicyFileError(
@@ -228,6 +260,6 @@ def load_policy(path: str | os.PathLike[str]) -> Policy:
         )
     except PolicyFileError:
         raise
-    except (KeyError, TypeError, ValueError, IndexError, CRPIError) as exc:
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError, CRPIError) as exc:
         what = f"missing entry {exc}" if isinstance(exc, KeyError) else str(exc)
         raise PolicyFileError(f"{path}: inconsistent policy file: {what}") from None

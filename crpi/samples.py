@@ -9,13 +9,38 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from crpi._io import atomic_savez, load_npz
+from crpi._io import MAX_MAGNITUDE, atomic_savez, load_npz
 from crpi._validation import as_2d_float, check_finite
 from crpi.errors import DataError, PolicyFileError
 
-__all__ = ["Samples"]
+__all__ = ["MAX_ACTIONS", "Samples"]
 
 _REQUIRED = ("states", "actions", "rewards", "next_states", "absorbing")
+
+#: The largest action set accepted. LSTDQ solves an (n_actions * F)^2 system, so already 64
+#: actions with 100 features ask for a 330 MB matrix; the tasks here have 3 and 5 actions.
+MAX_ACTIONS = 64
+
+
+def _real(name: str, value: ArrayLike) -> ArrayLike:
+    """Refuse complex, string and object arrays before they are cast to float."""
+    try:
+        dtype = np.asarray(value).dtype
+    except (TypeError, ValueError):
+        return value  # ragged or odd input: as_2d_float says what is wrong with it
+    if dtype.kind not in "biuf":
+        raise DataError(f"{name} must be real numbers, got dtype {dtype}")
+    return value
+
+
+def _bounded(name: str, arr: NDArray[Any]) -> None:
+    """Refuse values beyond :data:`crpi._io.MAX_MAGNITUDE` (finite, but absurd)."""
+    if arr.size and float(np.max(np.abs(arr))) > MAX_MAGNITUDE:
+        bad = np.unravel_index(int(np.argmax(np.abs(arr))), arr.shape)
+        raise DataError(
+            f"{name} holds {arr[bad]:.3g} at index {tuple(int(i) for i in bad)}; values "
+            f"beyond +-{MAX_MAGNITUDE:.0e} are refused"
+        )
 
 
 class Samples:
@@ -59,13 +84,15 @@ class Samples:
         *,
         n_actions: int | None = None,
     ) -> None:
-        s = as_2d_float("states", states)
+        s = as_2d_float("states", _real("states", states))
         n = s.shape[0]
         if n == 0:
             raise DataError("Samples needs at least one sample, got 0")
-        s2 = as_2d_float("next_states", next_states)
+        s2 = as_2d_float("next_states", _real("next_states", next_states))
         if s2.shape != s.shape:
             raise DataError(f"next_states must have the shape of states {s.shape}, got {s2.shape}")
+        _bounded("states", s)
+        _bounded("next_states", s2)
         a = self._int_vector("actions", actions, n)
         if np.any(a < 0):
             raise DataError(f"actions must be >= 0, found {int(a.min())}")
@@ -78,8 +105,14 @@ class Samples:
                 f"actions must lie in [0, {n_actions}), found {int(a.max())} "
                 f"(n_actions={n_actions})"
             )
+        if n_actions > MAX_ACTIONS:
+            raise DataError(
+                f"{n_actions} actions (highest action {int(a.max())}); at most {MAX_ACTIONS} "
+                "are supported"
+            )
         r = self._vector("rewards", rewards, n).astype(np.float64)
         check_finite("rewards", r)
+        _bounded("rewards", r)
         ab = self._vector("absorbing", absorbing, n)
         if ab.dtype != np.bool_:
             if not np.all((ab == 0) | (ab == 1)):
@@ -110,6 +143,8 @@ class Samples:
         arr = cls._vector(name, value, n)
         if arr.dtype.kind == "f":
             check_finite(name, arr)
+            if arr.size and float(np.max(np.abs(arr))) >= 2**53:
+                raise DataError(f"{name} must be integers below 2**53, found {arr.max():.3g}")
             if not np.all(arr == np.round(arr)):
                 bad = arr[arr != np.round(arr)][0]
                 raise DataError(f"{name} must be integers, found {bad}")

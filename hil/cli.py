@@ -4,9 +4,21 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+
+#: The largest magnitude of a number on the command line (seconds, periods): far beyond any
+#: run, and small enough that nanosecond deadlines stay exact integers.
+MAX_NUMBER = 1e9
+MAX_PERIOD = 10.0
+
+_ALLOW_NETWORK_HELP = (
+    "allow an interface that carries CAN frames over IP (udp_multicast, socketcand) although "
+    "this machine has a network besides loopback; CAN has no authentication, so any host "
+    "there could then command the rig (docs/safety.md)"
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -72,13 +84,55 @@ def build_parser() -> argparse.ArgumentParser:
     from hil.replay import add_parser as add_replay
 
     add_replay(sub)
+    for name in ("run", "collect"):
+        sub.choices[name].add_argument(
+            "--allow-network", action="store_true", help=_ALLOW_NETWORK_HELP
+        )
     return parser
+
+
+def check_arguments(args: argparse.Namespace) -> None:
+    """Checks shared by every subcommand, before anything starts: every number given is
+    finite, and a transport that reaches the network is used only when allowed."""
+    for key, value in vars(args).items():
+        option = "--" + key.replace("_", "-")
+        if isinstance(value, float) and not (math.isfinite(value) and abs(value) <= MAX_NUMBER):
+            raise ValueError(
+                f"{option} must be a finite number within +-{MAX_NUMBER:g}, got {value}"
+            )
+    seed = getattr(args, "seed", None)
+    if seed is not None and seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {seed}")
+    period = getattr(args, "period", None)
+    if period is not None and not 0 < period <= MAX_PERIOD:
+        raise ValueError(f"--period must be in (0, {MAX_PERIOD:g}] s, got {period}")
+    if args.command in ("run", "collect"):
+        from hil.protocol.transport import check_transport, configured_interface
+
+        check_transport(
+            configured_interface(args.interface, args.channel),
+            allow_network=args.allow_network,
+        )
+
+
+def error_line(exc: BaseException) -> str:
+    """The one line ``error: ...`` for an exception; its type too when it is not one of the
+    expected kinds (bad values, files, the bus)."""
+    import can
+
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    if isinstance(exc, MemoryError):
+        text = f"out of memory ({text}); the input asks for more than this machine has"
+    elif not isinstance(exc, ValueError | OSError | can.CanError):
+        text = f"{type(exc).__name__}: {text} (give --debug for the traceback)"
+    return f"error: {text}"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        check_arguments(args)
         if args.command == "run":
             from hil.run import run
 
@@ -94,14 +148,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         from hil.demo import main_demo
 
         return main_demo(args)
-    except (ValueError, OSError) as exc:
-        if args.debug:
-            raise
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        if args.debug:
+            raise
+        print(error_line(exc), file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -30,10 +30,12 @@ emitted and counted as ``ambiguous_actions``).
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
+import logging
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -134,12 +136,72 @@ def _task_of_frames(frames: Sequence[can.Message], codec: Codec) -> str | None:
 
 
 def _task_of_folder(path: Path) -> str | None:
+    """The task named by the ``run.json`` beside a log (a run folder), None without one.
+
+    A ``run.json`` that is there but unreadable, not a JSON object, or names no known task is
+    refused (:class:`LogError`) rather than silently ignored: it is not what its name says.
+    A ``run.json`` of another program (no ``format: crpi-hil-run``) is ignored."""
     meta = path.parent / "run.json"
-    try:
-        task = json.loads(meta.read_text()).get("task")
-    except (OSError, ValueError, AttributeError):
+    if not meta.exists():
         return None
-    return task if task in NODE_IDS else None
+    try:
+        data = json.loads(meta.read_text(encoding="utf-8"))
+    except (OSError, UnicodeError, ValueError, RecursionError) as exc:
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        raise LogError(f"{meta}: not a readable run description ({reason})") from None
+    if not isinstance(data, dict):
+        raise LogError(f"{meta}: not a run description (a JSON {type(data).__name__})")
+    if data.get("format") != "crpi-hil-run":
+        return None
+    task = data.get("task")
+    if task not in NODE_IDS:
+        raise LogError(f"{meta}: unknown task {task!r}; expected one of {', '.join(NODE_IDS)}")
+    return str(task)
+
+
+def _task_of(f: Path, frames: Sequence[can.Message], codec: Codec) -> str | None:
+    """The log's task: its run.json's, checked against the frames, else the frames'."""
+    by_frames = _task_of_frames(frames, codec)
+    by_folder = _task_of_folder(f)
+    if by_folder is not None and by_frames is not None and by_folder != by_frames:
+        raise LogError(
+            f"{f}: its run.json says task {by_folder} but the log holds {by_frames} frames"
+        )
+    return by_folder or by_frames
+
+
+@contextlib.contextmanager
+def _quiet_readers() -> Iterator[None]:
+    """python-can's readers log a warning per line they cannot parse (TRCReader does);
+    :func:`hil.recording.read_can_log` counts those lines, so the warnings are held back
+    while a log is read and the user sees the count instead."""
+    log = logging.getLogger("can.io")
+    old = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        log.setLevel(old)
+
+
+def _check_readable(f: Path, report: dict[str, Any]) -> None:
+    """A file that gave no frame at all and an error is not a log of the format its name
+    says (a log that merely holds no frame of ours is judged later)."""
+    if report["frames"] == 0 and report["error"]:
+        reason = " ".join(str(report["error"]).split())[:200]
+        reason = reason.encode("ascii", "backslashreplace").decode("ascii")  # no raw bytes
+        raise LogError(f"{f}: not a readable {report['format']} CAN log ({reason})")
+
+
+def _read(f: Path) -> tuple[list[can.Message], dict[str, Any]]:
+    from hil.recording import read_can_log
+
+    try:
+        with _quiet_readers():
+            return read_can_log(f)
+    except (OSError, UnicodeError, EOFError, MemoryError) as exc:
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        raise LogError(f"{f}: cannot read: {reason}") from None
 
 
 def replay_frames(
@@ -307,17 +369,13 @@ def load_cycles(
     path: str | os.PathLike[str], task_name: str | None = None
 ) -> tuple[Task, list[ReplayCycle], dict[str, Any]]:
     """One log file (or the one log of a run folder): its task, cycles and read report."""
-    from hil.recording import read_can_log
-
     files = log_files([path])
     if len(files) > 1:
         raise LogError(f"{path} holds {len(files)} CAN logs; name one of them")
     f = files[0]
-    try:
-        frames, report = read_can_log(f)
-    except (OSError, UnicodeError) as exc:
-        raise LogError(f"{f}: cannot read: {exc}") from None
-    found = _task_of_folder(f) or _task_of_frames(frames, Codec())
+    frames, report = _read(f)
+    _check_readable(f, report)
+    found = _task_of(f, frames, Codec())
     if found is None:
         raise LogError(f"no frame of any task in {f}")
     if task_name is not None and found != task_name:
@@ -345,14 +403,10 @@ def extract(
     per_file: list[dict[str, Any]] = []
     loaded: list[tuple[Path, list[can.Message]]] = []
     tasks: set[str] = set()
-    from hil.recording import read_can_log
-
     for f in files:
-        try:
-            frames, rep = read_can_log(f)
-        except (OSError, UnicodeError) as exc:
-            raise LogError(f"{f}: cannot read: {exc}") from None
-        found = _task_of_folder(f) or _task_of_frames(frames, codec)
+        frames, rep = _read(f)
+        _check_readable(f, rep)
+        found = _task_of(f, frames, codec)
         rep["task"] = found
         per_file.append(rep)
         if found is None:

@@ -81,10 +81,16 @@ def main_replay(args: argparse.Namespace) -> int:
         rrd = out
     if args.spawn:
         # The viewer that ships with rerun-sdk, in its own process.
-        subprocess.Popen([sys.executable, "-m", "rerun", str(rrd)])
+        subprocess.Popen(viewer_argv(rrd))
         result["spawned"] = True
     print(json.dumps(result), flush=True)
     return 0
+
+
+def viewer_argv(rrd: Path) -> list[str]:
+    """The rerun viewer's command line. The viewer also starts a gRPC server, which rerun
+    binds to 0.0.0.0 unless told otherwise: here it listens on loopback only."""
+    return [sys.executable, "-m", "rerun", "--bind", "127.0.0.1", str(rrd)]
 
 
 def _default_out(path: Path) -> Path:

@@ -66,13 +66,63 @@ class ProtocolError(ValueError):
     """A frame or a set of signal values that does not fit the contract."""
 
 
+#: What a DBC must define to be this contract: the fixed messages and their signals
+#: (DESIGN.md section 3). ``SimControl``'s signals are the emulator's own and not fixed.
+CONTRACT: dict[str, frozenset[str]] = {
+    "Sync": frozenset({"counter"}),
+    "CartPoleEncoders": frozenset(
+        {"pole_angle", "cart_position", "sync_counter", "alive_counter", "crc"}
+    ),
+    "CartPoleCommand": frozenset({"force", "enable", "sync_counter", "alive_counter", "crc"}),
+    "P3atOdometry": frozenset({"x", "y", "theta", "sync_counter", "alive_counter", "crc"}),
+    "P3atCommand": frozenset({"v", "omega", "enable", "sync_counter", "alive_counter", "crc"}),
+    "Heartbeat": frozenset({"node_id", "state", "faults"}),
+    "SimControl": frozenset({"command"}),
+}
+
+
 @functools.cache
 def load_database(path: str | None = None) -> Database:
-    """The contract's DBC, loaded once (cantools, strict)."""
-    db = cantools.database.load_file(str(path or DBC_PATH), strict=True)
+    """The contract's DBC, loaded once (cantools, strict).
+
+    ``path`` names another DBC (a rig's own edit of the contract). It must define every
+    message and signal of :data:`CONTRACT` as 8-byte standard frames, with the crc in the
+    last byte of the E2E messages. Any failure, from a missing file to a DBC of another
+    contract, is one :class:`ProtocolError` naming the file.
+    """
+    where = str(path or DBC_PATH)
+    try:
+        db = cantools.database.load_file(where, strict=True)
+    except FileNotFoundError:
+        raise ProtocolError(f"DBC file {where} does not exist") from None
+    except (OSError, UnicodeError) as exc:
+        raise ProtocolError(f"cannot read DBC file {where}: {exc}") from None
+    except Exception as exc:  # cantools raises its ParseError, UnsupportedDatabaseFormatError...
+        reason = " ".join(str(exc).split())[:300] or type(exc).__name__
+        raise ProtocolError(f"{where} is not a valid DBC file ({reason})") from None
     if not isinstance(db, Database):  # pragma: no cover - a .dbc always gives a CAN database
-        raise ProtocolError(f"{path or DBC_PATH} is not a CAN database")
+        raise ProtocolError(f"{where} is not a CAN database")
+    _check_contract(db, where)
     return db
+
+
+def _check_contract(db: Database, where: str) -> None:
+    by_name = {m.name: m for m in db.messages}
+    missing = [name for name in CONTRACT if name not in by_name]
+    if missing:
+        raise ProtocolError(f"{where} is not this contract: it lacks {', '.join(missing)}")
+    for name, signals in CONTRACT.items():
+        msg = by_name[name]
+        have = {s.name for s in msg.signals}
+        if not signals <= have:
+            lacking = ", ".join(sorted(signals - have))
+            raise ProtocolError(f"{where}: message {name} lacks the signal(s) {lacking}")
+        if msg.length != 8 or msg.is_extended_frame:
+            raise ProtocolError(f"{where}: message {name} must be an 8-byte standard frame")
+        if name in E2E_MESSAGES:
+            crc = msg.get_signal_by_name("crc")
+            if crc.start != 56 or crc.length != 8:
+                raise ProtocolError(f"{where}: {name}.crc must be byte 7 (bits 56-63)")
 
 
 class Codec:

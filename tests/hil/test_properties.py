@@ -1,0 +1,240 @@
+"""Property tests (Hypothesis) of what parses bytes on the controller side: the codec and its
+E2E checks, and the CAN log reader. Each property names the only outcome allowed: a result, a
+counted damage, or the one documented error; never another exception."""
+
+from __future__ import annotations
+
+import gzip
+import itertools
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import can
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hil.logs import LogError, extract, replay_frames
+from hil.protocol import (
+    E2E_MESSAGES,
+    Codec,
+    E2EReceiver,
+    E2EStatus,
+    ProtocolError,
+    crc8_sae_j1850,
+    load_database,
+)
+from hil.tasks import get_task
+
+CODEC = Codec()
+DB = load_database()
+FAST = settings(max_examples=60, deadline=None)
+CONTRACT_IDS = sorted(m.frame_id for m in DB.messages)
+EXAMPLE_LOG = Path(__file__).resolve().parents[2] / "logs" / "examples" / "cartpole-explore"
+
+
+# ---------------------------------------------------------------------------- codec
+def _raw_range(sig: Any) -> tuple[int, int]:
+    bits = sig.length
+    lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if sig.is_signed else (0, (1 << bits) - 1)
+    if sig.minimum is not None:
+        lo = max(lo, round((sig.minimum - sig.offset) / sig.scale))
+    if sig.maximum is not None:
+        hi = min(hi, round((sig.maximum - sig.offset) / sig.scale))
+    return lo, hi
+
+
+@st.composite
+def message_values(draw: st.DrawFn) -> tuple[str, dict[str, float]]:
+    """A contract message and signal values it can carry (multiplexed ones included)."""
+    message = draw(st.sampled_from(DB.messages))
+    values: dict[str, float] = {}
+    for sig in message.signals:
+        if sig.is_multiplexer:
+            ids = sorted({v for s in message.signals for v in (s.multiplexer_ids or [])})
+            values[sig.name] = draw(st.sampled_from(ids))
+    for sig in message.signals:
+        if sig.is_multiplexer or sig.name == "crc":
+            continue
+        if sig.multiplexer_ids and values.get(sig.multiplexer_signal) not in sig.multiplexer_ids:
+            continue
+        lo, hi = _raw_range(sig)
+        value = draw(st.integers(lo, hi)) * sig.scale + sig.offset
+        values[sig.name] = min(max(value, sig.minimum), sig.maximum)
+    return str(message.name), values
+
+
+@FAST
+@given(message_values())
+def test_encode_decode_encode_gives_the_same_bytes(case: tuple[str, dict[str, float]]) -> None:
+    name, values = case
+    frame = CODEC.encode(name, values)
+    decoded_name, decoded = CODEC.decode(frame)
+    assert decoded_name == name
+    again = CODEC.encode(name, decoded)
+    assert bytes(again.data) == bytes(frame.data)
+    assert again.arbitration_id == frame.arbitration_id and not again.is_extended_id
+
+
+@FAST
+@given(
+    st.sampled_from(E2E_MESSAGES),
+    st.binary(min_size=7, max_size=7),
+    st.integers(0, 63),
+)
+def test_every_single_bit_flip_is_caught_by_the_receiver(name: str, head: bytes, bit: int) -> None:
+    """Any frame with a valid crc, one bit flipped anywhere (crc byte included): BAD_CRC."""
+    data = bytearray(head + bytes([crc8_sae_j1850(head)]))
+    frame_id = CODEC.frame_id(name)
+    rx = E2EReceiver(CODEC, name)
+    good = can.Message(arbitration_id=frame_id, data=bytes(data), is_extended_id=False)
+    assert rx.check(good)[0] is not E2EStatus.BAD_CRC
+    rx.reset()
+    data[bit // 8] ^= 1 << (bit % 8)
+    bad = can.Message(arbitration_id=frame_id, data=bytes(data), is_extended_id=False)
+    status, values = rx.check(bad)
+    assert status is E2EStatus.BAD_CRC and values is None
+
+
+def test_every_one_and_two_bit_error_is_caught_and_three_bit_errors_mostly() -> None:
+    """Exhaustive over the 64 bits of a frame (the CRC is linear, so one data word stands
+    for all): all 64 single and 2016 double flips are caught; of the 41,664 triple flips 198
+    pass (0.48 %). docs/safety.md quotes these numbers."""
+    head = bytes(range(1, 8))
+    frame = head + bytes([crc8_sae_j1850(head)])
+
+    def caught(bits: tuple[int, ...]) -> bool:
+        f = bytearray(frame)
+        for b in bits:
+            f[b // 8] ^= 1 << (b % 8)
+        return crc8_sae_j1850(bytes(f[:7])) != f[7]
+
+    missed = {
+        k: sum(not caught(c) for c in itertools.combinations(range(64), k)) for k in (1, 2, 3)
+    }
+    assert missed == {1: 0, 2: 0, 3: 198}
+
+
+@FAST
+@given(
+    st.one_of(st.sampled_from(CONTRACT_IDS), st.integers(0, 0x7FF)),
+    st.binary(min_size=0, max_size=8),
+    st.booleans(),
+)
+def test_decode_of_any_frame_gives_values_or_protocol_error(
+    frame_id: int, data: bytes, extended: bool
+) -> None:
+    msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=extended)
+    try:
+        name, values = CODEC.decode(msg)
+    except ProtocolError as exc:
+        assert str(exc) and "\n" not in str(exc)
+        return
+    assert not extended and frame_id in CONTRACT_IDS and len(data) == 8
+    assert name == CODEC.name_of(frame_id) and isinstance(values, dict)
+
+
+@FAST
+@given(st.sampled_from(CONTRACT_IDS), st.binary(min_size=8, max_size=8))
+def test_decode_of_any_8_byte_payload_of_a_contract_id_never_raises_else(
+    frame_id: int, data: bytes
+) -> None:
+    """Every contract id with any 8 bytes: decoded, or (a multiplexer value the DBC does not
+    define) ProtocolError."""
+    msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+    try:
+        CODEC.decode(msg)
+    except ProtocolError:
+        assert CODEC.name_of(frame_id) == "SimControl", "only a multiplexed message may fail"
+
+
+@FAST
+@given(st.sampled_from(E2E_MESSAGES), st.binary(min_size=0, max_size=8), st.integers(0, 255))
+def test_the_receiver_classifies_any_payload(name: str, data: bytes, sync: int) -> None:
+    """Arbitrary bytes under an E2E id: a status, never an exception; OK only with a good
+    crc and the expected sync counter."""
+    rx = E2EReceiver(CODEC, name)
+    msg = can.Message(arbitration_id=CODEC.frame_id(name), data=data, is_extended_id=False)
+    status, values = rx.check(msg, expected_sync=sync)
+    if status is E2EStatus.OK:
+        assert len(data) == 8 and crc8_sae_j1850(data[:7]) == data[7]
+        assert values is not None and int(values["sync_counter"]) == sync
+    assert sum(rx.counts.values()) == 1
+
+
+# ---------------------------------------------------------------------------- log reader
+@pytest.fixture(scope="module")
+def log_lines() -> list[str]:
+    """The first 30 episodes or so of the shipped cart-pole exploration log."""
+    with gzip.open(EXAMPLE_LOG / "can.log.gz", "rt") as fh:
+        return fh.read().splitlines()[:1500]
+
+
+# Text that is one line whatever str.splitlines() thinks (no controls, no line separators).
+text_line = st.text(
+    alphabet=st.characters(blacklist_categories=("Cs", "Cc", "Zl", "Zp")), max_size=60
+)
+# Lines that look like canutils frames, with any id, any hex (or not) and any direction.
+frame_like_line = st.from_regex(
+    r"\(\d{1,10}\.\d{1,6}\) can0 [0-9A-F]{3}#[0-9A-Fa-fXR]{0,20}( [RT])?", fullmatch=True
+)
+
+
+@settings(
+    max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    st.lists(st.tuples(st.integers(0, 1400), st.one_of(text_line, frame_like_line)), max_size=12),
+    st.integers(0, 200),
+)
+def test_garbled_log_lines_are_counted_or_give_one_log_error(
+    log_lines: list[str], inserts: list[tuple[int, str]], cut: int
+) -> None:
+    """Lines inserted anywhere (any text, or lines that look like frames with any id, data or
+    length) and the file cut anywhere in its last lines: the reader gives samples with the
+    damage counted, or one LogError; never another exception."""
+    lines = list(log_lines)
+    for pos, text in sorted(inserts, reverse=True):
+        lines.insert(pos, text)
+    raw = ("\n".join(lines) + "\n").encode("utf-8")
+    raw = raw[: len(raw) - cut]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "g.log"
+        path.write_bytes(raw)
+        try:
+            samples, report = extract([path])
+        except LogError as exc:
+            assert str(exc) and "\n" not in str(exc)
+            return
+    (file_report,) = report["files"]
+    # A non-blank line that does not even open with "(timestamp)" cannot be a frame.
+    not_frames = sum(1 for _, t in inserts if t.strip() and not t.strip().startswith("("))
+    assert file_report["bad_lines"] >= not_frames
+    assert file_report["cut_off"] == (cut > 0 and raw[-1:] != b"\n")
+    assert len(samples["states"]) == report["samples"] > 0
+
+
+frames = st.builds(
+    can.Message,
+    arbitration_id=st.one_of(st.sampled_from(CONTRACT_IDS), st.integers(0, 0x7FF)),
+    data=st.binary(max_size=8),
+    is_extended_id=st.booleans(),
+    is_remote_frame=st.booleans(),
+    is_error_frame=st.booleans(),
+    timestamp=st.floats(0, 1e9),
+)
+
+
+@FAST
+@given(st.lists(frames, max_size=60), st.sampled_from(["cartpole", "p3at"]))
+def test_replay_of_arbitrary_frames_never_raises(msgs: list[can.Message], task: str) -> None:
+    cycles = replay_frames(msgs, get_task(task))
+    syncs = [
+        m
+        for m in msgs
+        if m.arbitration_id == CODEC.frame_id("Sync")
+        and not (m.is_extended_id or m.is_remote_frame or m.is_error_frame)
+        and len(m.data) == 8
+    ]
+    assert len(cycles) <= len(syncs)
