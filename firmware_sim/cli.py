@@ -51,6 +51,13 @@ def build_parser() -> argparse.ArgumentParser:
     how.add_argument("--interface", help="a python-can interface name, e.g. virtual, socketcan")
     serve.add_argument("--channel", help="the python-can channel, with --interface")
     serve.add_argument(
+        "--allow-network",
+        action="store_true",
+        help="allow an --interface that carries CAN frames over IP (udp_multicast, "
+        "socketcand) although this machine has a network besides loopback; CAN has no "
+        "authentication, so any host there could then talk to the node (docs/safety.md)",
+    )
+    serve.add_argument(
         "--mode",
         choices=("lockstep", "realtime"),
         default="lockstep",
@@ -61,6 +68,16 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--max-seconds", type=float, help="stop by itself after this many seconds (for scripts)"
     )
+    serve.add_argument(
+        "--bus-load",
+        type=float,
+        metavar="HZ",
+        help="also send HZ frames/s of unrelated traffic (ids 0x300-0x30F, outside the "
+        "contract) on the bus, as other nodes would; counted in the exit statistics",
+    )
+    from firmware_sim.faults import add_proxy_parser
+
+    add_proxy_parser(sub)
     return parser
 
 
@@ -71,8 +88,15 @@ def _serve(args: argparse.Namespace) -> int:
 
     if args.channel is not None and args.interface is None:
         raise ValueError("--channel needs --interface")
-    if args.max_seconds is not None and not args.max_seconds > 0:
-        raise ValueError(f"--max-seconds must be > 0, got {args.max_seconds}")
+    if args.max_seconds is not None and not 0 < args.max_seconds <= 1e9:
+        raise ValueError(f"--max-seconds must be in (0, 1e9], got {args.max_seconds}")
+    if args.seed is not None and args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    from hil.protocol.transport import check_transport
+
+    check_transport(args.interface, allow_network=args.allow_network)
+    if args.bus_load is not None and not 0 < args.bus_load <= 20_000:
+        raise ValueError(f"--bus-load must be in (0, 20000] frames/s, got {args.bus_load:g}")
     bus: can.BusABC
     ready: dict[str, Any] = {
         "ready": True,
@@ -103,11 +127,25 @@ def _serve(args: argparse.Namespace) -> int:
 
         signal.signal(signal.SIGINT, on_signal)
         signal.signal(signal.SIGTERM, on_signal)
+        load = None
+        if args.bus_load is not None:
+            from firmware_sim.busload import BusLoad
+
+            load = BusLoad(bus, args.bus_load)
+            ready["bus_load"] = args.bus_load
         print(json.dumps(ready), flush=True)
-        stats = node.serve(max_seconds=args.max_seconds)
+        if load is not None:
+            load.start()
+        try:
+            stats = node.serve(max_seconds=args.max_seconds)
+        finally:
+            load_stats = load.stop() if load is not None else None
     finally:
         bus.shutdown()
-    print(json.dumps({"stopped": True, "stats": asdict(stats)}), file=sys.stderr, flush=True)
+    stopped: dict[str, Any] = {"stopped": True, "stats": asdict(stats)}
+    if load_stats is not None:
+        stopped["bus_load"] = load_stats
+    print(json.dumps(stopped), file=sys.stderr, flush=True)
     return 0
 
 
@@ -119,11 +157,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             for name, text in PLANTS.items():
                 print(f"{name:16s} {text}")
             return 0
+        if args.command == "proxy":
+            from firmware_sim.faults import run_proxy
+
+            return run_proxy(args)
         return _serve(args)
-    except (ValueError, OSError) as exc:
+    except Exception as exc:
         if args.debug:
             raise
-        print(f"error: {exc}", file=sys.stderr)
+        text = " ".join(str(exc).split()) or type(exc).__name__
+        if not isinstance(exc, ValueError | OSError):
+            text = f"{type(exc).__name__}: {text} (give --debug for the traceback)"
+        print(f"error: {text}", file=sys.stderr)
         return 2
 
 

@@ -17,7 +17,12 @@ The node follows the wire contract (``hil/protocol``, DESIGN.md section 3):
 * **Heartbeat** at 10 Hz: on the wall clock in realtime, every second Sync in lockstep.
 * **SimControl** (emulator only): reset to a random exploration start (the task's
   distribution) or to a given state, set the seed, inject faults (drop a fraction of
-  answers, corrupt a byte of a fraction, delay answers, go silent), clear them.
+  answers, corrupt a byte of a fraction, delay answers, go silent), clear them, reboot the
+  node (command 7), and garble the SLCAN serial line to the host (command 8, when the node
+  sits behind :class:`firmware_sim.slcan.SlcanPtyBus`).
+* A ``Sync`` with the same counter as the previous one, less than half a period after it
+  (a duplicated frame), is ignored and counted (``repeated_syncs``): the plant does not
+  advance twice.
 """
 
 from __future__ import annotations
@@ -151,6 +156,8 @@ class NodeStats:
     dropped_injected: int = 0
     corrupted_injected: int = 0
     sim_controls: int = 0
+    reboots: int = 0
+    repeated_syncs: int = 0
     extra: dict[str, int] = field(default_factory=dict)
 
 
@@ -199,6 +206,7 @@ class NodeFirmware:
         self.injection = Injection()
         self.stats = NodeStats()
         self.last_sync: int | None = None
+        self._last_sync_time = -math.inf
         self._fresh = True  # lockstep: the next Sync samples without advancing
         self._missed = 0  # lockstep watchdog: Syncs since the last valid command
         self._last_cmd_time = time.monotonic()
@@ -280,8 +288,14 @@ class NodeFirmware:
         except ProtocolError:
             self.stats.wrong_length += 1
             return
+        now = time.monotonic()
+        counter = int(values["counter"])
+        if counter == self.last_sync and now - self._last_sync_time < 0.5 * self.period:
+            self.stats.repeated_syncs += 1  # a duplicate of the Sync just answered
+            return
+        self._last_sync_time = now
         self.stats.syncs += 1
-        self.last_sync = int(values["counter"])
+        self.last_sync = counter
         if self.mode == "lockstep":
             if self.state == NodeState.ACTIVE:
                 self._missed += 1
@@ -391,6 +405,35 @@ class NodeFirmware:
         elif cmd == 6:
             self.injection = Injection()
             self.faults &= ~FaultBits.INJECTION
+        elif cmd == 7:
+            self.reboot()
+        elif cmd == 8:
+            set_noise = getattr(self.bus, "set_line_noise", None)
+            if set_noise is None:
+                self.stats.extra["line_noise_unsupported"] = (
+                    self.stats.extra.get("line_noise_unsupported", 0) + 1
+                )
+            else:
+                set_noise(float(v["garbage_percent"]) / 100.0, int(self.rng.integers(2**32)))
+
+    def reboot(self) -> None:
+        """Restart the firmware (SimControl 7): what lives in its RAM is lost. The actuator
+        goes to zero, the alive counter starts again at 0, the last command and Sync and the
+        latched faults are forgotten, and the node passes BOOT (one Heartbeat) to READY as at
+        power-up. The plant, being physics, goes on; fault injection (the test harness's,
+        not the firmware's) stays."""
+        self.stats.reboots += 1
+        self.adapter.zero()
+        self.sender.reset()
+        self.cmd_rx.reset()
+        self.last_sync = None
+        self._last_sync_time = -math.inf
+        self._missed = 0
+        self.faults &= FaultBits.INJECTION
+        self.state = NodeState.BOOT
+        self._send_heartbeat()
+        self.state = NodeState.READY
+        self._send_heartbeat()
 
     def _reset(self, state: np.ndarray) -> None:
         self.adapter.reset(state)

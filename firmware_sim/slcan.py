@@ -27,6 +27,7 @@ import errno
 import logging
 import os
 import queue
+import random
 import select
 import threading
 import time
@@ -41,6 +42,7 @@ __all__ = [
     "BEL",
     "BITRATES",
     "CR",
+    "GARBLE_KINDS",
     "MAX_LINE_LENGTH",
     "Command",
     "Frame",
@@ -50,6 +52,7 @@ __all__ = [
     "SlcanDevice",
     "SlcanPtyBus",
     "format_frame",
+    "garble_line",
     "parse_line",
 ]
 
@@ -374,7 +377,44 @@ _STAT_KEYS = (
     "dropped_out",  # send() while the adapter's FIFO to the host was full
     "dropped_replies",  # replies lost because the FIFO to the host was full
     "errors",  # unexpected exceptions in the I/O thread (logged, the loop goes on)
+    "garbled_lines",  # frame lines garbled on purpose by set_line_noise()
 )
+
+#: How set_line_noise() garbles a frame line, one picked at random per garbled frame.
+GARBLE_KINDS = (
+    "digit",  # one data digit changed to another hex digit: parses, the crc must catch it
+    "non_hex",  # an id digit replaced by "G"
+    "truncated",  # the line cut after 3 characters
+    "odd",  # one data digit missing
+    "binary",  # one data digit replaced by the byte 0xFF (not ASCII)
+    "noise_line",  # a line of noise ("x1Z") before the frame, which itself is intact
+    "lost_cr",  # the terminator lost: the frame runs into the next line
+)
+
+
+def garble_line(line: bytes, kind: str, rng: random.Random) -> bytes:
+    """``line`` (a frame line with its CR) garbled as ``kind`` (one of GARBLE_KINDS)."""
+    body = bytearray(line[:-1])
+    data_at = 5 if body[:1] in (b"t", b"r") else 10
+    pos = rng.randrange(data_at, len(body)) if len(body) > data_at else len(body) - 1
+    if kind == "digit":
+        old = chr(body[pos])
+        body[pos] = ord(rng.choice([c for c in "0123456789ABCDEF" if c != old.upper()]))
+    elif kind == "non_hex":
+        body[1] = ord("G")
+    elif kind == "truncated":
+        del body[3:]
+    elif kind == "odd":
+        del body[pos]
+    elif kind == "binary":
+        body[pos] = 0xFF
+    elif kind == "noise_line":
+        return b"x1Z" + CR + line
+    elif kind == "lost_cr":
+        return bytes(body)
+    else:
+        raise ValueError(f"unknown garble kind {kind!r}; one of {', '.join(GARBLE_KINDS)}")
+    return bytes(body) + CR
 
 
 class SlcanPtyBus(can.BusABC):
@@ -443,6 +483,8 @@ class SlcanPtyBus(can.BusABC):
         self._tx_head_is_frame = False
         self._stop = threading.Event()
         self._closed = False
+        self._noise = 0.0
+        self._noise_rng = random.Random(0)
         self._thread: threading.Thread | None = None
         fds: list[int] = []
         try:
@@ -504,11 +546,24 @@ class SlcanPtyBus(can.BusABC):
             raise can.CanOperationError("send() on a shut-down SlcanPtyBus")
         with self._tx_lock:
             line = self.device.forward(msg)
+            if line is not None and self._noise > 0 and self._noise_rng.random() < self._noise:
+                line = garble_line(line, self._noise_rng.choice(GARBLE_KINDS), self._noise_rng)
+                self.stats["garbled_lines"] += 1
             if line is None:
                 self.stats["dropped_closed"] += 1
             elif not self._enqueue_locked(line, is_frame=True):
                 self.stats["dropped_out"] += 1
                 self.device.raise_flags(FLAG_RX_FIFO_FULL | FLAG_DATA_OVERRUN)
+
+    def set_line_noise(self, fraction: float, seed: int = 0) -> None:
+        """Garble ``fraction`` (0..1) of the frame lines sent to the host from now on, each
+        as one of GARBLE_KINDS picked by a generator seeded with ``seed``; 0 stops it.
+        Replies are never garbled. Counted in ``stats["garbled_lines"]``."""
+        if not 0.0 <= fraction <= 1.0:
+            raise ValueError(f"fraction must be in [0, 1], got {fraction}")
+        with self._tx_lock:
+            self._noise = float(fraction)
+            self._noise_rng = random.Random(seed)
 
     def shutdown(self) -> None:
         """Stop the I/O thread and close the pty. Safe to call more than once."""

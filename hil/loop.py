@@ -34,7 +34,8 @@ import queue
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping
+from array import array
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -68,6 +69,7 @@ class ExitCode(enum.IntEnum):
     BAD_INPUT = 2  # bad arguments or files; nothing moved
     FAULT = 3  # a safety check stopped the run; the stop command was sent
     NO_LINK = 4  # the bus could not be opened or never answered
+    LINK_LOST = 5  # FAULT with the bus gone (e.g. the adapter's pty): the stop command failed
     INTERRUPTED = 130  # SIGINT; the stop command was sent
     TERMINATED = 143  # SIGTERM; the stop command was sent
 
@@ -151,12 +153,21 @@ class LoopStats:
     send_errors: int = 0
     heartbeats: int = 0
     node_faults: int = 0
-    period_errors_ms: list[float] = field(default_factory=list)
-    latencies_ms: list[float] = field(default_factory=list)
+    node_reboots: int = 0  # a BOOT heartbeat or an alive counter restart from our node
+    garbage_lines: int = 0  # lines the interface could not parse (SLCAN line noise)
+    malformed_frames: int = 0  # measurement frames of the wrong length
+    out_of_order: int = 0  # measurement frames older than the last accepted one
+    read_errors: int = 0  # the bus raised on recv (the adapter gone)
+    foreign_frames: int = 0  # frames the contract does not assign to our node: not acted on
+    drained_at_start: int = 0  # frames queued before the first Sync, consumed, never used
+    # array("d"): 8 bytes a value, not a 32-byte float object and pointer (a list grew the
+    # controller by 4.6 MB an hour at 20 Hz; these arrays grow by 1.2 MB an hour).
+    period_errors_ms: array[float] = field(default_factory=lambda: array("d"))
+    latencies_ms: array[float] = field(default_factory=lambda: array("d"))
     fault_reason: str | None = None
 
 
-def _percentiles(values: list[float]) -> dict[str, float | None]:
+def _percentiles(values: Sequence[float]) -> dict[str, float | None]:
     if not values:
         return {"p50": None, "p99": None, "max": None}
     arr = np.asarray(values)
@@ -167,15 +178,48 @@ def _percentiles(values: list[float]) -> dict[str, float | None]:
     }
 
 
+def _is_line_garbage(exc: BaseException) -> bool:
+    """Whether a ``recv`` error is one unreadable line, not a lost bus: python-can's ``slcan``
+    raises ValueError / IndexError on a line it cannot parse, and CanOperationError from a
+    UnicodeDecodeError on a line that is not ASCII."""
+    if isinstance(exc, (ValueError, IndexError)):
+        return True
+    return isinstance(exc, can.CanError) and isinstance(exc.__cause__, UnicodeDecodeError)
+
+
+def _drop_bad_line(bus: can.BusABC) -> None:
+    """python-can 4.6.1's ``slcan`` keeps a line that does not decode as text in its line
+    buffer and fails again on every later read: drop that line (up to its terminator),
+    keeping what was read after it."""
+    buf = getattr(bus, "_buffer", None)
+    if isinstance(buf, bytearray):
+        ends = [i for i in (buf.find(b"\r"), buf.find(b"\x07")) if i >= 0]
+        del buf[: min(ends) + 1 if ends else len(buf)]
+
+
+# The channel of the error frames _QueueListener makes from recv errors (real error frames
+# from the bus carry the bus's channel): data b"garbage" for an unreadable line.
+_READ_ERROR = "hil.loop: recv error"
+_GARBAGE = b"garbage"
+
+
 class _QueueListener(can.Listener):
-    def __init__(self, q: queue.SimpleQueue[can.Message]) -> None:
+    def __init__(self, q: queue.SimpleQueue[can.Message], bus: can.BusABC | None = None) -> None:
         self.q = q
+        self.bus = bus
 
     def on_message_received(self, msg: can.Message) -> None:
         self.q.put(msg)
 
     def on_error(self, exc: Exception) -> None:
-        self.q.put(can.Message(is_error_frame=True, data=str(exc).encode()[:8]))
+        if _is_line_garbage(exc):
+            if self.bus is not None:
+                _drop_bad_line(self.bus)  # in the notifier's thread, the one that reads
+            self.q.put(can.Message(is_error_frame=True, channel=_READ_ERROR, data=_GARBAGE))
+            return
+        data = str(exc).encode()[:8]
+        self.q.put(can.Message(is_error_frame=True, channel=_READ_ERROR, data=data))
+        time.sleep(0.005)  # a bus that is gone raises at once: do not spin
 
 
 class Controller:
@@ -212,6 +256,7 @@ class Controller:
         self.state = LoopState.INACTIVE
         self.stats = LoopStats()
         self.exit_code = ExitCode.OK
+        self.stop_sent = False  # whether the final stop command went out
         self.counter = 0
         self.last_command: dict[str, float] = self._zero_command()
         self.outcome: dict[str, Any] = {}
@@ -276,25 +321,50 @@ class Controller:
         )
         return self._send(msg)
 
-    def send_stop(self) -> None:
-        """The stop command: zero actuator, enable = 0."""
-        self._send_command(self._zero_command(), False, (self.counter - 1) & 0xFF)
+    def send_stop(self) -> bool:
+        """The stop command: zero actuator, enable = 0. False when it could not be sent."""
+        return self._send_command(self._zero_command(), False, (self.counter - 1) & 0xFF)
 
     def _take(self, msg: can.Message) -> None:
-        """Handle a frame that is not the answer we wait for."""
+        """Handle a frame that is not the answer we wait for. The contract assigns our node
+        two ids the controller acts on: its measurement frame (handled in ``_read``) and its
+        ``Heartbeat`` (node_id = ours). Everything else (the other task's frames, other
+        nodes' heartbeats, ``SimControl``, commands, ids outside the contract, extended or
+        remote frames) is counted in ``foreign_frames`` and never reaches the filter, the
+        policy or the safety state."""
         if msg.is_error_frame:
             return
-        if msg.arbitration_id == self.hb_id and not msg.is_extended_id:
-            try:
-                _, hb = self.codec.decode(msg)
-            except ProtocolError:
-                return
-            if int(hb["node_id"]) != NODE_IDS[self.task.name]:
-                return  # another node's heartbeat: not ours to act on
-            self.stats.heartbeats += 1
-            if int(hb["state"]) == NodeState.FAULT and self.state is LoopState.ACTIVE:
-                self.stats.node_faults += 1
-                self._fault(f"node reports FAULT (faults=0x{int(hb['faults']):04x})")
+        if msg.arbitration_id != self.hb_id or msg.is_extended_id or msg.is_remote_frame:
+            self.stats.foreign_frames += 1
+            return
+        try:
+            _, hb = self.codec.decode(msg)
+        except ProtocolError:
+            self.stats.foreign_frames += 1
+            return
+        if int(hb["node_id"]) != NODE_IDS[self.task.name]:
+            self.stats.foreign_frames += 1
+            return  # another node's heartbeat: not ours to act on
+        self.stats.heartbeats += 1
+        if int(hb["state"]) == NodeState.BOOT and self.rx.last_alive is not None:
+            self._node_rebooted("its Heartbeat says BOOT")
+        if int(hb["state"]) == NodeState.FAULT and self.state is LoopState.ACTIVE:
+            self.stats.node_faults += 1
+            self._fault(f"node reports FAULT (faults=0x{int(hb['faults']):04x})")
+
+    def _node_rebooted(self, how: str) -> None:
+        """A node that restarted lost its state (latched faults, the command, on real
+        hardware its encoder reference): FAULT, and stay stopped."""
+        if self.state is not LoopState.FAULT:
+            self.stats.node_reboots += 1
+        self._fault(f"node rebooted: {how}")
+
+    def _garbage(self, exc: BaseException) -> None:
+        """One unreadable line: counted like a bad crc (it was most likely a frame)."""
+        self.stats.garbage_lines += 1
+        self._errors.append(1)
+        if isinstance(exc.__cause__, UnicodeDecodeError):
+            _drop_bad_line(self.bus)
 
     def _read(self, sync: int, deadline_ns: int) -> dict[str, float] | None:
         """Wait until ``deadline_ns`` for the frame answering Sync ``sync``."""
@@ -305,7 +375,11 @@ class Controller:
             if self.config.reader == "direct":
                 try:
                     got = self.bus.recv(timeout=left)
-                except (can.CanError, OSError, ValueError) as exc:
+                except (can.CanError, OSError, ValueError, IndexError) as exc:
+                    if _is_line_garbage(exc):
+                        self._garbage(exc)
+                        continue
+                    self.stats.read_errors += 1
                     self._fault(f"cannot read from the bus: {exc}")
                     return None
                 if got is None:
@@ -318,12 +392,30 @@ class Controller:
                     return None
             if self.recorder is not None and not msg.is_error_frame:
                 self.recorder.can_frame(msg, rx=True)
+            if msg.is_error_frame and msg.channel == _READ_ERROR:
+                if bytes(msg.data) == _GARBAGE:
+                    self._garbage(ValueError("unreadable line"))
+                    continue
+                self.stats.read_errors += 1
+                self._fault(f"cannot read from the bus: {bytes(msg.data)!r}")
+                return None
             if msg.arbitration_id != self.meas_id or msg.is_extended_id or msg.is_error_frame:
                 self._take(msg)
                 continue
+            last_alive, lost = self.rx.last_alive, self.rx.lost
             status, values = self.rx.check(msg, expected_sync=sync)
             if status is E2EStatus.OK and values is not None:
+                if self.rx.lost - lost > self.config.max_missing:
+                    # More frames skipped than the loop lets pass without a fault: the
+                    # sender's counter restarted (a reboot), this is not the same run.
+                    self._node_rebooted(
+                        f"alive counter {last_alive} -> {int(values['alive_counter'])}"
+                    )
+                    return None
                 return values
+            if status is E2EStatus.WRONG_SYNC and last_alive is not None and len(msg.data) == 8:
+                if 0 < (last_alive - msg.data[6]) & 0xFF < 128:
+                    self.stats.out_of_order += 1  # older than the frame already accepted
             if status is E2EStatus.BAD_CRC:
                 self.stats.crc_errors += 1
                 self._errors.append(1)
@@ -332,6 +424,9 @@ class Controller:
                 self._errors.append(1)
             elif status is E2EStatus.REPEATED:
                 self.stats.repeated += 1
+            elif status is E2EStatus.WRONG_LENGTH:
+                self.stats.malformed_frames += 1
+                self._errors.append(1)
 
     # ------------------------------------------------------------------ the loop
     def _safe(self, state: np.ndarray) -> str | None:
@@ -452,7 +547,7 @@ class Controller:
         if cfg.reader not in ("direct", "thread"):
             raise ValueError(f"reader must be 'direct' or 'thread', got {cfg.reader!r}")
         notifier = (
-            can.Notifier(self.bus, [_QueueListener(self._queue)], timeout=0.005)
+            can.Notifier(self.bus, [_QueueListener(self._queue, self.bus)], timeout=0.005)
             if cfg.reader == "thread"
             else None
         )
@@ -461,6 +556,7 @@ class Controller:
         gc.collect()
         gc.freeze()  # start-up objects out of the collector's way for the whole run
         try:
+            self.stats.drained_at_start = self._drain_queued()
             start = time.monotonic_ns()
             self._t0 = start / 1e9
             self._last_status = start
@@ -519,11 +615,44 @@ class Controller:
         finally:
             if self.state is not LoopState.FAULT:
                 self.state = LoopState.STOPPED
-            self.send_stop()
+            self.stop_sent = self.send_stop()
+            if not self.stop_sent and self.state is LoopState.FAULT:
+                # The bus itself is gone: only the node's own watchdog can stop the actuator.
+                self.exit_code = ExitCode.LINK_LOST
+                self.log("the stop command could not be sent: the bus is gone")
             if notifier is not None:
                 notifier.stop(timeout=1.0)
             gc.unfreeze()
         return self.summary()
+
+    def _drain_queued(self, limit_s: float = 1.0) -> int:
+        """Before the first Sync, consume the frames queued since the bus was opened: on a
+        busy bus (2,000 frames/s) the 0.1-0.3 s of start-up leave hundreds, and python-can's
+        slcan reader (about 0.1 ms a frame) would make the first cycles' answers late until
+        it caught up (FAULT after 3). They are recorded and heartbeats checked, as in any
+        cycle; none is used as a measurement. Bounded by ``limit_s``; a read error is left
+        to the first cycle."""
+        end = time.monotonic_ns() + int(limit_s * 1e9)
+        n = 0
+        while time.monotonic_ns() < end:
+            if self.config.reader == "direct":
+                try:
+                    msg = self.bus.recv(timeout=0.002)
+                except (can.CanError, OSError, ValueError, IndexError):
+                    return n
+            else:
+                try:
+                    msg = self._queue.get(timeout=0.002)
+                except queue.Empty:
+                    return n
+            if msg is None or msg.is_error_frame:
+                return n
+            n += 1
+            if self.recorder is not None:
+                self.recorder.can_frame(msg, rx=True)
+            if msg.arbitration_id != self.meas_id:
+                self._take(msg)
+        return n
 
     @staticmethod
     def _sleep_until(target_ns: int) -> None:
@@ -573,8 +702,17 @@ class Controller:
             "lost_frames": self.rx.lost,
             "stale_cycles": s.missing,
             "e_stops": s.e_stops,
+            "stop_sent": self.stop_sent,
             "send_errors": s.send_errors,
             "heartbeats": s.heartbeats,
+            "foreign_frames": s.foreign_frames,
+            "drained_at_start": s.drained_at_start,
+            "node_faults": s.node_faults,
+            "node_reboots": s.node_reboots,
+            "garbage_lines": s.garbage_lines,
+            "malformed_frames": s.malformed_frames,
+            "out_of_order_frames": s.out_of_order,
+            "read_errors": s.read_errors,
             "outcome": dict(self.outcome),
         }
 
