@@ -54,9 +54,21 @@ class ServeProcess:
         self._stopped: tuple[int, dict[str, Any]] | None = None
 
     @classmethod
-    def slcan(cls, plant: str, *, mode: str = "lockstep", seed: int = 0, **kw: Any) -> ServeProcess:
-        """The usual case: one node behind an emulated SLCAN adapter on a pty."""
-        return cls(["--plant", plant, "--slcan-pty", "--mode", mode, "--seed", str(seed)], **kw)
+    def slcan(
+        cls,
+        plant: str,
+        *,
+        mode: str = "lockstep",
+        seed: int = 0,
+        bus_load: float | None = None,
+        **kw: Any,
+    ) -> ServeProcess:
+        """The usual case: one node behind an emulated SLCAN adapter on a pty; ``bus_load``
+        adds that many frames/s of unrelated traffic (``--bus-load``)."""
+        args = ["--plant", plant, "--slcan-pty", "--mode", mode, "--seed", str(seed)]
+        if bus_load is not None:
+            args += ["--bus-load", f"{bus_load:g}"]
+        return cls(args, **kw)
 
     @property
     def channel(self) -> str:

@@ -15,9 +15,10 @@ A run writes one folder (default ``logs/<YYYYmmdd-HHMMSS>-<task>/``)::
 Crash safety (docs/recording.md has the measurements): the CAN log is flushed to the operating
 system at the end of every :meth:`RunRecorder.cycle`, so a ``kill -9`` loses at most the cycle
 in progress, and a half-written last line is reported by :func:`read_can_log` rather than
-misread. The rrd gets the cycles in batches of ``rrd_batch`` (20) through rerun's background
-batcher (0.2 s tick): a ``kill -9`` loses up to about ``rrd_batch`` cycles plus the tick (2 to
-20 cycles measured at 20 Hz) and leaves the file without its footer, which
+misread. The rrd gets the cycles in batches of ``rrd_batch`` (200, 10 s at 20 Hz) through
+rerun's background batcher (0.2 s tick): a ``kill -9`` loses up to about ``rrd_batch`` cycles
+plus the tick, which ``hil replay`` rebuilds from the CAN log, and leaves the file without its
+footer, which
 ``RrdReader(...).stream()`` still reads (``rerun rrd verify`` then fails: no footer).
 
 ``python -m hil.recording bench`` measures the cost of :meth:`RunRecorder.cycle`.
@@ -262,11 +263,14 @@ class RunRecorder:
         The goal line ``y = goal_y`` under ``/world/goal``; by default the P3-AT task's.
     rrd_batch : int, optional
         Cycles buffered before they go to rerun as columns (``send_columns``, one call per
-        entity); default 20 (1 s at 20 Hz). A ``send_columns`` call costs about 0.2 ms
-        whatever its length, so batching makes :meth:`cycle` cheap on average (every 20th
-        call pays 1-3 ms); 1 costs over 1 ms per cycle and makes the file 14 times larger.
-        The price: a ``kill -9`` loses up to ``rrd_batch`` cycles more of the rrd (the CAN
-        log is unaffected). :meth:`flush_rrd` sends the buffer early.
+        entity); default 200 (10 s at 20 Hz). A ``send_columns`` call costs about 0.2 ms
+        whatever its length, so batching makes :meth:`cycle` cheap on average (every 200th
+        call pays a few ms); 1 costs over 1 ms per cycle and makes the file 40 times larger.
+        rerun-sdk 0.41 also keeps memory per chunk sent (about 0.4 kB per entity and send,
+        for the life of the stream): over an hour at 20 Hz the process grows by about 15 MB
+        at 20 and 2.6 MB at 200 (docs/recording.md). The price: a ``kill -9`` loses up to
+        ``rrd_batch`` cycles more of the rrd (the CAN log is unaffected, and ``hil replay``
+        rebuilds the rrd from it). :meth:`flush_rrd` sends the buffer early.
     rrd_flush_tick : float or None, optional
         Seconds between the rerun batcher's flushes to the file (rerun's default, 0.2 s, or
         ``RERUN_FLUSH_TICK_SECS`` when None).
@@ -300,7 +304,7 @@ class RunRecorder:
         pairs: Mapping[str, str] | None = None,
         path_xy: tuple[str, str] | None = None,
         goal_y: float | None = None,
-        rrd_batch: int = 20,
+        rrd_batch: int = 200,
         rrd_flush_tick: float | None = None,
         fsync_interval: float | None = None,
         start_unix: float | None = None,
@@ -796,13 +800,27 @@ def read_can_log(path: str | os.PathLike[str]) -> tuple[list[can.Message], dict[
 
 
 def _bench(
-    n: int = 2000, *, rrd_batch: int = 20, fsync_interval: float | None = None
+    n: int = 2000, *, rrd_batch: int = 200, fsync_interval: float | None = None
 ) -> dict[str, Any]:
     """Microseconds per ``cycle()`` (median, mean, p99, max) for cartpole: 4 state values,
     2 measured signals and the action, with the 3 frames of a cycle recorded before it (their
-    ``can_frame`` calls are timed apart). The run goes to a temporary folder, removed after."""
+    ``can_frame`` calls are timed apart), and the process's resident memory (VmRSS) after
+    warm-up and before close: rerun keeps memory per chunk sent, so its growth depends on
+    ``rrd_batch`` (``--cycles 72000`` is one hour at 20 Hz). The run goes to a temporary
+    folder, removed after."""
     import shutil
     import statistics
+    from array import array
+
+    def rss_mb() -> float | None:
+        try:
+            with open("/proc/self/status", encoding="ascii") as fh:
+                for line in fh:
+                    if line.startswith("VmRSS:"):
+                        return int(line.split()[1]) / 1024
+        except OSError:
+            pass
+        return None
 
     root = Path(tempfile.mkdtemp(prefix="crpi-hil-bench-"))
     try:
@@ -817,11 +835,13 @@ def _bench(
         t = time.perf_counter()
         rec.warm_up()
         warm_up_s = time.perf_counter() - t
+        rss_start = rss_mb()
         sync = can.Message(arbitration_id=0x080, data=[0], is_extended_id=False)
         enc = can.Message(arbitration_id=0x180, data=bytes(8), is_extended_id=False)
         cmd = can.Message(arbitration_id=0x200, data=bytes(8), is_extended_id=False)
-        frame_us: list[float] = []
-        cycle_us: list[float] = []
+        # Preallocated, so the timings themselves do not add to the RSS growth measured.
+        frame_us = array("d", bytes(8 * n))
+        cycle_us = array("d", bytes(8 * n))
         for i in range(n):
             a = time.perf_counter()
             rec.can_frame(sync, rx=False)
@@ -832,9 +852,10 @@ def _bench(
             measured = {"cart_position": 0.01 * i, "pole_angle": 0.02}
             rec.cycle(i, i * 0.05, (0.01 * i, 0.1, 0.02, 0.3), measured, i % 3)
             c = time.perf_counter()
-            frame_us.append((b - a) * 1e6)
-            cycle_us.append((c - b) * 1e6)
+            frame_us[i] = (b - a) * 1e6
+            cycle_us[i] = (c - b) * 1e6
             time.sleep(0.001)
+        rss_end = rss_mb()
         t = time.perf_counter()
         rec.close({"bench_cycles": n})
         close_s = time.perf_counter() - t
@@ -842,7 +863,7 @@ def _bench(
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
-    def q(xs: list[float], p: float) -> float:
+    def q(xs: Sequence[float], p: float) -> float:
         return sorted(xs)[min(len(xs) - 1, int(p * len(xs)))]
 
     return {
@@ -862,6 +883,10 @@ def _bench(
         "warm_up_s": round(warm_up_s, 4),
         "close_s": round(close_s, 4),
         "rrd_bytes_per_cycle": round(rrd_bytes / n, 1),
+        "rss_mb_after_warm_up": None if rss_start is None else round(rss_start, 1),
+        "rss_growth_mb": (
+            None if rss_start is None or rss_end is None else round(rss_end - rss_start, 2)
+        ),
     }
 
 
@@ -872,7 +897,7 @@ if __name__ == "__main__":  # pragma: no cover - a measurement, not a test
     sub = parser.add_subparsers(dest="command", required=True)
     bench = sub.add_parser("bench", help="measure the cost of RunRecorder.cycle()")
     bench.add_argument("--cycles", type=int, default=2000)
-    bench.add_argument("--rrd-batch", type=int, default=20)
+    bench.add_argument("--rrd-batch", type=int, default=200)
     bench.add_argument("--fsync-interval", type=float, default=None)
     args = parser.parse_args()
     result = _bench(args.cycles, rrd_batch=args.rrd_batch, fsync_interval=args.fsync_interval)

@@ -2,7 +2,9 @@
 
 Exit codes (:class:`hil.loop.ExitCode`): 0 the run ended as asked; 2 bad input (nothing
 moved); 3 a safety check stopped the run (the stop command was sent); 4 the bus could not be
-opened; 130 SIGINT and 143 SIGTERM (the stop command was sent in both cases).
+opened; 5 a FAULT with the bus gone during the run (e.g. the emulator and its pty died), so the
+stop command could not be sent; 130 SIGINT and 143 SIGTERM (the stop command was sent in both
+cases).
 """
 
 from __future__ import annotations
@@ -80,6 +82,7 @@ def execute(
     log: Any = None,
     signals: bool = True,
     episodes: Any = None,
+    recorder_options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """One recorded controller run: open the recording and the bus, warm up, run the loop,
     close everything. Returns the summary (with ``record``, the run folder, when recorded);
@@ -97,6 +100,7 @@ def execute(
             list(estimator.state_names),
             MEASURED_SIGNALS[task.name],
             metadata={"mode": config.mode, "period": config.period, **(metadata or {})},
+            **(recorder_options or {}),  # e.g. rrd_batch (benchmarks.soak)
         )
         recorder.warm_up()
     try:
@@ -126,10 +130,26 @@ def execute(
             recorder.close({"error": f"{type(exc).__name__}: {exc}", "exit_code": None})
         raise
     finally:
-        bus.shutdown()
+        close_bus(bus, log)
     if recorder is not None:
         summary["record"] = str(recorder.close(summary))
     return summary
+
+
+def close_bus(bus: Any, log: Any = None) -> None:
+    """``bus.shutdown()``; a bus already gone (the adapter's pty closed by a dead emulator:
+    python-can's slcan writes ``C`` on shutdown and fails) is reported, never raised, so the
+    run still writes its summary and exits with its code."""
+    import can
+
+    try:
+        bus.shutdown()
+    except (can.CanError, OSError) as exc:
+        text = f"hil run: the bus did not close cleanly: {exc}"
+        if log is not None:
+            log(text)
+        else:
+            print(text, file=sys.stderr, flush=True)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -182,7 +202,7 @@ def add_parser(sub: Any) -> None:
         description="Run the 20 Hz controller: Sync, read the node's frame, Kalman filter, "
         "policy, command. Records the CAN traffic, a rerun recording and summary.json. "
         "Exit codes: 0 done, 2 bad input, 3 fault (stop command sent), 4 no bus, "
-        "130 SIGINT, 143 SIGTERM.",
+        "5 fault with the bus lost (stop command not sent), 130 SIGINT, 143 SIGTERM.",
     )
     p.add_argument("--task", required=True, choices=("cartpole", "p3at"))
     p.add_argument("--policy", required=True, type=Path, metavar="POLICY.npz")

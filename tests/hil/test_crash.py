@@ -1,0 +1,410 @@
+"""Crash safety with real processes (issue 7): ``kill -9`` of ``hil run`` in mid-run, the
+emulator killed under a running controller, and writers of ``summary.json`` and policy files
+killed in mid-write. Everything runs over the SLCAN pty of ``firmware-sim serve``."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from firmware_sim.process import ServeProcess
+from hil.loop import ExitCode
+from hil.policies import shipped_policy_path
+from hil.protocol import Codec
+from hil.recording import read_can_log
+
+CODEC = Codec()
+SYNC_ID = CODEC.frame_id("Sync")
+SYNC_PREFIX = f" {SYNC_ID:03X}#".encode()
+
+
+def hil_run(task: str, channel: str, mode: str, out: Path, *extra: str) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "hil.cli",
+        "run",
+        "--task",
+        task,
+        "--policy",
+        str(shipped_policy_path(task)),
+        "--interface",
+        "slcan",
+        "--channel",
+        channel,
+        "--mode",
+        mode,
+        "--record",
+        str(out),
+        *extra,
+    ]
+
+
+def wait_for_syncs(log: Path, n: int, proc: subprocess.Popen[str], timeout: float = 90) -> int:
+    """Poll the run's CAN log until it holds ``n`` Sync frames (the run is under way)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            _, err = proc.communicate()
+            pytest.fail(f"hil run ended early ({proc.returncode}): {err}")
+        if log.exists():
+            found = log.read_bytes().count(SYNC_PREFIX)
+            if found >= n:
+                return found
+        time.sleep(0.05)
+    pytest.fail(f"{log} did not reach {n} Sync frames in {timeout} s")
+
+
+def rrd_rows(path: Path, entity: str) -> int:
+    from rerun.chunk import RrdReader
+
+    rows = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # RerunWarning: no footer, as expected after a kill
+        reader = RrdReader(path)
+        for store in reader.recordings():
+            for chunk in reader.stream(store=store):
+                if chunk.entity_path == entity and not chunk.is_static:
+                    rows += chunk.num_rows
+    return rows
+
+
+@pytest.fixture
+def env(cli_env: dict[str, str]) -> dict[str, str]:
+    return {**cli_env, "CI": "true"}
+
+
+# ---------------------------------------------------------------- kill -9 of the controller
+def kill_hil_run(
+    out: Path, task: str, mode: str, kill_after: int, env: dict[str, str]
+) -> tuple[int, int]:
+    """``hil run`` recording into ``out``, SIGKILLed once its log holds ``kill_after``
+    Syncs. Returns (its return code, the Syncs the node received)."""
+    with ServeProcess.slcan(task, mode=mode, env=env) as node:
+        proc = subprocess.Popen(
+            hil_run(task, node.channel, mode, out),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        try:
+            wait_for_syncs(out / "can.log", kill_after, proc)
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+        time.sleep(0.3)  # the node takes the last Sync off the pty
+        _, node_stats = node.stop()
+    return proc.returncode, node_stats["stats"]["syncs"]
+
+
+@pytest.fixture(scope="module")
+def killed_cartpole(
+    tmp_path_factory: pytest.TempPathFactory, cli_env: dict[str, str]
+) -> tuple[Path, int, int]:
+    """One cart-pole lockstep run killed after 300 cycles (shared by two tests)."""
+    out = tmp_path_factory.mktemp("killed") / "run"
+    code, sent = kill_hil_run(out, "cartpole", "lockstep", 300, {**cli_env, "CI": "true"})
+    return out, code, sent
+
+
+@pytest.mark.parametrize(
+    ("task", "mode", "kill_after"),
+    [("cartpole", "lockstep", 300), pytest.param("p3at", "realtime", 40, marks=pytest.mark.slow)],
+)
+def test_kill_9_of_hil_run_leaves_a_log_to_within_one_cycle(
+    tmp_path: Path,
+    env: dict[str, str],
+    request: pytest.FixtureRequest,
+    task: str,
+    mode: str,
+    kill_after: int,
+) -> None:
+    if task == "cartpole":
+        out, returncode, sent = request.getfixturevalue("killed_cartpole")
+    else:
+        out = tmp_path / "run"
+        returncode, sent = kill_hil_run(out, task, mode, kill_after, env)
+    log = out / "can.log"
+    assert returncode == -signal.SIGKILL
+    # every cycle the controller began reached the node: ``sent`` Syncs
+
+    frames, report = read_can_log(log)
+    syncs = [m for m in frames if m.arbitration_id == SYNC_ID]
+    # The recorder flushes at the end of each cycle: at most the cycle in progress is lost.
+    assert sent - 1 <= len(syncs) <= sent, (sent, len(syncs), report)
+    assert len(syncs) >= kill_after and report["bad_lines"] == 0
+
+    from hil.logs import load_cycles
+
+    _, cycles, _ = load_cycles(log)
+    assert len(cycles) == len(syncs)
+    last = cycles[-1]  # the last cycle in the log is whole: measured and commanded
+    assert last.measured is not None and last.command is not None, last
+
+    assert not (out / "summary.json").exists()
+    assert json.loads((out / "run.json").read_text())["closed"] is False
+    entity = f"/{task}/state/{'x' if task == 'cartpole' else 'y'}"
+    rrd = rrd_rows(out / "run.rrd", entity)
+    # The rrd lags: batches of 20 cycles plus rerun's 0.2 s flush tick.
+    assert rrd <= len(syncs)
+    print(
+        f"{task} {mode}: node saw {sent} Syncs, the log holds {len(syncs)} "
+        f"(cut_off {report['cut_off']}), the rrd {rrd} rows of {entity}"
+    )
+
+
+def crpi_train(
+    paths: list[Path], out: Path, env: dict[str, str]
+) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "crpi.cli",
+            "train",
+            "--from-logs",
+            *map(str, paths),
+            "--out",
+            str(out),
+            "--n-subset",
+            "60",
+            "--n-features",
+            "10",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+
+
+def test_crpi_train_accepts_a_killed_run_and_reports_the_cut(
+    tmp_path: Path, env: dict[str, str], killed_cartpole: tuple[Path, int, int]
+) -> None:
+    out = killed_cartpole[0]
+    log = out / "can.log"
+    _, report = read_can_log(log)
+    n_syncs = log.read_bytes().count(SYNC_PREFIX)
+
+    # The killed run itself.
+    done = crpi_train([out], tmp_path / "policy.npz", env)
+    assert done.returncode == 0, done.stderr
+    logs = json.loads(done.stdout.strip().splitlines()[-1])["logs"]
+    assert logs["cycles"] == n_syncs and logs["samples"] > 0
+    assert logs["cut_files"] == ([str(log)] if report["cut_off"] else [])
+
+    # The same log cut inside its last line, as a kill during a write of more than one
+    # buffer (or a crash of the machine) leaves it.
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    shutil.copy(out / "run.json", cut / "run.json")
+    raw = log.read_bytes()
+    last_line = raw.rstrip(b"\n").rfind(b"\n") + 1
+    (cut / "can.log").write_bytes(raw[: last_line + 12])
+    done = crpi_train([cut], tmp_path / "policy-cut.npz", env)
+    assert done.returncode == 0, done.stderr
+    logs = json.loads(done.stdout.strip().splitlines()[-1])["logs"]
+    assert logs["cut_files"] == [str(cut / "can.log")]
+    assert "cut_files" in done.stderr  # the warning line
+    assert logs["cycles"] in (n_syncs - 1, n_syncs)  # the half line is dropped, not misread
+
+
+# ---------------------------------------------------------------- the emulator dies
+@pytest.mark.parametrize(
+    ("task", "mode"),
+    [pytest.param("cartpole", "lockstep", marks=pytest.mark.slow), ("p3at", "realtime")],
+)
+def test_emulator_killed_mid_run_faults_and_exits_link_lost(
+    tmp_path: Path, env: dict[str, str], task: str, mode: str
+) -> None:
+    out = tmp_path / "run"
+    node = ServeProcess.slcan(task, mode=mode, env=env)
+    try:
+        proc = subprocess.Popen(
+            hil_run(task, node.channel, mode, out, "--duration", "600"),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        try:
+            wait_for_syncs(out / "can.log", 40, proc)
+            t_kill = time.time()
+            os.kill(node.proc.pid, signal.SIGKILL)
+            stdout, stderr = proc.communicate(timeout=60)
+            t_exit = time.time()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    finally:
+        node.proc.kill()
+        node.proc.communicate()
+    assert proc.returncode == ExitCode.LINK_LOST, stderr
+    assert "Traceback" not in stderr and "FAULT:" in stderr, stderr
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk == {k: v for k, v in summary.items() if k != "record"}
+    assert summary["state"] == "fault" and summary["exit_code"] == ExitCode.LINK_LOST
+    assert "bus" in summary["fault_reason"] and summary["stop_sent"] is False
+    assert json.loads((out / "run.json").read_text())["closed"] is True
+
+    frames, report = read_can_log(out / "can.log")
+    syncs = [m for m in frames if m.arbitration_id == SYNC_ID]
+    # Cycles whose Sync could not go out are not in the log: the FAULT came within 2 cycles
+    # (a read error at once; a send error on the third failed send in a row).
+    failed = summary["cycles"] - len(syncs)
+    assert 0 <= failed <= 2, (summary["cycles"], len(syncs))
+    assert sum(1 for m in syncs if m.timestamp > t_kill) <= 1
+    assert report["bad_lines"] == 0 and not report["cut_off"]
+    print(
+        f"{task} {mode}: FAULT '{summary['fault_reason']}' after {failed} failed cycles, "
+        f"exit {proc.returncode} {t_exit - t_kill:.2f} s after the kill"
+    )
+
+
+# ---------------------------------------------------------------- atomic writes
+WRITER = r"""
+import sys, time
+import numpy as np
+from crpi import load_policy
+from hil.recording import write_json_atomic
+
+folder, policy_path = sys.argv[1], sys.argv[2]
+policy = load_policy(policy_path)
+rng = np.random.default_rng(int(sys.argv[3]))
+print("ready", flush=True)
+base = int(sys.argv[3]) * 1_000_000  # generations rise across the killed children
+for gen in range(base, base + 100_000):  # bounded; the parent kills it long before
+    summary = {"generation": gen, "values": rng.random(60_000), "end": "complete"}
+    write_json_atomic(f"{folder}/summary.json", summary)
+    print("summary", gen, flush=True)
+    policy.training = {**(policy.training or {}), "generation": gen}
+    policy.save(f"{folder}/policy.npz")
+    print("policy", gen, flush=True)
+"""
+
+
+def _kill_writer_once(folder: Path, seed: int, env: dict[str, str]) -> dict[str, int]:
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            WRITER,
+            str(folder),
+            str(shipped_policy_path("cartpole")),
+            str(seed),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    assert proc.stdout is not None
+    try:
+        line = proc.stdout.readline()
+        assert line.strip() == "ready", proc.stderr.read() if proc.stderr else line
+        time.sleep(random.Random(seed).uniform(0.0, 0.6))
+        os.kill(proc.pid, signal.SIGKILL)
+        printed, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    last: dict[str, int] = {}
+    for entry in printed.split("\n"):
+        kind, _, gen = entry.partition(" ")
+        if gen:
+            last[kind] = int(gen)
+    return last
+
+
+def _allowed(kind: str, base: int, before: dict[str, int], last: dict[str, int]) -> set[int]:
+    """The generations the file may hold: the last write the child reported done, or the
+    one after it (done, killed before it said so); with none reported, the old file or the
+    child's first write."""
+    if kind in last:
+        return {last[kind], last[kind] + 1}
+    return {before[kind], base} if kind in before else {base}
+
+
+def check_written(folder: Path, base: int, before: dict[str, int], last: dict[str, int]) -> None:
+    """Each target is absent (never written), or old, or new and complete."""
+    from crpi import load_policy
+
+    summary = folder / "summary.json"
+    if summary.exists():
+        data = json.loads(summary.read_text())  # complete JSON, or this raises
+        assert data["end"] == "complete" and len(data["values"]) == 60_000
+        assert data["generation"] in _allowed("summary", base, before, last)
+    else:
+        assert "summary" not in last and "summary" not in before
+    policy = folder / "policy.npz"
+    if policy.exists():
+        gen = load_policy(policy).training["generation"]  # loadable, or PolicyFileError
+        assert gen in _allowed("policy", base, before, last)
+    else:
+        assert "policy" not in last and "policy" not in before
+    # Leftover temporaries (a kill between mkstemp and rename) are hidden and never named
+    # like an output: no reader that looks for *.json or *.npz picks one up.
+    for p in folder.iterdir():
+        if p.name not in ("summary.json", "policy.npz"):
+            assert p.name.startswith(".") and p.name.endswith(".tmp"), p.name
+    assert sorted(p.name for p in folder.glob("*.json")) in ([], ["summary.json"])
+    assert sorted(p.name for p in folder.glob("*.npz")) in ([], ["policy.npz"])
+
+
+def on_disk(folder: Path) -> dict[str, int]:
+    from crpi import load_policy
+
+    out = {}
+    if (folder / "summary.json").exists():
+        out["summary"] = json.loads((folder / "summary.json").read_text())["generation"]
+    if (folder / "policy.npz").exists():
+        out["policy"] = load_policy(folder / "policy.npz").training["generation"]
+    return out
+
+
+def _kill_writers(tmp_path: Path, env: dict[str, str], n: int) -> dict[str, Any]:
+    folder = tmp_path / "out"
+    folder.mkdir()
+    done: dict[str, int] = {}
+    temps = mid_write = 0
+    for i in range(n):
+        last = _kill_writer_once(folder, i, env)
+        check_written(folder, i * 1_000_000, done, last)
+        done = on_disk(folder)
+        now = sum(1 for p in folder.iterdir() if p.name.endswith(".tmp"))
+        mid_write += now > temps  # this kill left a temporary: it landed inside a write
+        temps = now
+    return {"kills": n, "mid_write": mid_write, "last": done, "leftover_temporaries": temps}
+
+
+def test_writers_killed_mid_write_leave_old_or_complete_files(
+    tmp_path: Path, env: dict[str, str]
+) -> None:
+    print(_kill_writers(tmp_path, env, 3))
+
+
+@pytest.mark.slow
+def test_writers_killed_mid_write_leave_old_or_complete_files_many_times(
+    tmp_path: Path, env: dict[str, str]
+) -> None:
+    result = _kill_writers(tmp_path, env, 30)
+    print(result)
+    assert result["mid_write"] >= 1  # else no kill tested the interesting moment
