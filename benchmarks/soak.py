@@ -7,7 +7,9 @@ Starts ``firmware-sim serve --plant cartpole --slcan-pty --mode realtime`` (with
 ``--bus-load HZ`` when asked: that many unrelated frames/s on the same bus), then the
 controller in its own process: ``hil.run.execute`` with the shipped CRPI policy, realtime,
 recording to a run folder, the node reset to the upright state at the start (SimControl) so
-that the pole has not fallen while the controller started. ``--hog`` runs a busy loop on
+that the pole has not fallen while the controller started, and again each time the policy
+lets the state reach the task's absorbing limits (:class:`Rearm`; the re-arms are counted).
+``--hog`` runs a busy loop on
 the other core (``benchmarks.loop``'s) for the whole run. ``--rt`` gives the controller
 SCHED_FIFO (``hil run --rt``) and the emulator's threads too (it stands in for hardware).
 ``--rrd-batch`` sets the recorder's rrd batch: rerun-sdk 0.41 keeps memory per batch sent
@@ -54,17 +56,27 @@ TARGETS = {"overruns": 0, "period_error_p99_ms": 0.5, "rss_growth_mb": 5.0}
 
 
 # ---------------------------------------------------------------- the controller process
-class UprightStart:
-    """Episode hook of one episode: reset the node to the upright state (SimControl 2 + 3)
-    as the loop starts, and never end it."""
+class Rearm:
+    """Episode hook of the soak. It resets the node to the upright state (SimControl 2 + 3)
+    as the loop starts, so that the pole has not fallen while the controller started, and
+    again whenever the state reaches the task's absorbing limits (|theta| > 12 degrees or
+    |x| > 0.4 m, inside the safety range of 0.45 m). The shipped policy balances the pole but
+    lets the cart drift to the track end within a minute or two in some runs; the soak
+    measures the loop (timing, memory, logs) over the whole hour, so it re-arms instead of
+    ending there, as an operator would. It counts the re-arms and the length of each
+    balanced stretch, and both are reported."""
 
-    def __init__(self) -> None:
-        self.started = False
+    def __init__(self, task: Any) -> None:
+        self.task = task
+        self.begun = 0
+        self.lengths: list[int] = []
+
+    @property
+    def rearms(self) -> int:
+        return max(0, self.begun - 1)
 
     def begin(self, controller: Any) -> bool:
-        if self.started:
-            return False
-        self.started = True
+        self.begun += 1
         codec = controller.codec
         controller.send_frame(
             codec.encode("SimControl", {"command": 2, "state_0": 0.0, "state_1": 0.0})
@@ -75,7 +87,10 @@ class UprightStart:
         return True
 
     def done(self, state: Any, steps: int) -> bool:
-        return False
+        over = bool(self.task.absorbing(state))
+        if over:
+            self.lengths.append(steps)
+        return over
 
 
 def child(
@@ -93,6 +108,7 @@ def child(
 
     task = get_task("cartpole")
     policy = load_policy(shipped_policy_path("cartpole"))
+    hook = Rearm(task)
     summary = execute(
         task,
         policy,
@@ -101,10 +117,16 @@ def child(
         config=LoopConfig(mode="realtime", duration=seconds),
         record=record,
         metadata={"benchmark": "soak"},
-        episodes=UprightStart(),
+        episodes=hook,
         recorder_options={"rrd_batch": rrd_batch},
     )
     summary["scheduling"] = scheduling
+    summary["rearms"] = hook.rearms
+    summary["balanced_stretches"] = {
+        "ended_at_the_limits": len(hook.lengths),
+        "shortest_cycles": min(hook.lengths) if hook.lengths else None,
+        "median_cycles": sorted(hook.lengths)[len(hook.lengths) // 2] if hook.lengths else None,
+    }
     print(json.dumps(summary), flush=True)
     return int(summary["exit_code"])
 
@@ -221,6 +243,8 @@ def analyse(
             "fault_reason",
             "exit_code",
             "outcome",
+            "rearms",
+            "balanced_stretches",
         )
     }
     live = [x for x in samples if x["rss_kb"] is not None]
@@ -452,6 +476,9 @@ def table(result: dict[str, Any]) -> str:
         f"{_fmt(lat.get('p99'), '.2f')} / {_fmt(lat.get('max'), '.2f')} ms | | |",
         f"| stale cycles, late answers, crc errors | {loop.get('stale_cycles')}, "
         f"{loop.get('sync_errors')}, {loop.get('crc_errors')} | 0 | |",
+        f"| re-arms at the absorbing limits (the policy let the pole or cart go), median "
+        f"stretch | {loop.get('rearms')}, "
+        f"{(loop.get('balanced_stretches') or {}).get('median_cycles')} cycles | | |",
         f"| RSS after {rss['warmup_s']:g} s warm-up: start -> end (max) | "
         f"{_fmt(rss.get('start_mb'), '.1f')} -> {_fmt(rss.get('end_mb'), '.1f')} "
         f"({_fmt(rss.get('max_mb'), '.1f')}) MB | | |",

@@ -51,6 +51,7 @@ from hil.tasks import get_task
 Mode = Literal["lockstep", "realtime"]
 
 WATCHDOG_PERIODS = 3
+MAX_FRAMES_PER_TICK = 64  # frames taken off the queue before each tick (serve)
 HEARTBEAT_PERIOD = 0.1
 
 
@@ -236,8 +237,20 @@ class NodeFirmware:
             if deadline is not None and time.monotonic() >= deadline:
                 break
             msg = self.bus.recv(timeout=0.01)
-            if msg is not None:
+            # Take every frame already queued before the wall-clock duties. Real firmware
+            # receives frames by interrupt as they arrive; when this process was not
+            # scheduled for a while (a loaded host), commands that did arrive in time are
+            # queued behind a Sync, and checking the watchdog after the first frame only
+            # would trip it on an artefact of the emulator. Bounded, so a flooded bus
+            # cannot starve the integration and the heartbeat.
+            for _ in range(MAX_FRAMES_PER_TICK):
+                if msg is None:
+                    break
                 self.handle(msg)
+                msg = self.bus.recv(timeout=0.0)
+            else:
+                if msg is not None:
+                    self.handle(msg)
             self._tick()
         return self.stats
 
