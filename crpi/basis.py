@@ -196,9 +196,10 @@ class PVFBasis(Basis):
         k = min(self.kernel.k, self.n_vertices)
         # A k-d tree finds the k nearest vertices and their exact distances (0 on a vertex),
         # several times faster than a dense distance matrix and a partial sort.
-        # Large batches (the training-time transform) use both cores; results do not
-        # depend on it.
-        dist, idx = self._tree.query(z, k=k, workers=-1 if z.shape[0] >= 1024 else 1)
+        # Large batches (the training-time transform of a big data set) use every core;
+        # results do not depend on it. Below 16,384 rows the threads cost more than they
+        # save on a loaded 2-core machine (3,000 rows: 9 ms of lock waits per transform).
+        dist, idx = self._tree.query(z, k=k, workers=-1 if z.shape[0] >= 16384 else 1)
         if k == 1:
             dist, idx = dist[:, None], idx[:, None]
         dk = dist * dist

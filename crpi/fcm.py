@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from threadpoolctl import threadpool_limits
 
+from crpi._threads import one_blas_thread
 from crpi._validation import as_2d_float, positive_float, positive_int
 from crpi.errors import ConvergenceWarning, DataError
 
@@ -155,7 +155,7 @@ def _fuzzy_cmeans(x: ArrayLike, n_clusters: int, **kw: Any) -> FCMResult:
     (d + 2, c)), a second thread gains little on them, and on a loaded machine OpenBLAS's
     threads wait on each other (measured: 100 iterations on 25,000 x 2 points, c=100,
     4.2 s with 2 threads and 2.7 s with 1, with the 2 cores shared). Results do not change."""
-    with threadpool_limits(limits=1, user_api="blas"):
+    with one_blas_thread():
         return _fcm(x, n_clusters, **kw)
 
 

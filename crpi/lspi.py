@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from threadpoolctl import threadpool_limits
 
+from crpi._threads import one_blas_thread
 from crpi._validation import positive_float, positive_int
 from crpi.errors import ConvergenceWarning, DataError
 
@@ -251,7 +251,7 @@ def _one_blas_thread() -> Any:
     thread gains little on them, and on a loaded machine OpenBLAS's threads wait on each
     other (measured here: a 3,300 x 82 product 80x slower with 2 threads than with 1 on a
     shared 2-core box). So LSPI runs them on one thread; the results do not change."""
-    return threadpool_limits(limits=1, user_api="blas")
+    return one_blas_thread()
 
 
 def _lspi_loop(
