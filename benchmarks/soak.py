@@ -94,7 +94,12 @@ class Rearm:
 
 
 def child(
-    channel: str, record: Path, seconds: float, rt: bool = False, rrd_batch: int = 200
+    channel: str,
+    record: Path,
+    seconds: float,
+    rt: bool = False,
+    rrd_batch: int = 200,
+    reader: str = "direct",
 ) -> int:
     """The controller: one realtime cart-pole run over ``channel``, recorded to ``record``;
     the summary as one JSON line on stdout. ``rt``: ask for SCHED_FIFO (``hil run --rt``)."""
@@ -114,7 +119,7 @@ def child(
         policy,
         interface="slcan",
         channel=channel,
-        config=LoopConfig(mode="realtime", duration=seconds),
+        config=LoopConfig(mode="realtime", duration=seconds, reader=reader),
         record=record,
         metadata={"benchmark": "soak"},
         episodes=hook,
@@ -315,6 +320,7 @@ def soak(
     partial: Any = None,
     rt: bool = False,
     rrd_batch: int = 200,
+    reader: str = "direct",
 ) -> dict[str, Any]:
     from firmware_sim.process import ServeProcess
 
@@ -350,6 +356,7 @@ def soak(
                         str(seconds),
                         "rt" if rt else "normal",
                         str(rrd_batch),
+                        reader,
                     ],
                     stdout=subprocess.PIPE,
                     stderr=err,
@@ -444,6 +451,7 @@ def table(result: dict[str, Any]) -> str:
         + (" --hog" if p["hog"] else "")
         + (f" --rrd-batch {p['rrd_batch']}" if p.get("rrd_batch", 200) != 200 else "")
         + (f" --bus-load {p['bus_load']:g}" if p["bus_load"] else "")
+        + (" --reader thread" if p.get("reader") == "thread" else "")
     )
     title = f"## Soak: cart-pole in real time for {p['minutes']:g} min" + (
         " (CPU hog on the other core)" if p["hog"] else ""
@@ -506,7 +514,12 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--child"]:
         return child(
-            argv[1], Path(argv[2]), float(argv[3]), rt=argv[4] == "rt", rrd_batch=int(argv[5])
+            argv[1],
+            Path(argv[2]),
+            float(argv[3]),
+            rt=argv[4] == "rt",
+            rrd_batch=int(argv[5]),
+            reader=argv[6] if len(argv) > 6 else "direct",
         )
     ap = argparse.ArgumentParser(
         prog="python -m benchmarks.soak",
@@ -529,6 +542,13 @@ def main(argv: list[str] | None = None) -> int:
         default=200,
         help="RunRecorder's rrd_batch (cycles per rerun send): the rrd's memory cost [200]",
     )
+    ap.add_argument(
+        "--reader",
+        choices=("direct", "thread"),
+        default="direct",
+        help="the loop's reader (hil.loop.LoopConfig.reader): direct reads on the loop's "
+        "thread, thread in a can.Notifier [direct]",
+    )
     ap.add_argument("--sample-interval", type=float, default=5.0, help="seconds [5]")
     ap.add_argument("--warmup", type=float, help="seconds excluded from the RSS growth")
     ap.add_argument("--keep", type=Path, help="keep the run folder here (else a temporary one)")
@@ -540,13 +560,16 @@ def main(argv: list[str] | None = None) -> int:
             "error: --minutes and --sample-interval must be > 0, --bus-load >= 0", file=sys.stderr
         )
         return 2
-    name = name_of(args.hog, args.bus_load, args.rt) + (
-        f"-rrd{args.rrd_batch}" if args.rrd_batch != 200 else ""
+    name = (
+        name_of(args.hog, args.bus_load, args.rt)
+        + (f"-rrd{args.rrd_batch}" if args.rrd_batch != 200 else "")
+        + ("-thread" if args.reader == "thread" else "")
     )
     params = {
         "minutes": args.minutes,
         "rt": args.rt,
         "rrd_batch": args.rrd_batch,
+        "reader": args.reader,
         "hog": args.hog,
         "bus_load": args.bus_load,
         "sample_interval": args.sample_interval,
@@ -575,6 +598,7 @@ def main(argv: list[str] | None = None) -> int:
             partial=partial,
             rt=args.rt,
             rrd_batch=args.rrd_batch,
+            reader=args.reader,
         )
     finally:
         if folder_cm is not None:
