@@ -1,0 +1,78 @@
+"""The contract between the learning iteration (``hil.learning``) and whatever runs the
+episodes: the CAN rig of ``hil learn`` or an in-process simulation (``benchmarks.learn``).
+
+A *rig* runs one episode at a time for a :class:`EpisodeRequest` and returns an
+:class:`EpisodeResult`. Every episode, exploration or evaluation, costs one reset (a person
+puts the rig back by hand, or the emulator is set through SimControl). The learner never
+sees the plant: only the filtered states of the episodes it asked for.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["Budget", "EpisodeRequest", "EpisodeResult", "PolicyLike", "Rig"]
+
+
+class PolicyLike(Protocol):
+    def act(self, state: Any) -> int: ...
+
+
+@dataclass
+class EpisodeRequest:
+    """One episode the learner asks for.
+
+    kind : "explore" or "evaluate"
+    policy : acts on the task's (filtered) policy state
+    max_steps : the most acted steps; the episode also ends when the task's state is absorbing
+    start : the start the learner wants, in the task's start space (cart-pole: the plant
+        state (x, x_dot, theta, theta_dot); P3-AT: the pose (x, y, theta)); None for the
+        task's person-like start (the rig draws it, or the operator sets it)
+    label : a short name for the log ("explore 3", "evaluate 2", "fixed gains 0")
+    """
+
+    kind: str
+    policy: PolicyLike
+    max_steps: int
+    start: NDArray[np.float64] | None = None
+    label: str = ""
+
+
+@dataclass
+class EpisodeResult:
+    """What one episode gave.
+
+    samples : the arrays ``crpi.Samples`` takes (states, actions, rewards, next_states,
+        absorbing), in the policy state space, as the rig's filter estimated them; may be
+        empty when the episode ended before its first action
+    steps : acted steps
+    cycles : control cycles, the warm-up at rest included
+    rig_seconds : cycles * period: the rig's time spent on this episode (the time a person
+        needs to reset it is not included)
+    start : the start that was set (requested, drawn, or None if unknown: a manual reset)
+    outcome : the task's outcome (cart-pole: cycles_balanced, longest_balanced_run;
+        P3-AT: cycles_to_path when it reached the path)
+    """
+
+    samples: dict[str, NDArray[Any]]
+    steps: int
+    cycles: int
+    rig_seconds: float
+    start: list[float] | None = None
+    outcome: dict[str, Any] = field(default_factory=dict)
+
+
+class Rig(Protocol):
+    def run_episode(self, request: EpisodeRequest) -> EpisodeResult: ...
+
+
+@dataclass
+class Budget:
+    """What one learning run may spend: resets (= episodes) and rig seconds."""
+
+    max_resets: int = 50
+    max_rig_seconds: float = 600.0

@@ -1,0 +1,172 @@
+"""The learning iteration of ``hil learn``: episodes on the rig, retraining, evaluation.
+
+Iteration i runs the exploration episodes the learner plans for it, retrains on every
+episode so far (evaluations included: they are data too), then runs one evaluation episode
+of the new greedy policy. It stops when an evaluation meets the task's goal or when the next
+episode would exceed the budget. Everything the learner decides is a function of its seed
+and the episodes so far, so that a run can be resumed from its recorded episodes
+(:func:`learn` with ``history``) and its final policy rebuilt from its logs.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from hil.learning.api import Budget, EpisodeRequest, EpisodeResult, Rig
+
+__all__ = ["LearnResult", "Learner", "RecordedEpisode", "learn"]
+
+
+@dataclass
+class RecordedEpisode:
+    """One episode of a learning run: which iteration asked for it, its kind, its result."""
+
+    iteration: int
+    kind: str
+    label: str
+    result: EpisodeResult
+
+
+class Learner(Protocol):
+    """A task's learning strategy (``hil.learning.make_learner``)."""
+
+    def explore_requests(
+        self, iteration: int, episodes: Sequence[RecordedEpisode]
+    ) -> list[EpisodeRequest]:
+        """The exploration episodes of ``iteration`` (may be empty), given the episodes so
+        far. Deterministic in (seed, iteration, episodes)."""
+        ...
+
+    def fit(
+        self, iteration: int, episodes: Sequence[RecordedEpisode]
+    ) -> tuple[Any, dict[str, Any]]:
+        """Retrain on ``episodes``; returns (crpi.Policy, info). Called once per iteration in
+        order (the warm start carries from one call to the next)."""
+        ...
+
+    def evaluate_request(self, iteration: int, policy: Any) -> EpisodeRequest:
+        """The evaluation episode of the greedy ``policy``."""
+        ...
+
+    def goal_reached(self, result: EpisodeResult) -> bool: ...
+
+    def score(self, result: EpisodeResult) -> float:
+        """How good an evaluation was (higher is better): picks the best policy so far."""
+        ...
+
+
+@dataclass
+class LearnResult:
+    episodes: list[RecordedEpisode]
+    rows: list[dict[str, Any]]
+    policy: Any = None
+    best_iteration: int | None = None
+    goal_reached: bool = False
+    stopped: str = ""  # "goal", "resets", "rig time"
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def resets(self) -> int:
+        return len(self.episodes)
+
+    @property
+    def rig_seconds(self) -> float:
+        return float(sum(e.result.rig_seconds for e in self.episodes))
+
+
+def _fits(
+    budget: Budget, done: Sequence[RecordedEpisode], request: EpisodeRequest, period: float
+) -> str:
+    """'' if one more episode of ``request`` fits the budget, else the reason it does not."""
+    if len(done) + 1 > budget.max_resets:
+        return "resets"
+    used = sum(e.result.rig_seconds for e in done)
+    # An episode may run its whole cap (plus the warm-up at rest): it must fit entirely.
+    if used + (request.max_steps + 4) * period > budget.max_rig_seconds + 1e-9:
+        return "rig time"
+    return ""
+
+
+def learn(
+    rig: Rig,
+    learner: Learner,
+    budget: Budget,
+    *,
+    period: float,
+    history: Sequence[RecordedEpisode] = (),
+    rows: Sequence[dict[str, Any]] = (),
+    on_episode: Callable[[RecordedEpisode], None] | None = None,
+    on_iteration: Callable[[dict[str, Any], Any], None] | None = None,
+) -> LearnResult:
+    """Learn until the goal or the budget. ``history`` and ``rows`` continue an earlier run
+    (its episodes and its per-iteration rows): the learner's fits are replayed first."""
+    episodes = list(history)
+    out = LearnResult(episodes=episodes, rows=list(rows))
+    best = -float("inf")
+    # Replay the completed iterations: the fits carry their warm start in order.
+    for row in out.rows:
+        it = int(row["iteration"])
+        prefix = episodes[: int(row["episodes_for_fit"])]
+        policy, _ = learner.fit(it, prefix)
+        if row.get("score") is not None and float(row["score"]) > best:
+            best, out.policy, out.best_iteration = float(row["score"]), policy, it
+        if row.get("goal"):
+            out.goal_reached, out.stopped = True, "goal"
+            return out
+    iteration = len(out.rows)
+    while True:
+        done_here = [e for e in episodes if e.iteration == iteration and e.kind == "explore"]
+        planned = learner.explore_requests(iteration, episodes)
+        for request in planned[len(done_here) :]:
+            why = _fits(budget, episodes, request, period)
+            if why:
+                out.stopped = why
+                return out
+            rec = RecordedEpisode(iteration, request.kind, request.label, rig.run_episode(request))
+            episodes.append(rec)
+            if on_episode is not None:
+                on_episode(rec)
+        t0 = time.perf_counter()
+        n_fit = len(episodes)
+        policy, info = learner.fit(iteration, episodes)
+        train_s = time.perf_counter() - t0
+        request = learner.evaluate_request(iteration, policy)
+        why = _fits(budget, episodes, request, period)
+        if why:
+            # No evaluation fits any more: the new policy is kept only if nothing was
+            # evaluated yet (it is then the best guess there is).
+            if out.policy is None:
+                out.policy, out.best_iteration = policy, iteration
+            out.stopped = why
+            return out
+        rec = RecordedEpisode(iteration, "evaluate", request.label, rig.run_episode(request))
+        episodes.append(rec)
+        if on_episode is not None:
+            on_episode(rec)
+        score = float(learner.score(rec.result))
+        goal = bool(learner.goal_reached(rec.result))
+        if score > best:
+            best, out.policy, out.best_iteration = score, policy, iteration
+        row = {
+            "iteration": iteration,
+            "resets": len(episodes),
+            "rig_seconds": round(sum(e.result.rig_seconds for e in episodes), 3),
+            "samples": int(sum(len(e.result.samples.get("actions", ())) for e in episodes[:n_fit])),
+            "episodes_for_fit": n_fit,
+            "train_seconds": round(train_s, 3),
+            "training": info,
+            "evaluation": {"steps": rec.result.steps, **rec.result.outcome},
+            "score": score,
+            "goal": goal,
+            "best_iteration": out.best_iteration,
+        }
+        out.rows.append(row)
+        if on_iteration is not None:
+            on_iteration(row, out.policy)
+        if goal:
+            out.goal_reached, out.stopped = True, "goal"
+            return out
+        iteration += 1
