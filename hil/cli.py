@@ -1,5 +1,6 @@
 """The ``hil`` command: ``demo`` (the main job), ``run`` (one controller run), ``collect``
-(exploration episodes) and ``replay`` (a CAN log as a rerun recording)."""
+(exploration episodes), ``learn`` (learning on the rig) and ``replay`` (a CAN log as a rerun
+recording)."""
 
 from __future__ import annotations
 
@@ -84,7 +85,10 @@ def build_parser() -> argparse.ArgumentParser:
     from hil.replay import add_parser as add_replay
 
     add_replay(sub)
-    for name in ("run", "collect"):
+    from hil.learn import add_parser as add_learn
+
+    add_learn(sub)
+    for name in ("run", "collect", "learn"):
         sub.choices[name].add_argument(
             "--allow-network", action="store_true", help=_ALLOW_NETWORK_HELP
         )
@@ -106,7 +110,7 @@ def check_arguments(args: argparse.Namespace) -> None:
     period = getattr(args, "period", None)
     if period is not None and not 0 < period <= MAX_PERIOD:
         raise ValueError(f"--period must be in (0, {MAX_PERIOD:g}] s, got {period}")
-    if args.command in ("run", "collect"):
+    if args.command in ("run", "collect", "learn"):
         from hil.protocol.transport import check_transport, configured_interface
 
         check_transport(
@@ -141,6 +145,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.collect import collect
 
             return collect(args)
+        if args.command == "learn":
+            from hil.learn import learn_command
+
+            return learn_command(args)
         if args.command == "replay":
             from hil.replay import main_replay
 

@@ -82,6 +82,20 @@ class Task:
         """The policy's state vector from a full plant state."""
         raise NotImplementedError
 
+    def person_start(self, rng: np.random.Generator) -> NDArray[np.float64]:
+        """A plant state a person can set by hand on a real rig (``hil learn``'s resets),
+        as SimControl stages it on the emulator."""
+        raise NotImplementedError
+
+    def reset_instructions(self, start: NDArray[np.float64] | None) -> str:
+        """What the operator is asked to do before an episode (``--manual-reset``)."""
+        raise NotImplementedError
+
+    def episode_outcome(self, steps: int, absorbed: bool) -> dict[str, Any]:
+        """The task's outcome of one episode of ``steps`` actions, ``absorbed`` when it ended
+        in an absorbing state (``hil learn``)."""
+        raise NotImplementedError
+
     def describe(self) -> dict[str, Any]:
         return {
             "name": self.name,

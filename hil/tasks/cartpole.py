@@ -66,6 +66,27 @@ class CartPoleTask(Task):
     def policy_state(self, plant_state: NDArray[np.float64]) -> NDArray[np.float64]:
         return np.asarray(plant_state, dtype=np.float64)[:4].copy()
 
+    # What a person sets by hand between episodes: the cart near the centre and the pole
+    # near upright, both at rest (``hil learn``; issue 12).
+    person_x = 0.1
+    person_theta = 0.05
+
+    def person_start(self, rng: np.random.Generator) -> NDArray[np.float64]:
+        """Cart within +-0.1 m of the centre, pole within +-0.05 rad of upright, at rest."""
+        x = rng.uniform(-self.person_x, self.person_x)
+        theta = rng.uniform(-self.person_theta, self.person_theta)
+        return np.array([x, 0.0, theta, 0.0])
+
+    def reset_instructions(self, start: NDArray[np.float64] | None) -> str:
+        return (
+            f"put the cart within {self.person_x:g} m of the centre and hold the pole "
+            f"upright (within {self.person_theta:g} rad), both at rest"
+        )
+
+    def episode_outcome(self, steps: int, absorbed: bool) -> dict[str, Any]:
+        """Cycles balanced: the acted steps, every one of them inside the region."""
+        return {"cycles_balanced": int(steps), "fell": bool(absorbed)}
+
     def describe(self) -> dict[str, Any]:
         return {**super().describe(), "forces": list(self.forces)}
 

@@ -78,6 +78,24 @@ class P3atTask(Task):
         s = np.asarray(plant_state, dtype=np.float64)
         return np.array([s[1], (s[2] + math.pi) % (2 * math.pi) - math.pi])
 
+    def person_start(self, rng: np.random.Generator) -> NDArray[np.float64]:
+        """A pose in the paper's start box: a person can place the robot anywhere there."""
+        return self.initial_state(rng)
+
+    def reset_instructions(self, start: NDArray[np.float64] | None) -> str:
+        if start is None:
+            return (
+                "place the robot at any pose with x in [0, 1] m, y in [-1, 6] m, heading 0-100 deg"
+            )
+        x, y, th = (float(v) for v in start[:3])
+        return (
+            f"place the robot at x = {x:.2f} m, y = {y:.2f} m, heading {math.degrees(th):.0f} deg"
+        )
+
+    def episode_outcome(self, steps: int, absorbed: bool) -> dict[str, Any]:
+        """Steps to the path: the actions taken until the state was in the path band."""
+        return {"reached_path": bool(absorbed), "steps_to_path": int(steps) if absorbed else None}
+
     def describe(self) -> dict[str, Any]:
         return {
             **super().describe(),

@@ -1,0 +1,638 @@
+"""``hil learn``: learn a controller on the rig itself, from a few dozen resets.
+
+It alternates episodes on the rig, retraining with CRPI and evaluation episodes of the greedy
+policy (:func:`hil.learning.learn`), until an evaluation meets the task's goal or the budget
+(resets, rig minutes) is spent. Every episode, evaluation included, is one reset:
+
+* ``--manual-reset`` (a real rig): before each episode the stop command goes out (enable 0),
+  one line on stderr says what to set and ends with ``press Enter``, one line is read from
+  stdin, then the loop reads 3 frames at rest (the filter's warm-up) and starts;
+* otherwise (the emulator): the start is staged through ``SimControl`` (commands 2 and 3) and
+  set; a start the learner does not ask for is drawn from ``Task.person_start``, what a
+  person could set by hand, never from the wide exploration box.
+
+Each episode is one recorded controller run (``episodes/NNNN-<kind>/``: ``can.log``, rerun
+``run.rrd``, ``run.json``, ``summary.json``); the learner trains on the samples replayed from
+those CAN logs (``hil.logs``), exactly what ``crpi train --from-logs`` reads, so that the
+final policy can be rebuilt from the folder (:func:`rebuild`). ``learn.json`` holds the
+settings, one row per iteration and one per episode, rewritten atomically after each
+episode; ``best.npz`` is the best policy so far. ``--resume DIR`` continues a stopped run.
+
+Exit codes: 0 the goal was reached, 1 the budget ran out first (the best policy so far is
+written all the same), 2 bad input, 3 a safety check stopped an episode, 4 no bus, 5 the bus
+was lost, 130 SIGINT, 143 SIGTERM (the stop command was sent, the folder is consistent).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from hil.learning import Budget, EpisodeRequest, EpisodeResult, RecordedEpisode
+from hil.tasks import TASKS, Task, get_task
+
+LEARN_JSON = "learn.json"
+BEST = "best.npz"
+FORMAT = 1
+
+DEFAULT_RESETS = {"cartpole": 50, "p3at": 100}
+DEFAULT_MINUTES = {"cartpole": 10.0, "p3at": 30.0}
+
+
+class LearnError(ValueError):
+    """Bad input to ``hil learn``: ``error: ...`` and exit code 2."""
+
+
+class Stopped(Exception):
+    """An episode ended the learning run: a fault, a lost bus or a signal."""
+
+    def __init__(self, exit_code: int, reason: str) -> None:
+        super().__init__(reason)
+        self.exit_code = exit_code
+
+
+class _OneEpisode:
+    """The episode hook of :class:`hil.loop.Controller` for one episode of ``hil learn``."""
+
+    def __init__(
+        self,
+        task: Task,
+        request: EpisodeRequest,
+        start: np.ndarray | None,
+        *,
+        manual: bool,
+        prompt: Callable[[str], None],
+        header: str,
+    ) -> None:
+        self.task = task
+        self.request = request
+        self.start = start
+        self.manual = manual
+        self.prompt = prompt
+        self.header = header
+        self.started = False
+        self.steps = 0
+        self.absorbed = False
+        self.ended = False
+
+    def begin(self, controller: Any) -> bool:
+        if self.started:
+            return False  # one episode per run
+        self.started = True
+        if self.manual:
+            controller.send_stop()
+            self.prompt(
+                f"{self.header}: {self.task.reset_instructions(self.start)}, then press Enter"
+            )
+        else:
+            assert self.start is not None
+            # Commands 2 and 3 carry no target node: every emulated node on the bus takes them.
+            st = [float(v) for v in self.start] + [0.0] * (4 - len(self.start))
+            enc = controller.codec.encode
+            controller.send_frame(
+                enc(
+                    "SimControl",
+                    {"command": 2, "state_0": st[0], "state_1": st[1]},
+                )
+            )
+            controller.send_frame(
+                enc(
+                    "SimControl",
+                    {"command": 3, "state_2": st[2], "state_3": st[3]},
+                )
+            )
+        return True
+
+    def done(self, state: np.ndarray, steps: int) -> bool:
+        absorbed = bool(self.task.absorbing(state))
+        if absorbed or steps >= self.request.max_steps:
+            self.steps, self.absorbed, self.ended = int(steps), absorbed, True
+            return True
+        return False
+
+
+def _ask(text: str, stdin: TextIO) -> None:
+    print(text, file=sys.stderr, flush=True)
+    line = stdin.readline()
+    if line == "":
+        raise LearnError("stdin closed while waiting for the operator (--manual-reset)")
+
+
+class CanRig:
+    """Episodes over a python-can bus, one recorded controller run each."""
+
+    def __init__(
+        self,
+        task: Task,
+        folder: Path,
+        *,
+        interface: str | None,
+        channel: str | None,
+        mode: str,
+        manual_reset: bool,
+        seed: int,
+        first_index: int = 0,
+        stdin: TextIO | None = None,
+        after_run: Callable[[], None] | None = None,
+    ) -> None:
+        self.task = task
+        self.folder = folder
+        self.interface = interface
+        self.channel = channel
+        self.mode = mode
+        self.manual_reset = manual_reset
+        self.seed = seed
+        self.index = first_index
+        self.stdin = stdin if stdin is not None else sys.stdin
+        self.after_run = after_run  # e.g. put back the signal handlers execute() replaced
+        self.last_summary: dict[str, Any] = {}
+
+    def episode_folder(self, index: int, kind: str) -> Path:
+        return self.folder / "episodes" / f"{index:04d}-{kind}"
+
+    def run_episode(self, request: EpisodeRequest) -> EpisodeResult:
+        index = self.index
+        self.index += 1
+        start: np.ndarray | None = None
+        if request.start is not None:
+            start = np.asarray(request.start, dtype=np.float64)
+        elif not self.manual_reset:
+            start = self.task.person_start(np.random.default_rng([self.seed, 7, index]))
+        header = f"hil learn: episode {index + 1} ({request.label or request.kind})"
+        hook = _OneEpisode(
+            self.task,
+            request,
+            start,
+            manual=self.manual_reset,
+            prompt=lambda text: _ask(text, self.stdin),
+            header=header,
+        )
+        folder = self.episode_folder(index, request.kind)
+        try:
+            summary = self._execute(request, hook, folder, index, start)
+        finally:
+            if self.after_run is not None:
+                self.after_run()
+        self.last_summary = summary
+        code = int(summary.get("exit_code", 0) or 0)
+        if "error" in summary:
+            raise Stopped(code, str(summary["error"]))
+        if code != 0 or not hook.ended:
+            reason = summary.get("fault_reason") or f"the episode ended with exit code {code}"
+            raise Stopped(code if code else 3, str(reason))
+        samples = episode_samples(self.task, folder)
+        return EpisodeResult(
+            samples=samples,
+            steps=hook.steps,
+            cycles=int(summary["cycles"]),
+            rig_seconds=float(summary["cycles"]) * self.task.period,
+            start=None if start is None else [float(v) for v in start],
+            outcome=self.task.episode_outcome(hook.steps, hook.absorbed),
+        )
+
+    def _execute(
+        self,
+        request: EpisodeRequest,
+        hook: _OneEpisode,
+        folder: Path,
+        index: int,
+        start: np.ndarray | None,
+    ) -> dict[str, Any]:
+        from hil.loop import LoopConfig
+        from hil.run import execute
+
+        config = LoopConfig(period=self.task.period, mode=self.mode, status_interval=0)
+        return execute(
+            self.task,
+            request.policy,
+            interface=self.interface,
+            channel=self.channel,
+            config=config,
+            record=folder,
+            metadata={
+                "learn": True,
+                "episode": index,
+                "kind": request.kind,
+                "label": request.label,
+                "start": None if start is None else [float(v) for v in start],
+                "max_steps": request.max_steps,
+            },
+            episodes=hook,
+            log=lambda text: print(text, file=sys.stderr, flush=True),
+        )
+
+
+SAMPLE_KEYS = ("states", "actions", "rewards", "next_states", "absorbing")
+
+
+def episode_samples(task: Task, folder: Path) -> dict[str, np.ndarray]:
+    """The samples of one episode, replayed from its CAN log (empty if it never acted)."""
+    from hil.logs import LogError, extract
+
+    try:
+        arrays, _ = extract([folder], task.name)
+    except LogError as exc:
+        if "no usable cycle" not in str(exc):
+            raise
+        d = task.state_dim
+        return {
+            "states": np.empty((0, d)),
+            "actions": np.empty(0, dtype=np.int64),
+            "rewards": np.empty(0),
+            "next_states": np.empty((0, d)),
+            "absorbing": np.empty(0, dtype=bool),
+        }
+    return {k: arrays[k] for k in SAMPLE_KEYS}
+
+
+# --------------------------------------------------------------------------- the run folder
+def _episode_row(index: int, rec: RecordedEpisode, folder: Path, root: Path) -> dict[str, Any]:
+    r = rec.result
+    return {
+        "index": index,
+        "iteration": rec.iteration,
+        "kind": rec.kind,
+        "label": rec.label,
+        "folder": str(folder.relative_to(root)),
+        "start": r.start,
+        "steps": r.steps,
+        "cycles": r.cycles,
+        "rig_seconds": round(r.rig_seconds, 3),
+        "samples": len(r.samples["actions"]),
+        "outcome": r.outcome,
+    }
+
+
+class LearnFolder:
+    """``learn.json`` and ``best.npz`` of a learning run, always consistent on disk."""
+
+    def __init__(self, root: Path, settings: dict[str, Any]) -> None:
+        self.root = root
+        self.settings = settings
+        self.episodes: list[dict[str, Any]] = []
+        self.iterations: list[dict[str, Any]] = []
+        self.status = "running"
+        self.best_iteration: int | None = None
+        self.started = time.time()
+
+    @property
+    def path(self) -> Path:
+        return self.root / LEARN_JSON
+
+    def write(self, **extra: Any) -> None:
+        from hil.recording import write_json_atomic
+
+        totals = {
+            "resets": len(self.episodes),
+            "rig_seconds": round(sum(e["rig_seconds"] for e in self.episodes), 3),
+            "cycles": int(sum(e["cycles"] for e in self.episodes)),
+            "samples": int(sum(e["samples"] for e in self.episodes)),
+            "iterations": len(self.iterations),
+        }
+        write_json_atomic(
+            self.path,
+            {
+                "format": FORMAT,
+                "task": self.settings["task"],
+                "settings": self.settings,
+                "status": self.status,
+                "best_iteration": self.best_iteration,
+                "totals": totals,
+                "iterations": self.iterations,
+                "episodes": self.episodes,
+                **extra,
+            },
+        )
+
+    @classmethod
+    def load(cls, root: Path) -> tuple[LearnFolder, list[RecordedEpisode]]:
+        """A stopped run: its settings, rows and episodes (samples replayed from the logs)."""
+        path = root / LEARN_JSON
+        if not root.is_dir():
+            raise LearnError(f"--resume {root}: no such folder")
+        if not path.is_file():
+            raise LearnError(f"--resume {root}: no {LEARN_JSON} there (not a hil learn folder)")
+        try:
+            doc = json.loads(path.read_text())
+            settings = doc["settings"]
+            task = get_task(settings["task"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise LearnError(f"{path}: not a readable {LEARN_JSON} ({exc})") from None
+        lf = cls(root, settings)
+        lf.iterations = list(doc.get("iterations", []))
+        lf.best_iteration = doc.get("best_iteration")
+        history: list[RecordedEpisode] = []
+        for row in doc.get("episodes", []):
+            folder = root / row["folder"]
+            samples = episode_samples(task, folder)
+            result = EpisodeResult(
+                samples=samples,
+                steps=int(row["steps"]),
+                cycles=int(row["cycles"]),
+                rig_seconds=float(row["rig_seconds"]),
+                start=row.get("start"),
+                outcome=dict(row.get("outcome") or {}),
+            )
+            history.append(
+                RecordedEpisode(int(row["iteration"]), row["kind"], row["label"], result)
+            )
+            lf.episodes.append(row)
+        return lf, history
+
+
+DEFAULT_STRATEGY = "plain"
+
+
+def make_learner_from(settings: dict[str, Any]) -> Any:
+    """The learner a run's settings describe (``settings["learner"]["strategy"]``)."""
+    options = dict(settings.get("learner") or {})
+    strategy = options.pop("strategy", DEFAULT_STRATEGY)
+    task = get_task(settings["task"])
+    common = {
+        "method": settings["method"],
+        "seed": int(settings["seed"]),
+        "goal_cycles": int(settings["goal_cycles"]),
+    }
+    if strategy == "plain":
+        from hil.learning.plain import PlainLearner
+
+        return PlainLearner(task, **common, **options)
+    raise LearnError(f"unknown learning strategy {strategy!r}")
+
+
+def rebuild(root: Path) -> tuple[Any, dict[str, Any]]:
+    """The final (best) policy of a learning run, rebuilt from its CAN logs and settings:
+    the learner's fits are replayed in order (the warm start carries) up to the best
+    iteration. Returns (policy, info)."""
+    lf, history = LearnFolder.load(root)
+    if lf.best_iteration is None:
+        raise LearnError(f"{root}: no iteration was evaluated, so there is no policy to rebuild")
+    learner = make_learner_from(lf.settings)
+    policy = info = None
+    for row in lf.iterations:
+        it = int(row["iteration"])
+        policy, info = learner.fit(it, history[: int(row["episodes_for_fit"])])
+        if it == lf.best_iteration:
+            break
+    assert policy is not None
+    return policy, {"iteration": lf.best_iteration, **(info or {})}
+
+
+# --------------------------------------------------------------------------- the command
+class _Signals:
+    """Between episodes SIGINT/SIGTERM raise :class:`Stopped`; during an episode the
+    controller's own handlers stop the loop (and send the stop command)."""
+
+    def __init__(self) -> None:
+        self.previous: dict[int, Any] = {}
+
+    def handler(self, signum: int, frame: Any) -> None:
+        code = 143 if signum == signal.SIGTERM else 130
+        raise Stopped(code, "interrupted")
+
+    def install(self) -> None:
+        for s in (signal.SIGINT, signal.SIGTERM):
+            self.previous.setdefault(s, signal.getsignal(s))
+            signal.signal(s, self.handler)
+
+    def restore(self) -> None:
+        for s, h in self.previous.items():
+            signal.signal(s, h)
+
+
+def _check(args: argparse.Namespace, task: Task) -> None:
+    if args.max_resets is not None and args.max_resets < 1:
+        raise LearnError(f"--max-resets must be >= 1, got {args.max_resets}")
+    if args.max_minutes is not None and not args.max_minutes > 0:
+        raise LearnError(f"--max-minutes must be > 0, got {args.max_minutes}")
+    if args.goal_cycles is not None and args.goal_cycles < 1:
+        raise LearnError(f"--goal-cycles must be >= 1, got {args.goal_cycles}")
+    if args.interface is None and args.channel is None:
+        import can
+
+        cfg = can.util.load_config()
+        if not cfg.get("interface") or cfg.get("channel") is None:
+            raise LearnError(
+                "no bus: give --interface and --channel (or configure python-can: "
+                "CAN_INTERFACE/CAN_CHANNEL, can.rc)"
+            )
+    elif args.channel is None and args.interface not in ("virtual",):
+        raise LearnError(f"--channel is needed with --interface {args.interface}")
+    out = Path(args.out)
+    if out.is_dir():
+        raise LearnError(f"--out {out} is a folder; name the policy file to write")
+    if not out.parent.is_dir():
+        raise LearnError(f"the folder of --out {out} does not exist")
+    if args.manual_reset and args.mode == "lockstep":
+        raise LearnError("--manual-reset is for a real rig: use --mode realtime")
+
+
+def learn_command(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from hil.learning import learn
+    from hil.recording import default_run_folder
+
+    task = get_task(args.task)
+    _check(args, task)
+    if args.resume is not None:
+        root = Path(args.resume)
+        lf, history = LearnFolder.load(root)
+        if lf.settings["task"] != task.name:
+            raise LearnError(
+                f"--resume {root} is a learning run of task {lf.settings['task']}, not {task.name}"
+            )
+        settings = lf.settings
+        for key, value in (
+            ("max_resets", args.max_resets),
+            ("max_minutes", args.max_minutes),
+        ):  # a resumed run may be given a larger budget
+            if value is not None:
+                settings[key] = value
+        settings["interface"], settings["channel"] = args.interface, args.channel
+    else:
+        root = Path(args.record) if args.record else default_run_folder(f"{task.name}-learn")
+        if root.exists() and any(root.iterdir()):
+            raise LearnError(f"--record {root} exists and is not empty (use --resume to continue)")
+        settings = {
+            "task": task.name,
+            "method": args.method,
+            "seed": int(args.seed),
+            "goal_cycles": int(args.goal_cycles or 2000),
+            "max_resets": args.max_resets or DEFAULT_RESETS[task.name],
+            "max_minutes": args.max_minutes or DEFAULT_MINUTES[task.name],
+            "mode": args.mode,
+            "manual_reset": bool(args.manual_reset),
+            "interface": args.interface,
+            "channel": args.channel,
+            "learner": {},
+        }
+        history = []
+        lf = LearnFolder(root, settings)
+    learner = make_learner_from(settings)  # bad settings fail here, before anything moves
+    root.mkdir(parents=True, exist_ok=True)
+    from hil.recording import write_json_atomic
+
+    write_json_atomic(root / "run.json", {"command": "hil learn", **settings})
+    lf.status = "running"
+    lf.write()
+    signals = _Signals()
+    budget = Budget(
+        max_resets=int(settings["max_resets"]),
+        max_rig_seconds=float(settings["max_minutes"]) * 60.0,
+    )
+    rig = CanRig(
+        task,
+        root,
+        interface=args.interface,
+        channel=args.channel,
+        mode=settings["mode"],
+        manual_reset=bool(settings["manual_reset"]),
+        seed=int(settings["seed"]),
+        first_index=len(history),
+        after_run=lambda: signals.install(),
+    )
+    bar = tqdm(
+        total=budget.max_resets,
+        initial=len(history),
+        unit="reset",
+        disable=args.quiet,
+        file=sys.stderr,
+        leave=True,
+    )
+
+    def on_episode(rec: RecordedEpisode) -> None:
+        index = len(lf.episodes)
+        lf.episodes.append(_episode_row(index, rec, rig.episode_folder(index, rec.kind), root))
+        lf.write()
+        bar.update(1)
+        bar.set_postfix(
+            it=rec.iteration,
+            kind=rec.kind[:4],
+            steps=rec.result.steps,
+            rig_s=f"{sum(e['rig_seconds'] for e in lf.episodes):.0f}",
+        )
+
+    def on_iteration(row: dict[str, Any], best: Any) -> None:
+        lf.iterations.append(row)
+        if row["best_iteration"] != lf.best_iteration and best is not None:
+            best.save(root / BEST)
+        lf.best_iteration = row["best_iteration"]
+        lf.write()
+
+    signals.install()
+    exit_code = 1
+    result = None
+    try:
+        try:
+            result = learn(
+                rig,
+                learner,
+                budget,
+                period=task.period,
+                history=history,
+                rows=lf.iterations,
+                on_episode=on_episode,
+                on_iteration=on_iteration,
+            )
+        except Stopped as exc:
+            lf.status = "interrupted" if exc.exit_code in (130, 143) else "stopped"
+            lf.write(stop_reason=str(exc))
+            exit_code = exc.exit_code
+            print(f"hil learn: {exc}; the run folder {root} can be resumed", file=sys.stderr)
+    finally:
+        signals.restore()
+        bar.close()
+    if result is not None:
+        lf.status = "goal" if result.goal_reached else f"budget ({result.stopped})"
+        lf.best_iteration = result.best_iteration
+        exit_code = 0 if result.goal_reached else 1
+        policy = result.policy
+        if policy is not None:
+            policy.save(root / BEST)
+    best_path = root / BEST
+    wrote = None
+    if best_path.is_file():
+        import shutil
+
+        shutil.copyfile(best_path, args.out)
+        wrote = str(args.out)
+    lf.write()
+    last = lf.iterations[-1]["evaluation"] if lf.iterations else None
+    line = {
+        "task": task.name,
+        "resets": len(lf.episodes),
+        "rig_seconds": round(sum(e["rig_seconds"] for e in lf.episodes), 3),
+        "cycles": int(sum(e["cycles"] for e in lf.episodes)),
+        "samples": int(sum(e["samples"] for e in lf.episodes)),
+        "iterations": len(lf.iterations),
+        "goal_reached": lf.status == "goal",
+        "status": lf.status,
+        "best_iteration": lf.best_iteration,
+        "policy": wrote,
+        "last_evaluation": last,
+        "record": str(root),
+        "exit_code": exit_code,
+    }
+    print(json.dumps(line), flush=True)
+    return exit_code
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser(
+        "learn",
+        help="learn a policy on the rig: episodes, retraining, evaluation, until the goal",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=__doc__.split("\n\n", 1)[1] if __doc__ else None,
+    )
+    p.add_argument("--task", required=True, choices=tuple(TASKS))
+    p.add_argument("--interface", help="python-can interface (default: python-can's config)")
+    p.add_argument("--channel", help="python-can channel, e.g. the pty firmware-sim printed")
+    p.add_argument(
+        "--mode",
+        choices=("realtime", "lockstep"),
+        default="realtime",
+        help="realtime (a rig) or lockstep (the emulator, one period per Sync) [realtime]",
+    )
+    p.add_argument(
+        "--manual-reset",
+        action="store_true",
+        help="a real rig: before each episode send the stop command and wait for the "
+        "operator to set the start and press Enter",
+    )
+    p.add_argument(
+        "--max-resets",
+        type=int,
+        help="budget: episodes (each one reset), evaluations included [cartpole 50, p3at 100]",
+    )
+    p.add_argument(
+        "--max-minutes",
+        type=float,
+        help="budget: rig time in minutes (cycles x period) [cartpole 10, p3at 30]",
+    )
+    p.add_argument(
+        "--goal-cycles",
+        type=int,
+        help="cart-pole goal: an evaluation that stays inside |theta| <= pi/15, |x| <= 0.4 m "
+        "for this many cycles [2000]",
+    )
+    from crpi.train import METHODS
+
+    p.add_argument("--method", choices=tuple(METHODS), default="crpi-kmeans")
+    p.add_argument("--seed", type=int, default=0, help="seed of the learner [0]")
+    p.add_argument("--record", help="the run folder [logs/<time>-<task>-learn/]")
+    p.add_argument(
+        "--resume",
+        metavar="DIR",
+        help="continue a stopped run from its folder (its settings; a larger budget may be given)",
+    )
+    p.add_argument("--out", required=True, metavar="POLICY.npz", help="where the policy goes")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")

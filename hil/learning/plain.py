@@ -1,0 +1,158 @@
+"""The plain learning loop, the baseline every idea is measured against: explore with the
+current greedy policy plus random actions, add the episodes, retrain CRPI on the rig's
+samples alone (warm-started), evaluate the greedy policy."""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from hil.learning.api import EpisodeRequest, EpisodeResult
+from hil.learning.loop import RecordedEpisode
+from hil.tasks import Task
+
+__all__ = ["EpsilonGreedy", "PlainLearner", "RandomActions", "samples_of"]
+
+
+class RandomActions:
+    """Uniformly random actions from a seeded generator."""
+
+    def __init__(self, n_actions: int, rng: np.random.Generator) -> None:
+        self.n_actions, self.rng = n_actions, rng
+        self.state_dim, self.task = 0, None  # fits every task (hil.run.check_policy)
+
+    def act(self, state: Any) -> int:
+        return int(self.rng.integers(self.n_actions))
+
+
+class EpsilonGreedy:
+    """The greedy action of ``policy``; with probability ``epsilon`` a random one instead."""
+
+    def __init__(self, policy: Any, epsilon: float, rng: np.random.Generator) -> None:
+        self.policy, self.epsilon, self.rng = policy, float(epsilon), rng
+        self.n_actions = policy.n_actions
+        self.state_dim, self.task = policy.state_dim, policy.task
+
+    def act(self, state: Any) -> int:
+        if self.rng.random() < self.epsilon:
+            return int(self.rng.integers(self.n_actions))
+        return int(self.policy.act(state))
+
+
+def samples_of(task: Task, episodes: Sequence[RecordedEpisode]) -> Any:
+    """All episodes' samples as one ``crpi.Samples`` (with the episode index)."""
+    from crpi import Samples
+
+    parts = [e.result.samples for e in episodes if len(e.result.samples["actions"])]
+    if not parts:
+        raise ValueError("no episode has a sample yet")
+    cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    cat["episode"] = np.concatenate([np.full(len(p["actions"]), i) for i, p in enumerate(parts)])
+    return Samples(**cat, n_actions=task.n_actions)
+
+
+class PlainLearner:
+    """Explore, retrain on the rig's samples, evaluate (no model, no synthetic data)."""
+
+    def __init__(
+        self,
+        task: Task,
+        *,
+        method: str = "crpi-kmeans",
+        seed: int = 0,
+        goal_cycles: int = 2000,
+        first_episodes: int = 5,
+        explore_episodes: int = 2,
+        epsilon: float = 0.2,
+        max_explore_steps: int = 400,
+        eval_cap: int = 3000,
+        train: dict[str, Any] | None = None,
+    ) -> None:
+        self.task, self.method, self.seed = task, method, int(seed)
+        self.goal_cycles = int(goal_cycles)
+        self.first_episodes, self.explore_episodes = int(first_episodes), int(explore_episodes)
+        self.epsilon, self.max_explore_steps = float(epsilon), int(max_explore_steps)
+        self.eval_cap = int(eval_cap)
+        self.train_settings = dict(task.train_settings if train is None else train)
+        self.subsampler: Any = None
+        self.policy: Any = None
+
+    def _rng(self, *key: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, *key])
+
+    def _start(self, iteration: int, k: int) -> Any:
+        return None  # the rig's person-like start
+
+    def explore_requests(
+        self, iteration: int, episodes: Sequence[RecordedEpisode]
+    ) -> list[EpisodeRequest]:
+        out = []
+        n = self.first_episodes if iteration == 0 else self.explore_episodes
+        for k in range(n):
+            rng = self._rng(iteration, k)
+            pol: Any = (
+                RandomActions(self.task.n_actions, rng)
+                if self.policy is None
+                else EpsilonGreedy(self.policy, self.epsilon, rng)
+            )
+            out.append(
+                EpisodeRequest(
+                    "explore", pol, self.max_explore_steps, self._start(iteration, k),
+                    f"explore {iteration}.{k}",
+                )
+            )  # fmt: skip
+        return out
+
+    def fit(
+        self, iteration: int, episodes: Sequence[RecordedEpisode]
+    ) -> tuple[Any, dict[str, Any]]:
+        from crpi import train
+        from crpi.subsampling import make_subsampler
+        from crpi.train import METHODS
+
+        samples = samples_of(self.task, episodes)
+        settings = dict(self.train_settings)
+        k = min(int(settings.get("n_subset", 100)), max(2, len(samples) // 2))
+        settings["n_subset"] = k
+        settings["n_neighbors"] = min(int(settings.get("n_neighbors", 10)), k - 1)
+        settings["n_features"] = min(int(settings.get("n_features", 20)), k)
+        sub_name = METHODS[self.method]
+        if sub_name in ("kmeans", "fcm"):
+            if self.subsampler is None or getattr(self.subsampler, "n_clusters", k) != k:
+                self.subsampler = make_subsampler(sub_name, n_clusters=k, seed=self.seed)
+        else:
+            self.subsampler = None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            policy, info = train(
+                samples, self.method, seed=self.seed, subsampler=self.subsampler,
+                task=self.task.name, **settings,
+            )  # fmt: skip
+        self.policy = policy
+        return policy, {
+            "samples": len(samples),
+            **{k: info[k] for k in ("subset_size", "features", "lspi_iterations")},
+        }
+
+    def evaluate_request(self, iteration: int, policy: Any) -> EpisodeRequest:
+        if self.task.name == "cartpole":
+            return EpisodeRequest(
+                "evaluate", policy, self.goal_cycles, None, f"evaluate {iteration}"
+            )
+        return EpisodeRequest(
+            "evaluate", policy, self.eval_cap, np.zeros(3), f"evaluate {iteration}"
+        )
+
+    def goal_reached(self, result: EpisodeResult) -> bool:
+        if self.task.name == "cartpole":
+            return result.steps >= self.goal_cycles and not result.outcome.get("fell", False)
+        return bool(result.outcome.get("reached_path"))
+
+    def score(self, result: EpisodeResult) -> float:
+        if self.task.name == "cartpole":
+            return float(result.steps)
+        s = result.outcome.get("steps_to_path")
+        return -float(s) if s is not None else -1e9
