@@ -1,6 +1,8 @@
 """Learning on the rig (``hil learn``): the iteration, its contract with the rig, and the
 tasks' learning strategies. Pure computation: nothing here opens a bus."""
 
+from typing import Any
+
 from hil.learning.api import Budget, EpisodeRequest, EpisodeResult, Rig
 from hil.learning.loop import Learner, LearnResult, RecordedEpisode, learn
 
@@ -13,4 +15,24 @@ __all__ = [
     "RecordedEpisode",
     "Rig",
     "learn",
+    "make_learner",
 ]
+
+
+def make_learner(task: Any, method: str = "crpi-kmeans", *, seed: int = 0, **options: Any) -> Any:
+    """The learning strategy of ``task`` (a ``hil.tasks`` task or its name).
+
+    method : a ``crpi.train`` method (crpi-kmeans, crpi-fcm, rpi-random, rpi-trajectory,
+        lspi-rbf)
+    seed : every random choice of the learner derives from (seed, iteration, purpose)
+    options : the keys of ``hil.learning.cartpole.DEFAULTS`` (cart-pole)
+    """
+    if isinstance(task, str):
+        from hil.tasks import get_task
+
+        task = get_task(task)
+    if task.name == "cartpole":
+        from hil.learning.cartpole import CartPoleLearner
+
+        return CartPoleLearner(task, seed=seed, method=method, **options)
+    raise ValueError(f"no learner for task {task.name!r} yet (cartpole only)")

@@ -1,0 +1,269 @@
+"""Learning the cart-pole within a rig's budget, on an in-process rig (``hil.learning``).
+
+    python -m benchmarks.learn_sim [--quick] [--variants 1-10] [--method crpi-kmeans]
+        [--option key=value ...] [--seed 0] [--out FILE]
+
+:class:`SimRig` implements :class:`hil.learning.api.Rig` for the cart-pole the way the loop
+runs it (``hil.loop.Controller.cycle``): the emulator's plant
+(``firmware_sim.plants.cartpole.CartPole`` with a variant's constants, force noise on), its
+encoder readings quantised by ``plant.measure()``, the loop's own Kalman filter
+(``hil.estimation.CartPoleEstimator``) with the NOMINAL constants (the controller does not know
+the variant). After a reset the first frame starts the filter, the loop reads
+``WARMUP_CYCLES`` frames at rest (zero force), then acts on ``estimator.policy_state()`` every
+cycle; the episode ends when the task says absorbing on the ESTIMATED state (that cycle is
+not acted on) or after ``max_steps`` acted steps (one more cycle reads the last next state).
+``rig_seconds`` = cycles x 0.05 s, warm-up included. A request without a start gets a
+person-like one: the cart within ``PERSON_X`` of the centre, the pole within ``PERSON_THETA``
+of upright, both at rest.
+
+The CLI runs ``hil.learning.learn`` with ``hil.learning.make_learner`` on each variant
+(50 resets, 600 s of rig time) and then the check: the final policy from a new person-like
+start for 10,000 cycles, counting the cycles the TRUE state stays inside |theta| <= pi/15,
+|x| <= 0.4 m. Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+import warnings
+from typing import Any
+
+import numpy as np
+
+from hil.learning.api import Budget, EpisodeRequest, EpisodeResult
+
+PERSON_X = 0.1  # m
+PERSON_THETA = 0.05  # rad
+WARMUP_CYCLES = 2  # hil.loop.LoopConfig.warmup_cycles: frames read at rest before acting
+CHECK_CYCLES = 10_000
+
+
+def cartpole_variant(n: int) -> Any:
+    """``CartPoleParams.variant(n)`` when the plants have it; else our own stand-in over the
+    same ranges (masses x[0.5, 2], pole length x[0.7, 1.3] with its inertia scaled as a rod,
+    cart friction [0.1, 5] N s/m, force noise std [0.05, 0.3] N); n = 0 is nominal."""
+    from firmware_sim.plants.cartpole import CartPoleParams
+
+    if hasattr(CartPoleParams, "variant"):
+        return CartPoleParams.variant(n)
+    base = CartPoleParams()
+    if n == 0:
+        return base
+    rng = np.random.default_rng(7_000 + n)
+    mass = lambda: float(np.exp(rng.uniform(math.log(0.5), math.log(2.0))))  # noqa: E731
+    km, kr, kp = mass(), mass(), mass()
+    kl = float(rng.uniform(0.7, 1.3))
+    return dataclasses.replace(
+        base,
+        cart_mass=base.cart_mass * km,
+        rotor_mass=base.rotor_mass * kr,
+        pole_mass=base.pole_mass * kp,
+        pole_com=base.pole_com * kl,
+        pole_inertia=base.pole_inertia * kp * kl * kl,
+        cart_friction=float(rng.uniform(0.1, 5.0)),
+        force_noise_std=float(rng.uniform(0.05, 0.3)),
+    )
+
+
+def person_start(rng: np.random.Generator) -> np.ndarray:
+    return np.array(
+        [rng.uniform(-PERSON_X, PERSON_X), 0.0, rng.uniform(-PERSON_THETA, PERSON_THETA), 0.0]
+    )
+
+
+class SimRig:
+    """The cart-pole rig in process: plant + encoders + the loop's filter (nominal model)."""
+
+    def __init__(self, params: Any = None, *, seed: int = 0, task: Any = None) -> None:
+        from firmware_sim.plants.cartpole import CartPole
+        from hil.tasks import CARTPOLE
+
+        self.task = task or CARTPOLE
+        self.period = float(self.task.period)
+        self.rng = np.random.default_rng(seed)
+        self.plant = CartPole(params=params, rng=self.rng, noise=True)
+        self.episodes = 0
+
+    def run_episode(self, request: EpisodeRequest) -> EpisodeResult:
+        from hil.estimation import CartPoleEstimator
+
+        task, plant, period = self.task, self.plant, self.period
+        self.episodes += 1
+        start = (
+            person_start(self.rng)
+            if request.start is None
+            else np.asarray(request.start, dtype=np.float64)
+        )
+        plant.reset(start)
+        est = CartPoleEstimator(period)  # nominal constants: the loop does not know the plant
+        cart, pole = plant.measure()
+        est.reset({"cart_position": cart, "pole_angle": pole})
+        cycles = 1
+        force = 0.0
+        for _ in range(WARMUP_CYCLES):  # read at rest, zero force
+            plant.step(0.0, period)
+            cart, pole = plant.measure()
+            est.step({"cart_position": cart, "pole_angle": pole}, command={"force": 0.0})
+            cycles += 1
+        rows: list[tuple[Any, ...]] = []
+        s = est.policy_state()
+        steps = balanced = run = longest = 0
+        true_inside = True
+        if task.absorbing(s):
+            return EpisodeResult(
+                samples={},
+                steps=0,
+                cycles=cycles,
+                rig_seconds=cycles * period,
+                start=[float(v) for v in start],
+                outcome={"cycles_balanced": 0, "longest_balanced_run": 0},
+            )
+        while steps < request.max_steps:
+            a = int(request.policy.act(s))
+            force = task.command(a, s)["force"]
+            plant.step(force, period)
+            cart, pole = plant.measure()
+            nxt = est.step({"cart_position": cart, "pole_angle": pole}, command={"force": force})
+            nxt = est.policy_state()
+            cycles += 1
+            steps += 1
+            done = task.absorbing(nxt)
+            rows.append((s, a, task.reward(nxt), nxt, done))
+            if true_inside and task.inside(plant.state):
+                balanced += 1
+            else:
+                true_inside = False
+            if not done:
+                run += 1
+                longest = max(longest, run)
+            if done:
+                break
+            s = nxt
+        names = ("states", "actions", "rewards", "next_states", "absorbing")
+        samples = {n: np.array(c) for n, c in zip(names, zip(*rows, strict=True), strict=True)}
+        return EpisodeResult(
+            samples=samples,
+            steps=steps,
+            cycles=cycles,
+            rig_seconds=cycles * period,
+            start=[float(v) for v in start],
+            outcome={
+                "cycles_balanced": int(longest),
+                "longest_balanced_run": int(longest),
+                "true_balanced": int(balanced),
+            },
+        )
+
+
+def check(policy: Any, params: Any, seed: int, cycles: int = CHECK_CYCLES) -> dict[str, Any]:
+    """The final test: ``policy`` from a new person-like start for ``cycles`` acted cycles;
+    success when the TRUE state stays inside the reward region throughout."""
+    rig = SimRig(params, seed=seed)
+    res = rig.run_episode(EpisodeRequest("evaluate", policy, cycles, label="check"))
+    ok = res.outcome["true_balanced"] >= cycles
+    return {"success": bool(ok), "balanced": int(res.outcome["true_balanced"])}
+
+
+def run_variant(
+    variant: int, method: str, seed: int, options: dict[str, Any], budget: Budget
+) -> dict[str, Any]:
+    from hil.learning import learn, make_learner
+    from hil.tasks import CARTPOLE
+
+    params = cartpole_variant(variant)
+    rig = SimRig(params, seed=1_000 * variant + seed)
+    learner = make_learner(CARTPOLE, method=method, seed=seed, **options)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = learn(rig, learner, budget, period=CARTPOLE.period)
+    wall = time.perf_counter() - t0
+    out: dict[str, Any] = {
+        "variant": variant,
+        "resets": res.resets,
+        "rig_seconds": round(res.rig_seconds, 2),
+        "goal": res.goal_reached,
+        "stopped": res.stopped,
+        "best_iteration": res.best_iteration,
+        "evaluations": [r["evaluation"]["cycles_balanced"] for r in res.rows],
+        "learn_wall_s": round(wall, 1),
+    }
+    if res.goal_reached:
+        out["resets_to_success"] = res.resets
+        out["rig_seconds_to_success"] = round(res.rig_seconds, 2)
+    if res.policy is not None:
+        out["check"] = check(res.policy, params, seed=900_000 + 1_000 * variant + seed)
+    else:
+        out["check"] = {"success": False, "balanced": 0}
+    return out
+
+
+def _parse_options(items: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        out[key] = json.loads(value) if value not in ("",) else True
+    return out
+
+
+def _variants(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        out.extend(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="variants 1-3 only")
+    ap.add_argument("--variants", default=None, help="e.g. 1-10 or 1,4,7 (default 1-10)")
+    ap.add_argument("--method", default="crpi-kmeans")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--option", action="append", default=[], help="learner option key=JSON")
+    ap.add_argument("--max-resets", type=int, default=50)
+    ap.add_argument("--max-rig-seconds", type=float, default=600.0)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    variants = _variants(args.variants or ("1-3" if args.quick else "1-10"))
+    options = _parse_options(args.option)
+    budget = Budget(args.max_resets, args.max_rig_seconds)
+    t0 = time.perf_counter()
+    runs = []
+    for v in variants:
+        r = run_variant(v, args.method, args.seed, options, budget)
+        runs.append(r)
+        print(json.dumps(r), file=sys.stderr, flush=True)
+    ok = [r for r in runs if r["check"]["success"]]
+    goal = [r for r in runs if r["goal"]]
+    summary = {
+        "method": args.method,
+        "options": options,
+        "seed": args.seed,
+        "variants": variants,
+        "goal_reached": len(goal),
+        "check_success": len(ok),
+        "mean_resets_to_success": (
+            round(float(np.mean([r["resets_to_success"] for r in goal])), 1) if goal else None
+        ),
+        "mean_rig_seconds_to_success": (
+            round(float(np.mean([r["rig_seconds_to_success"] for r in goal])), 1) if goal else None
+        ),
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "runs": runs,
+    }
+    text = json.dumps(summary, indent=1)
+    if args.out:
+        with open(args.out, "w") as fh:
+            fh.write(text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

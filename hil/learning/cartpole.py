@@ -1,0 +1,302 @@
+"""The cart-pole's learning strategy on a rig with a few dozen hand resets.
+
+Every episode starts where a person can put the rig (the rig's person-like start: cart near
+the centre, pole near upright, at rest). Random-action episodes from there last ~10-20 steps
+and never see the track limits, so the policy is not learned from them directly: they fit a
+dynamics model (:mod:`hil.learning.model`, ``s' = A s + B u + c`` on the filtered states),
+and CRPI learns from thousands of synthetic random episodes through that model from the
+task's wide exploration box (Dyna-style), together with every real transition. Several CRPI
+candidates (seeds) are trained each iteration and ranked by a rollout in the fitted model
+from person-like starts; only the best is evaluated on the rig. The evaluation episodes are
+data too; later iterations explore with the best policy so far plus random actions.
+
+Every decision is a function of (seed, iteration, episodes): the generators are seeded from
+``(seed, iteration, purpose)``, so a resumed run replays the same fits.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hil.learning.api import EpisodeRequest, EpisodeResult
+from hil.learning.loop import RecordedEpisode
+from hil.learning.model import LinearModel, fit_linear_model, model_rollout, synthetic_episodes
+
+__all__ = ["DEFAULTS", "CartPoleLearner", "EpsilonPolicy", "RandomPolicy"]
+
+# Purposes of the seeded generators (the third entry of the seed sequence).
+_EXPLORE, _DYNA, _SELECT, _TRAIN = 1, 2, 3, 4
+
+DEFAULTS: dict[str, Any] = {
+    # the policy learner
+    "method": "crpi-kmeans",
+    "train": None,  # crpi.train overrides; None: the task's train_settings
+    "gamma": None,  # None: the task's gamma (0.95)
+    "warm_start": False,  # carry each candidate's K-means / FCM subsampler across iterations
+    # exploration on the rig
+    "first_explore": 8,  # random-action episodes in iteration 0
+    "explore": 1,  # episodes per later iteration: best policy so far + random actions
+    "epsilon": 0.3,  # their share of random actions
+    "explore_steps": 200,  # cap of an exploration episode
+    "eval_steps": 1000,  # cap of an evaluation episode; the goal is to run it out
+    # the model and its synthetic data
+    "model": "linear",  # or "none": train on the rig's transitions only
+    "dyna_episodes": 3000,
+    "dyna_steps": 200,
+    "dyna_box": None,  # None: the task's start_spread
+    "model_ridge": 1e-6,
+    # choosing among candidates in the model before a reset is spent
+    "candidates": 4,
+    "select_starts": 8,
+    "select_steps": 2000,
+    "person_box": (0.1, 0.0, 0.05, 0.0),  # |x|, |x_dot|, |theta|, |theta_dot| of a person's start
+}
+
+
+class RandomPolicy:
+    """Uniform random actions from a seeded generator (one draw per call)."""
+
+    def __init__(self, n_actions: int, seed: Sequence[int]) -> None:
+        self.n_actions = n_actions
+        self.rng = np.random.default_rng(list(seed))
+
+    def act(self, state: Any) -> int:
+        return int(self.rng.integers(self.n_actions))
+
+
+class EpsilonPolicy:
+    """``policy``'s action, replaced by a uniform random one with probability ``epsilon``.
+    Two draws per call, whatever happens, so the stream does not depend on the states."""
+
+    def __init__(self, policy: Any, n_actions: int, epsilon: float, seed: Sequence[int]) -> None:
+        self.policy, self.n_actions, self.epsilon = policy, n_actions, float(epsilon)
+        self.rng = np.random.default_rng(list(seed))
+
+    def act(self, state: Any) -> int:
+        coin = self.rng.random()
+        rand = int(self.rng.integers(self.n_actions))
+        return rand if coin < self.epsilon else int(self.policy.act(state))
+
+
+def _samples_of(episodes: Sequence[RecordedEpisode]) -> dict[str, NDArray[Any]]:
+    keys = ("states", "actions", "rewards", "next_states", "absorbing")
+    parts: dict[str, list[NDArray[Any]]] = {k: [] for k in keys}
+    ep: list[NDArray[np.int64]] = []
+    for i, e in enumerate(episodes):
+        s = e.result.samples
+        n = len(s.get("actions", ()))
+        if n == 0:
+            continue
+        for k in keys:
+            parts[k].append(np.asarray(s[k]))
+        ep.append(np.full(n, i, dtype=np.int64))
+    if not ep:
+        return {}
+    out = {k: np.concatenate(v) for k, v in parts.items()}
+    out["states"] = out["states"].reshape(len(out["actions"]), -1)
+    out["next_states"] = out["next_states"].reshape(len(out["actions"]), -1)
+    out["episode"] = np.concatenate(ep)
+    return out
+
+
+class CartPoleLearner:
+    """The :class:`hil.learning.loop.Learner` of the cart-pole (see the module docstring).
+
+    ``options`` are the keys of :data:`DEFAULTS`.
+    """
+
+    def __init__(self, task: Any, *, seed: int = 0, **options: Any) -> None:
+        unknown = set(options) - set(DEFAULTS)
+        if unknown:
+            raise ValueError(f"unknown learner option(s): {', '.join(sorted(unknown))}")
+        self.task = task
+        self.seed = int(seed)
+        self.options = {**DEFAULTS, **options}
+        o = self.options
+        if o["model"] not in ("linear", "none"):
+            raise ValueError(f"model must be 'linear' or 'none', got {o['model']!r}")
+        self.method = str(o["method"])
+        self.action_input = np.array([task.forces[a] for a in range(task.n_actions)], float)
+        self._policies: dict[int, Any] = {}
+        self._subsamplers: dict[int, Any] = {}
+        self.model: LinearModel | None = None
+
+    # -- helpers ---------------------------------------------------------------------------
+
+    def _rng(self, iteration: int, purpose: int, *more: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, iteration, purpose, *more])
+
+    def _inside(self, s: NDArray[np.float64]) -> NDArray[np.bool_]:
+        t = self.task
+        return (np.abs(s[:, 2]) <= t.angle_limit) & (np.abs(s[:, 0]) <= t.position_limit)
+
+    def _absorbing(self, s: NDArray[np.float64]) -> NDArray[np.bool_]:
+        return ~self._inside(s)
+
+    def _reward(self, s: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.where(self._inside(s), 0.0, -1.0)
+
+    def _box_starts(self, box: Sequence[float]) -> Any:
+        spread = np.asarray(box, dtype=np.float64)
+
+        def draw(rng: np.random.Generator, n: int) -> NDArray[np.float64]:
+            return rng.uniform(-spread, spread, size=(n, spread.size))
+
+        return draw
+
+    def _scores(self, episodes: Sequence[RecordedEpisode], before: int) -> dict[int, float]:
+        return {
+            e.iteration: self.score(e.result)
+            for e in episodes
+            if e.kind == "evaluate" and e.iteration < before
+        }
+
+    def _train_kw(self) -> dict[str, Any]:
+        o = self.options
+        kw = dict(self.task.train_settings if o["train"] is None else o["train"])
+        if self.method == "lspi-rbf":
+            kw = {k: v for k, v in kw.items() if k not in ("n_subset", "n_neighbors", "n_features")}
+        kw["gamma"] = self.task.gamma if o["gamma"] is None else float(o["gamma"])
+        return kw
+
+    # -- the Learner protocol --------------------------------------------------------------
+
+    def explore_requests(
+        self, iteration: int, episodes: Sequence[RecordedEpisode]
+    ) -> list[EpisodeRequest]:
+        o, n_a = self.options, self.task.n_actions
+        if iteration == 0:
+            return [
+                EpisodeRequest(
+                    "explore",
+                    RandomPolicy(n_a, (self.seed, 0, _EXPLORE, i)),
+                    int(o["explore_steps"]),
+                    label=f"explore 0.{i}",
+                )
+                for i in range(int(o["first_explore"]))
+            ]
+        scores = self._scores(episodes, iteration)
+        out = []
+        for i in range(int(o["explore"])):
+            seed = (self.seed, iteration, _EXPLORE, i)
+            if scores:
+                best = max(scores, key=lambda k: (scores[k], k))
+                policy: Any = EpsilonPolicy(self._policies[best], n_a, o["epsilon"], seed)
+            else:
+                policy = RandomPolicy(n_a, seed)
+            out.append(
+                EpisodeRequest(
+                    "explore", policy, int(o["explore_steps"]), label=f"explore {iteration}.{i}"
+                )
+            )
+        return out
+
+    def fit(
+        self, iteration: int, episodes: Sequence[RecordedEpisode]
+    ) -> tuple[Any, dict[str, Any]]:
+        from crpi import Samples, train
+        from crpi.subsampling import make_subsampler
+        from crpi.train import METHODS
+
+        o, task = self.options, self.task
+        real = _samples_of(episodes)
+        info: dict[str, Any] = {"real_samples": len(real.get("actions", ()))}
+        data = dict(real)
+        model = None
+        if o["model"] == "linear" and real:
+            u = self.action_input[real["actions"]]
+            model = fit_linear_model(
+                real["states"], u, real["next_states"], ridge=float(o["model_ridge"])
+            )
+            self.model = model
+            info["model_noise_std"] = np.round(np.sqrt(np.diag(model.noise_cov)), 5).tolist()
+            if int(o["dyna_episodes"]) > 0:
+                box = task.start_spread if o["dyna_box"] is None else o["dyna_box"]
+                syn = synthetic_episodes(
+                    model,
+                    n_episodes=int(o["dyna_episodes"]),
+                    starts=self._box_starts(box),
+                    action_input=self.action_input,
+                    reward=self._reward,
+                    absorbing=self._absorbing,
+                    rng=self._rng(iteration, _DYNA),
+                    max_steps=int(o["dyna_steps"]),
+                )
+                info["synthetic_samples"] = len(syn["actions"])
+                base = int(real["episode"].max()) + 1
+                data = {
+                    k: np.concatenate([real[k], syn[k] + (base if k == "episode" else 0)])
+                    for k in real
+                }
+        samples = Samples(**data, n_actions=task.n_actions)
+        kw = self._train_kw()
+        n_cand = max(1, int(o["candidates"]))
+        sub_name = METHODS[self.method]
+        cands = []
+        for c in range(n_cand):
+            tseed = (
+                self.seed * 1000 + c
+                if o["warm_start"]
+                else int(self._rng(iteration, _TRAIN, c).integers(2**31))
+            )
+            sub = None
+            if o["warm_start"] and sub_name in ("kmeans", "fcm"):
+                sub = self._subsamplers.get(c)
+                if sub is None:
+                    sub = make_subsampler(sub_name, n_clusters=kw.get("n_subset", 100), seed=tseed)
+                    self._subsamplers[c] = sub
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                policy, tinfo = train(
+                    samples, self.method, seed=tseed, subsampler=sub, task=task.name, **kw
+                )
+            cands.append((policy, tinfo, tseed))
+        chosen, sel = 0, None
+        if n_cand > 1 and model is not None:
+            rng = self._rng(iteration, _SELECT)
+            starts = self._box_starts(o["person_box"])(rng, int(o["select_starts"]))
+            sel = []
+            for c, (policy, _, _) in enumerate(cands):
+                bal = model_rollout(
+                    model,
+                    policy,
+                    starts,
+                    action_input=self.action_input,
+                    absorbing=self._absorbing,
+                    steps=int(o["select_steps"]),
+                    rng=self._rng(iteration, _SELECT, c + 1),
+                )
+                sel.append(float(bal.mean()))
+            chosen = int(np.argmax(sel))
+        policy, tinfo, tseed = cands[chosen]
+        info.update(
+            {
+                "samples": len(samples),
+                "candidate": chosen,
+                "train_seed": tseed,
+                "model_scores": sel,
+                "lspi_iterations": tinfo.get("lspi_iterations"),
+                "train_seconds": tinfo.get("seconds"),
+            }
+        )
+        self._policies[iteration] = policy
+        return policy, info
+
+    def evaluate_request(self, iteration: int, policy: Any) -> EpisodeRequest:
+        return EpisodeRequest(
+            "evaluate", policy, int(self.options["eval_steps"]), label=f"evaluate {iteration}"
+        )
+
+    def goal_reached(self, result: EpisodeResult) -> bool:
+        return bool(
+            result.steps >= int(self.options["eval_steps"])
+            and result.outcome.get("longest_balanced_run", 0) >= result.steps
+        )
+
+    def score(self, result: EpisodeResult) -> float:
+        return float(result.outcome.get("longest_balanced_run", result.steps))

@@ -1,0 +1,179 @@
+"""The cart-pole learner of hil.learning: determinism, the model fit, the budget, resuming."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from hil.estimation import CartPoleModel, zoh_discretise
+from hil.learning import Budget, EpisodeRequest, EpisodeResult, learn, make_learner
+from hil.learning.cartpole import CartPoleLearner
+from hil.learning.model import fit_linear_model, synthetic_episodes
+from hil.tasks import CARTPOLE
+
+# Small settings so that a fit takes a fraction of a second.
+SMALL: dict[str, Any] = {
+    "train": {"n_subset": 40, "n_neighbors": 8, "n_features": 8},
+    "dyna_episodes": 200,
+    "candidates": 2,
+    "select_starts": 4,
+    "select_steps": 60,
+    "first_explore": 3,
+    "explore_steps": 40,
+    "eval_steps": 60,
+}
+
+
+class LinearRig:
+    """A fast stand-in rig: the cart-pole linearised about upright (the filter's model),
+    observed exactly, with seeded process noise; episode i draws from (seed, i) only."""
+
+    def __init__(self, seed: int = 0, period: float = 0.05) -> None:
+        A, B = CartPoleModel().continuous()
+        self.F, self.G = zoh_discretise(A, B, period)
+        self.seed, self.period, self.count = seed, period, 0
+
+    def run_episode(self, request: EpisodeRequest) -> EpisodeResult:
+        rng = np.random.default_rng([self.seed, self.count])
+        self.count += 1
+        s = np.array([rng.uniform(-0.1, 0.1), 0.0, rng.uniform(-0.05, 0.05), 0.0])
+        rows = []
+        for _ in range(request.max_steps):
+            a = int(request.policy.act(s))
+            u = CARTPOLE.forces[a]
+            nxt = self.F @ s + self.G[:, 0] * u + rng.normal(0, [1e-4, 1e-3, 1e-4, 1e-3])
+            done = CARTPOLE.absorbing(nxt)
+            rows.append((s, a, CARTPOLE.reward(nxt), nxt, done))
+            s = nxt
+            if done:
+                break
+        names = ("states", "actions", "rewards", "next_states", "absorbing")
+        samples = {n: np.array(c) for n, c in zip(names, zip(*rows, strict=True), strict=True)}
+        steps = len(rows)
+        ok = steps - int(rows[-1][4])
+        return EpisodeResult(
+            samples,
+            steps,
+            steps + 3,
+            (steps + 3) * self.period,
+            outcome={"cycles_balanced": ok, "longest_balanced_run": ok},
+        )
+
+
+def _episodes(seed: int = 0, n: int = 4) -> list[Any]:
+    from hil.learning import RecordedEpisode
+    from hil.learning.cartpole import RandomPolicy
+
+    rig = LinearRig(seed)
+    return [
+        RecordedEpisode(
+            0,
+            "explore",
+            f"e{i}",
+            rig.run_episode(EpisodeRequest("explore", RandomPolicy(3, (seed, i)), 40)),
+        )
+        for i in range(n)
+    ]
+
+
+def test_fit_is_deterministic_in_seed_and_episodes() -> None:
+    eps = _episodes()
+    p1, i1 = make_learner(CARTPOLE, seed=3, **SMALL).fit(0, eps)
+    p2, i2 = make_learner(CARTPOLE, seed=3, **SMALL).fit(0, eps)
+    np.testing.assert_array_equal(p1.weights, p2.weights)
+    assert i1["train_seed"] == i2["train_seed"] and i1["model_scores"] == i2["model_scores"]
+    p3, _ = make_learner(CARTPOLE, seed=4, **SMALL).fit(0, eps)
+    assert p3.weights.shape != p1.weights.shape or not np.array_equal(p3.weights, p1.weights)
+
+
+def test_exploration_requests_are_deterministic() -> None:
+    a = make_learner(CARTPOLE, seed=1, **SMALL).explore_requests(0, [])
+    b = make_learner(CARTPOLE, seed=1, **SMALL).explore_requests(0, [])
+    s = np.zeros(4)
+    assert [[r.policy.act(s) for _ in range(20)] for r in a] == [
+        [r.policy.act(s) for _ in range(20)] for r in b
+    ]
+    assert len(a) == SMALL["first_explore"]
+
+
+def test_model_fit_recovers_a_known_linear_system() -> None:
+    rng = np.random.default_rng(0)
+    A, B = CartPoleModel().continuous()
+    F, G = zoh_discretise(A, B, 0.05)
+    c = np.array([1e-3, -2e-3, 5e-4, 1e-3])
+    s = rng.uniform(-0.2, 0.2, (3000, 4))
+    u = rng.choice([-8.0, 0.0, 8.0], 3000)
+    std = np.array([1e-4, 2e-3, 1e-4, 3e-3])
+    nxt = s @ F.T + u[:, None] * G[:, 0] + c + rng.normal(0, std, (3000, 4))
+    m = fit_linear_model(s, u, nxt, ridge=0.0)
+    np.testing.assert_allclose(m.A, F, atol=5e-3)
+    np.testing.assert_allclose(m.B[:, 0], G[:, 0], rtol=2e-2, atol=1e-4)
+    np.testing.assert_allclose(m.c, c, atol=3e-4)
+    np.testing.assert_allclose(np.sqrt(np.diag(m.noise_cov)), std, rtol=0.1)
+    # and its synthetic episodes end where the task is absorbing
+    syn = synthetic_episodes(
+        m,
+        n_episodes=50,
+        starts=lambda r, n: r.uniform(-0.1, 0.1, (n, 4)),
+        action_input=np.array([-8.0, 0.0, 8.0]),
+        reward=lambda x: np.where(np.abs(x[:, 2]) <= CARTPOLE.angle_limit, 0.0, -1.0),
+        absorbing=lambda x: np.abs(x[:, 2]) > CARTPOLE.angle_limit,
+        rng=np.random.default_rng(1),
+        max_steps=500,
+    )
+    assert syn["absorbing"].sum() == 50 and np.all(np.diff(syn["episode"]) >= 0)
+
+
+@pytest.mark.parametrize(("resets", "seconds"), [(5, 600.0), (50, 9.0), (6, 8.0)])
+def test_budget_is_never_exceeded(resets: int, seconds: float) -> None:
+    budget = Budget(resets, seconds)
+    res = learn(LinearRig(0), make_learner(CARTPOLE, seed=0, **SMALL), budget, period=0.05)
+    assert res.resets <= budget.max_resets
+    assert res.rig_seconds <= budget.max_rig_seconds + 1e-9
+    assert res.stopped in ("resets", "rig time", "goal")
+    assert res.goal_reached or res.policy is not None or res.stopped
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.parametrize("stop_after", [2, 5])
+def test_resume_from_history_equals_an_uninterrupted_run(stop_after: int) -> None:
+    budget = Budget(7, 600.0)
+    full = learn(LinearRig(5), make_learner(CARTPOLE, seed=2, **SMALL), budget, period=0.05)
+
+    rig = LinearRig(5)
+    seen: list[Any] = []
+    rows: list[dict[str, Any]] = []
+
+    def on_episode(rec: Any) -> None:
+        seen.append(rec)
+        if len(seen) == stop_after:
+            raise _Stop
+
+    with pytest.raises(_Stop):
+        learn(
+            rig,
+            make_learner(CARTPOLE, seed=2, **SMALL),
+            budget,
+            period=0.05,
+            on_episode=on_episode,
+            on_iteration=lambda row, _p: rows.append(row),
+        )
+    resumed = learn(
+        rig, make_learner(CARTPOLE, seed=2, **SMALL), budget, period=0.05, history=seen, rows=rows
+    )
+    assert resumed.resets == full.resets
+    assert [e.label for e in resumed.episodes] == [e.label for e in full.episodes]
+    assert [e.result.steps for e in resumed.episodes] == [e.result.steps for e in full.episodes]
+    assert [r["score"] for r in resumed.rows] == [r["score"] for r in full.rows]
+    assert resumed.best_iteration == full.best_iteration
+    np.testing.assert_array_equal(resumed.policy.weights, full.policy.weights)
+
+
+def test_unknown_option_is_refused() -> None:
+    with pytest.raises(ValueError, match="unknown learner option"):
+        CartPoleLearner(CARTPOLE, bogus=1)
