@@ -1,8 +1,15 @@
 """Choosing the subset of states on which the graph is built.
 
 Every subsampler works on states that are already scaled (see :class:`crpi.StateScaler`)
-and follows scikit-learn's conventions: hyperparameters in ``__init__``, ``fit(x)`` returns
-``self`` and sets ``subset_indices_`` (indices into ``x``, distinct, in a stable order).
+and follows scikit-learn's conventions: hyperparameters in ``__init__`` (``get_params`` and
+``set_params``, so ``sklearn.base.clone`` works), ``fit(x)`` returns ``self`` and sets
+``subset_indices_`` (indices into ``x``, distinct, in a stable order).
+
+The clustering subsamplers warm-start a refit from their previous centres. Those centres
+are in the units of the previous fit's ``x``; when the states of successive fits are scaled
+differently (``crpi.train`` refits its ``std`` scaler on every call), pass the scaler as
+``fit(x, scaler=...)``: the previous centres are then mapped through raw units into the new
+frame before the fit starts. A fit without a scaler is in the identity frame (raw units).
 
 ============  =====================================================================
 name          rule
@@ -19,7 +26,8 @@ fcm           fuzzy C-means centres (:func:`crpi.fcm.fuzzy_cmeans`, Algorithm 3)
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+import inspect
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -30,6 +38,9 @@ from sklearn.metrics import pairwise_distances_argmin
 from crpi._validation import as_2d_float, positive_float, positive_int
 from crpi.errors import DataError
 from crpi.fcm import _fuzzy_cmeans
+
+if TYPE_CHECKING:
+    from crpi.scaling import StateScaler
 
 __all__ = [
     "SUBSAMPLERS",
@@ -50,22 +61,97 @@ def nearest_samples(x: NDArray[np.float64], centers: NDArray[np.float64]) -> NDA
     return np.asarray(idx[np.sort(first)], dtype=np.int64)
 
 
+def _frame(scaler: StateScaler | None, d: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(offset, scale) of the frame z = (x - offset) * scale; the identity without a scaler."""
+    if scaler is None:
+        return np.zeros(d), np.ones(d)
+    offset = np.array(scaler.offset_, dtype=np.float64).ravel()
+    scale = np.array(scaler.scale_, dtype=np.float64).ravel()
+    if offset.shape != (d,) or scale.shape != (d,):
+        raise DataError(f"the scaler is for {scale.shape[0]}-D states, the data are {d}-D")
+    return offset, scale
+
+
 class Subsampler:
     """Base class: ``fit(x)`` sets ``subset_indices_``."""
 
     name: ClassVar[str] = ""
     subset_indices_: NDArray[np.int64]
 
-    def fit(self, x: ArrayLike) -> Subsampler:
+    def fit(self, x: ArrayLike, *, scaler: StateScaler | None = None) -> Subsampler:
+        """Select the subset of the scaled states ``x``; ``scaler`` is the fitted
+        :class:`~crpi.StateScaler` that produced them (only the clustering subsamplers use
+        it, to carry their centres from one fit's frame to the next)."""
         xa = as_2d_float("states", x)
+        self._fit_frame = _frame(scaler, xa.shape[1])
         self.subset_indices_ = self._select(xa)
         return self
 
     def _select(self, x: NDArray[np.float64]) -> NDArray[np.int64]:
         raise NotImplementedError
 
-    def get_params(self) -> dict[str, Any]:
-        return {k: v for k, v in vars(self).items() if not k.endswith("_")}
+    @classmethod
+    def _param_names(cls) -> list[str]:
+        sig = inspect.signature(cls.__init__)
+        return [
+            p.name
+            for p in sig.parameters.values()
+            if p.name != "self" and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)
+        ]
+
+    def get_params(self, deep: bool = True) -> dict[str, Any]:
+        """The ``__init__`` parameters (scikit-learn's convention; there are no nested
+        estimators, so ``deep`` changes nothing)."""
+        return {k: getattr(self, k) for k in self._param_names()}
+
+    def set_params(self, **params: Any) -> Subsampler:
+        """Set ``__init__`` parameters by name; returns ``self``."""
+        names = self._param_names()
+        for key, value in params.items():
+            if key not in names:
+                raise DataError(
+                    f"invalid parameter {key!r} for {type(self).__name__}; "
+                    f"valid: {', '.join(names)}"
+                )
+            setattr(self, key, value)
+        return self
+
+
+class _ClusteringSubsampler(Subsampler):
+    """Shared by K-means and FCM: the warm start, carried across frames.
+
+    After a fit, ``cluster_centers_`` are in the frame of that fit's ``x``, recorded as
+    ``centers_offset_`` and ``centers_scale_`` (z = (x - offset) * scale); ``init_centers_``
+    are the centres the fit started from (in its own frame), None for a cold start.
+    """
+
+    n_clusters: int
+    warm_start: bool
+    cluster_centers_: NDArray[np.float64]
+
+    def _warm_init(self, k: int, d: int) -> NDArray[np.float64] | None:
+        """The previous centres mapped into the frame of the current fit, or None."""
+        prev = getattr(self, "cluster_centers_", None)
+        if not (self.warm_start and prev is not None and prev.shape == (k, d)):
+            return None
+        old_offset = getattr(self, "centers_offset_", np.zeros(d))
+        old_scale = getattr(self, "centers_scale_", np.ones(d))
+        offset, scale = self._fit_frame
+        raw = prev / old_scale + old_offset
+        out: NDArray[np.float64] = (raw - offset) * scale
+        return out
+
+    def _record(self, centers: NDArray[np.float64], init: NDArray[np.float64] | None) -> None:
+        self.cluster_centers_ = centers
+        self.centers_offset_, self.centers_scale_ = self._fit_frame
+        self.init_centers_: NDArray[np.float64] | None = init
+        self.warm_started_: bool = init is not None
+
+    def raw_centers(self) -> NDArray[np.float64]:
+        """The fitted centres in raw units (the inverse of the fit's scaling)."""
+        out: NDArray[np.float64] = self.cluster_centers_ / self.centers_scale_
+        out += self.centers_offset_
+        return out
 
 
 class RandomSubsampler(Subsampler):
@@ -135,7 +221,7 @@ class TrajectorySubsampler(Subsampler):
         return np.asarray(kept, dtype=np.int64)
 
 
-class KMeansSubsampler(Subsampler):
+class KMeansSubsampler(_ClusteringSubsampler):
     """K-means subsampling (Algorithm 2 of Xu et al.).
 
     Parameters
@@ -144,7 +230,8 @@ class KMeansSubsampler(Subsampler):
         K, the number of centres, hence at most K graph vertices.
     warm_start : bool, default True
         When fitted before with the same K and dimension, start from the previous centres
-        (the paper carries centres over from one episode count to the next).
+        (the paper carries centres over from one episode count to the next), mapped into
+        the current fit's frame when ``fit`` is given the scaler (see the module doc).
     minibatch_above : int, default 200_000
         Above this many samples use :class:`~sklearn.cluster.MiniBatchKMeans`, which keeps
         time and memory bounded.
@@ -175,9 +262,8 @@ class KMeansSubsampler(Subsampler):
         k = positive_int("n_clusters", self.n_clusters)
         if k > x.shape[0]:
             raise DataError(f"n_clusters={k} exceeds the number of samples {x.shape[0]}")
-        prev = getattr(self, "cluster_centers_", None)
-        warm = self.warm_start and prev is not None and prev.shape == (k, x.shape[1])
-        init: Any = prev if warm else "k-means++"
+        start = self._warm_init(k, x.shape[1])
+        init: Any = start if start is not None else "k-means++"
         model: KMeans | MiniBatchKMeans
         if x.shape[0] > self.minibatch_above:
             model = MiniBatchKMeans(
@@ -199,14 +285,13 @@ class KMeansSubsampler(Subsampler):
                 random_state=self.seed,
             )
         model.fit(x)
-        self.cluster_centers_: NDArray[np.float64] = model.cluster_centers_
+        self._record(np.asarray(model.cluster_centers_, dtype=np.float64), start)
         self.n_iter_: int = int(model.n_iter_)
         self.inertia_: float = float(model.inertia_)
-        self.warm_started_: bool = bool(warm)
         return nearest_samples(x, self.cluster_centers_)
 
 
-class FCMSubsampler(Subsampler):
+class FCMSubsampler(_ClusteringSubsampler):
     """Fuzzy C-means subsampling (Algorithm 3 of Xu et al.).
 
     Parameters
@@ -220,7 +305,8 @@ class FCMSubsampler(Subsampler):
     max_iter : int, default 300
         T, the iteration limit.
     warm_start : bool, default True
-        Start from the previous centres when fitted before with the same c and dimension.
+        Start from the previous centres when fitted before with the same c and dimension
+        (mapped into the current fit's frame, as for K-means).
     subsample_above : int or None, default 100_000
         With more samples than this, the centres are fitted on a seeded uniform random
         subset of this many samples (then the subset of the graph is still the sample of
@@ -253,8 +339,7 @@ class FCMSubsampler(Subsampler):
 
     def _select(self, x: NDArray[np.float64]) -> NDArray[np.int64]:
         k = positive_int("n_clusters", self.n_clusters)
-        prev = getattr(self, "cluster_centers_", None)
-        warm = self.warm_start and prev is not None and prev.shape == (k, x.shape[1])
+        start = self._warm_init(k, x.shape[1])
         n = x.shape[0]
         fit_x = x
         seed: int | np.random.Generator | None = self.seed
@@ -271,15 +356,14 @@ class FCMSubsampler(Subsampler):
             tol=self.tol,
             max_iter=self.max_iter,
             init=None,
-            init_centers=prev if warm else None,
+            init_centers=start,
             seed=seed,
             keep_u=False,
         )
         self.fit_size_: int = int(fit_x.shape[0])
-        self.cluster_centers_: NDArray[np.float64] = res.centers
+        self._record(res.centers, start)
         self.n_iter_: int = res.n_iter
         self.objective_: float = res.objective[-1]
-        self.warm_started_: bool = bool(warm)
         return nearest_samples(x, self.cluster_centers_)
 
 

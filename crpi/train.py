@@ -133,7 +133,8 @@ def train(
         Seeds the subsampling (K-means init, FCM init, random subset).
     subsampler : Subsampler, optional
         A subsampler to reuse: a K-means or FCM one warm-starts from the centres it found
-        on the previous call (the paper's episode-to-episode warm start).
+        on the previous call (the paper's episode-to-episode warm start), moved from that
+        call's scaled units into this call's (the scaler is refitted on every call).
     task : str, optional
         The task name recorded in the policy file.
     **overrides
@@ -184,7 +185,7 @@ def train(
             subsampler = make_subsampler(sub_name, **_subset_params(sub_name, p, seed))
         elif subsampler.name != sub_name:
             raise DataError(f"method {method} needs a {sub_name} subsampler, got {subsampler.name}")
-        subsampler.fit(z)
+        subsampler.fit(z, scaler=scaler)
         subset = samples.states[subsampler.subset_indices_]
         if p["add_absorbing"] and samples.absorbing.any():
             subset = np.unique(np.vstack([subset, samples.next_states[samples.absorbing]]), axis=0)

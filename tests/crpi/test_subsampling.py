@@ -251,3 +251,91 @@ def test_fcm_fits_a_seeded_random_subset_above_the_limit():
 def test_fcm_subsample_limit_is_checked():
     with pytest.raises(crpi.DataError, match="subsample_above"):
         FCMSubsampler(6, subsample_above=3).fit(blobs(0))
+
+
+# ---------------------------------------------------------------- warm start across frames
+def grown_data() -> tuple[np.ndarray, np.ndarray]:
+    """A data set and a grown one whose mean and spread differ a lot from the first."""
+    x = blobs(4)
+    extra = np.random.default_rng(9).normal(loc=[6.0, -4.0], scale=[5.0, 0.5], size=(200, 2))
+    return x, np.vstack([x, extra])
+
+
+def map_frame(centres, old: crpi.StateScaler, new: crpi.StateScaler) -> np.ndarray:
+    """Centres in ``old``'s scaled units, written in ``new``'s (through raw units)."""
+    raw = centres / old.scale_ + old.offset_
+    return (raw - new.offset_) * new.scale_
+
+
+@pytest.mark.parametrize("kind", list(CLUSTERING))
+def test_warm_start_maps_the_previous_centres_into_the_new_frame(kind, cluster_inits):
+    """The centres of a fit on states scaled by one scaler are the start of the next fit,
+    on states scaled by another, after being moved into the new scaled units."""
+    x, grown = grown_data()
+    s1 = crpi.StateScaler("std").fit(x)
+    s2 = crpi.StateScaler("std").fit(grown)
+    sub = CLUSTERING[kind](8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", crpi.ConvergenceWarning)
+        sub.fit(s1.transform(x), scaler=s1)
+        previous = sub.cluster_centers_.copy()
+        sub.fit(s2.transform(grown), scaler=s2)
+    expected = map_frame(previous, s1, s2)
+    # Without the mapping the start would be ``previous``: far from the expected one.
+    assert np.abs(expected - previous).max() > 0.5
+    assert sub.warm_started_ is True
+    np.testing.assert_allclose(sub.init_centers_, expected, rtol=0, atol=1e-12)
+    # What the solver was really started from (first fit: a cold start).
+    assert len(cluster_inits) == 2
+    assert cluster_inits[0] is None or isinstance(cluster_inits[0], str)
+    np.testing.assert_allclose(cluster_inits[1], expected, rtol=0, atol=1e-12)
+    # The frame of the new centres is recorded, so the raw centres are known.
+    np.testing.assert_array_equal(sub.centers_scale_, s2.scale_)
+    np.testing.assert_allclose(
+        sub.raw_centers(), sub.cluster_centers_ / s2.scale_ + s2.offset_, atol=1e-12
+    )
+
+
+@pytest.mark.parametrize("kind", list(CLUSTERING))
+def test_a_fit_without_a_scaler_is_in_raw_units(kind, cluster_inits):
+    """Raw states after scaled ones: the start is the previous centres in raw units."""
+    x, grown = grown_data()
+    s1 = crpi.StateScaler("std").fit(x)
+    sub = CLUSTERING[kind](8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", crpi.ConvergenceWarning)
+        sub.fit(s1.transform(x), scaler=s1)
+        previous = sub.cluster_centers_.copy()
+        sub.fit(grown)
+        np.testing.assert_allclose(sub.init_centers_, previous / s1.scale_ + s1.offset_, atol=1e-12)
+        again = sub.cluster_centers_.copy()
+        sub.fit(grown)  # raw to raw: the centres as they are
+    np.testing.assert_array_equal(sub.init_centers_, again)
+    np.testing.assert_array_equal(cluster_inits[2], again)
+
+
+@pytest.mark.parametrize("name", list(SUBSAMPLERS))
+def test_subsamplers_clone_and_set_params_like_scikit_learn(name):
+    from sklearn.base import clone
+
+    sub = make_subsampler(name)
+    first = next(iter(sub.get_params(deep=True)))
+    twin = clone(sub)
+    assert type(twin) is type(sub) and twin is not sub
+    assert twin.get_params(deep=False) == sub.get_params(deep=True)
+    value = 0.25 if name == "trajectory" else 7
+    assert twin.set_params(**{first: value}) is twin
+    assert getattr(twin, first) == value and getattr(sub, first) != value
+    with pytest.raises(crpi.DataError, match="invalid parameter"):
+        twin.set_params(n_clusterz=3)
+
+
+def test_a_clone_is_unfitted():
+    from sklearn.base import clone
+
+    sub = KMeansSubsampler(n_clusters=5, seed=0).fit(blobs(1))
+    twin = clone(sub)
+    assert not hasattr(twin, "cluster_centers_")
+    assert twin.get_params() == sub.get_params()
+    twin.fit(blobs(1))
+    assert twin.warm_started_ is False

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import crpi
-from crpi.subsampling import KMeansSubsampler
+from crpi.subsampling import FCMSubsampler, KMeansSubsampler
 from firmware_sim.plants.pendulum import balance_steps, collect_random_episodes
 
 
@@ -68,6 +68,35 @@ def test_a_reused_subsampler_warm_starts(pendulum_samples):
         assert sub.warm_started_ is False
         crpi.train(pendulum_samples, "crpi-kmeans", subsampler=sub)
     assert sub.warm_started_ is True
+
+
+@pytest.mark.parametrize(
+    ("method", "make"),
+    [
+        ("crpi-kmeans", lambda: KMeansSubsampler(n_clusters=40, seed=0)),
+        ("crpi-fcm", lambda: FCMSubsampler(n_clusters=40, seed=0)),
+    ],
+    ids=["kmeans", "fcm"],
+)
+def test_warm_start_on_grown_data_starts_in_the_new_scaled_frame(method, make, cluster_inits):
+    """train() refits the std scaler on each call: the centres found on 20 episodes start the
+    fit on 100 episodes after being moved from the first call's scaled units to the second's."""
+    small = crpi.Samples(**collect_random_episodes(20, np.random.default_rng(4)))
+    grown = crpi.Samples(**collect_random_episodes(100, np.random.default_rng(4)))
+    sub = make()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", crpi.ConvergenceWarning)
+        first, _ = crpi.train(small, method, subsampler=sub)
+        previous = sub.cluster_centers_.copy()
+        second, _ = crpi.train(grown, method, subsampler=sub)
+    s1, s2 = first.basis.scaler, second.basis.scaler
+    expected = (previous / s1.scale_ + s1.offset_ - s2.offset_) * s2.scale_
+    # The two frames differ enough that starting from the unmapped centres is caught.
+    assert np.abs(expected - previous).max() > 1e-3
+    assert sub.warm_started_ is True
+    assert len(cluster_inits) == 2
+    np.testing.assert_allclose(cluster_inits[1], expected, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sub.init_centers_, expected, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize(
