@@ -349,6 +349,7 @@ class LearnFolder:
 
 
 DEFAULT_STRATEGY = "plain"
+STRATEGIES = ("plain",)
 
 
 def make_learner_from(settings: dict[str, Any]) -> Any:
@@ -431,8 +432,6 @@ def _check(args: argparse.Namespace, task: Task) -> None:
         raise LearnError(f"--out {out} is a folder; name the policy file to write")
     if not out.parent.is_dir():
         raise LearnError(f"the folder of --out {out} does not exist")
-    if args.manual_reset and args.mode == "lockstep":
-        raise LearnError("--manual-reset is for a real rig: use --mode realtime")
 
 
 def learn_command(args: argparse.Namespace) -> int:
@@ -473,7 +472,7 @@ def learn_command(args: argparse.Namespace) -> int:
             "manual_reset": bool(args.manual_reset),
             "interface": args.interface,
             "channel": args.channel,
-            "learner": {},
+            "learner": {"strategy": args.strategy},
         }
         history = []
         lf = LearnFolder(root, settings)
@@ -627,6 +626,14 @@ def add_parser(sub: Any) -> None:
     from crpi.train import METHODS
 
     p.add_argument("--method", choices=tuple(METHODS), default="crpi-kmeans")
+    p.add_argument(
+        "--strategy",
+        choices=STRATEGIES,
+        default=DEFAULT_STRATEGY,
+        help="how episodes and retraining alternate (docs/learn.md): plain = explore with "
+        "the current policy plus random actions, retrain on the rig's samples "
+        f"[{DEFAULT_STRATEGY}]",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the learner [0]")
     p.add_argument("--record", help="the run folder [logs/<time>-<task>-learn/]")
     p.add_argument(

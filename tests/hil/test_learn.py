@@ -1,0 +1,227 @@
+"""``hil learn`` against ``firmware-sim serve --slcan-pty``: two processes over the pty.
+
+These use the plain strategy with a tiny budget: they check the protocol (resets, the
+operator's prompt, the run folder, resume, rebuild), not how well it learns
+(``benchmarks.learn`` measures that)."""
+
+from __future__ import annotations
+
+import json
+import os
+import pty
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from firmware_sim.process import ServeProcess
+from hil.protocol import Codec
+
+
+def hil_learn(task: str, channel: str, *extra: str) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "hil.cli",
+        "learn",
+        "--task",
+        task,
+        "--interface",
+        "slcan",
+        "--channel",
+        channel,
+        "--mode",
+        "lockstep",
+        "--strategy",
+        "plain",
+        *extra,
+    ]
+
+
+@pytest.fixture
+def env(cli_env: dict[str, str]) -> dict[str, str]:
+    return {**cli_env, "CI": "true"}
+
+
+def test_learn_records_every_episode_and_rebuilds_its_policy(tmp_path, env):
+    from crpi import load_policy
+    from hil.learn import rebuild
+
+    root, out = tmp_path / "run", tmp_path / "policy.npz"
+    with ServeProcess.slcan("cartpole", seed=3, env=env) as node:
+        proc = subprocess.run(
+            hil_learn("cartpole", node.channel, "--max-resets", "9", "--record", str(root),
+                      "--out", str(out), "--quiet"),
+            capture_output=True, text=True, env=env, timeout=240,
+        )  # fmt: skip
+    assert proc.returncode == 1, proc.stderr  # 9 resets do not balance: the budget ends it
+    line = json.loads(proc.stdout.strip().splitlines()[-1])
+    doc = json.loads((root / "learn.json").read_text())
+    assert line["resets"] == len(doc["episodes"]) == 9
+    assert line["goal_reached"] is False and line["exit_code"] == 1
+    assert doc["status"] == "budget (resets)"
+    folders = sorted(p.name for p in (root / "episodes").iterdir())
+    assert folders == [e["folder"].split("/")[-1] for e in doc["episodes"]]
+    for e in doc["episodes"]:
+        summary = json.loads((root / e["folder"] / "summary.json").read_text())
+        assert summary["cycles"] == e["cycles"]
+        assert summary["stop_sent"] is True
+        assert e["rig_seconds"] == pytest.approx(e["cycles"] * 0.05)
+        # A person-like start: cart near the centre, pole near upright, at rest.
+        x, xd, th, thd = e["start"]
+        assert abs(x) <= 0.1 and abs(th) <= 0.05 and xd == thd == 0.0
+    assert line["rig_seconds"] == pytest.approx(sum(e["rig_seconds"] for e in doc["episodes"]))
+    assert line["samples"] == sum(e["samples"] for e in doc["episodes"])
+    assert len(doc["iterations"]) == line["iterations"] >= 1
+    # The policy written is the best one, and the folder alone rebuilds it exactly.
+    saved = load_policy(out)
+    rebuilt, info = rebuild(root)
+    assert info["iteration"] == doc["best_iteration"]
+    assert np.array_equal(rebuilt.weights, saved.weights)
+    assert np.array_equal(rebuilt.basis.eigenvectors, saved.basis.eigenvectors)
+
+
+def _frames(log: Path) -> list[can.Message]:
+    with can.LogReader(str(log)) as reader:
+        return list(reader)
+
+
+def test_manual_reset_prompts_after_the_stop_command_and_waits_for_enter(tmp_path, env):
+    codec = Codec()
+    root, out = tmp_path / "run", tmp_path / "policy.npz"
+    master, slave = pty.openpty()  # the operator's terminal
+    answered: list[float] = []
+    prompts: list[str] = []
+    with ServeProcess.slcan("p3at", seed=1, env=env) as node:
+        proc = subprocess.Popen(
+            hil_learn("p3at", node.channel, "--manual-reset", "--max-resets", "6",
+                      "--record", str(root), "--out", str(out), "--quiet"),
+            stdin=slave, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True,
+        )  # fmt: skip
+        os.close(slave)
+        assert proc.stderr is not None
+        deadline = time.monotonic() + 180
+        try:
+            while proc.poll() is None and time.monotonic() < deadline:
+                ready, _, _ = select.select([proc.stderr], [], [], 1.0)
+                if not ready:
+                    continue
+                text = proc.stderr.readline()
+                if "press Enter" in text:
+                    prompts.append(text)
+                    time.sleep(0.3)  # the operator takes a moment; nothing may move meanwhile
+                    answered.append(time.time())
+                    os.write(master, b"\n")
+            stdout, _ = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            os.close(master)
+    assert proc.returncode in (0, 1), stdout
+    doc = json.loads((root / "learn.json").read_text())
+    assert len(prompts) == len(doc["episodes"]) == 6  # 5 explorations, 1 evaluation
+    assert all("place the robot" in p for p in prompts)
+    assert "x = 0.00 m, y = 0.00 m" in prompts[-1]  # the evaluation pose is asked for
+    cmd_id = codec.frame_id("P3atCommand")
+    sync_id = codec.frame_id("Sync")
+    for e, t_enter in zip(doc["episodes"], answered, strict=True):
+        frames = _frames(root / e["folder"] / "can.log")
+        first_sync = next(m for m in frames if m.arbitration_id == sync_id)
+        stops = [
+            m
+            for m in frames
+            if m.arbitration_id == cmd_id
+            and m.timestamp < first_sync.timestamp
+            and codec.decode(m)[1]["enable"] == 0
+        ]
+        # The stop command went out before the prompt; no Sync before the operator's Enter.
+        assert stops and stops[0].timestamp < t_enter - 0.2
+        assert first_sync.timestamp >= t_enter - 0.05
+        if e["kind"] == "explore":  # the operator chose the pose: the learner does not know it
+            assert e["start"] is None
+        summary = json.loads((root / e["folder"] / "summary.json").read_text())
+        # 3 frames at rest before the first action (the filter's warm-up).
+        assert summary["cycles"] - summary["active_cycles"] >= 3
+
+
+def test_sigterm_stops_consistently_and_resume_continues(tmp_path, env):
+    root, out = tmp_path / "run", tmp_path / "policy.npz"
+    with ServeProcess.slcan("cartpole", seed=5, env=env) as node:
+        args = hil_learn("cartpole", node.channel, "--max-resets", "14", "--record", str(root),
+                         "--out", str(out), "--quiet")  # fmt: skip
+        proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+        deadline = time.monotonic() + 120
+        n = 0
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                n = len(json.loads((root / "learn.json").read_text())["episodes"])
+            except (OSError, ValueError, KeyError):
+                n = 0
+            if n >= 6:
+                break
+            time.sleep(0.02)
+        assert n >= 6, "the learning run did not get going"
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=60)
+        assert proc.returncode == 143, stderr
+        doc = json.loads((root / "learn.json").read_text())
+        assert doc["status"] == "interrupted"
+        done = len(doc["episodes"])
+        assert 6 <= done < 14
+        for e in doc["episodes"]:  # every episode recorded is complete and stopped the rig
+            assert json.loads((root / e["folder"] / "summary.json").read_text())["stop_sent"]
+        resumed = subprocess.run(
+            [*hil_learn("cartpole", node.channel, "--resume", str(root), "--out", str(out),
+                        "--quiet")],
+            capture_output=True, text=True, env=env, timeout=240,
+        )  # fmt: skip
+    assert resumed.returncode == 1, resumed.stderr
+    line = json.loads(resumed.stdout.strip().splitlines()[-1])
+    doc = json.loads((root / "learn.json").read_text())
+    # An episode cut by the signal is on disk but was never counted: it is run again.
+    assert line["resets"] == len(doc["episodes"]) == 14
+    assert [e["index"] for e in doc["episodes"]] == list(range(14))
+    assert [r["iteration"] for r in doc["iterations"]] == list(range(len(doc["iterations"])))
+    assert out.is_file()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--task", "robot"], "invalid choice"),
+        (["--task", "cartpole", "--interface", "slcan"], "--channel is needed"),
+        (["--task", "cartpole", "--interface", "virtual", "--max-resets", "0"], "--max-resets"),
+        (["--task", "cartpole", "--interface", "virtual", "--max-minutes", "-1"], "--max-minutes"),
+        (["--task", "cartpole", "--interface", "virtual", "--goal-cycles", "0"], "--goal-cycles"),
+    ],
+)
+def test_bad_input_is_one_error_line_and_exit_2(tmp_path, cli_env, args, message):
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "learn", *args, "--out", str(tmp_path / "p.npz")],
+        capture_output=True, text=True, env=cli_env, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    errors = [ln for ln in proc.stderr.splitlines() if "error:" in ln]
+    assert len(errors) == 1 and message in errors[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_resume_folder_of_another_task_is_refused(tmp_path, cli_env):
+    root = tmp_path / "run"
+    root.mkdir()
+    (root / "learn.json").write_text(
+        json.dumps({"format": 1, "task": "p3at", "settings": {"task": "p3at"}, "episodes": []})
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "learn", "--task", "cartpole", "--interface",
+         "virtual", "--resume", str(root), "--out", str(tmp_path / "p.npz")],
+        capture_output=True, text=True, env=cli_env, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    assert proc.stderr.count("error:") == 1 and "task p3at, not cartpole" in proc.stderr
