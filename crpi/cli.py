@@ -77,7 +77,10 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PATH",
         help="CAN logs or run folders recorded by hil run/collect or can_logger (any "
         "can.LogReader format); the states are rebuilt with the controller's own filter, and "
-        "the task's train_settings are the defaults",
+        "the task's train_settings are the defaults. A hil learn folder (one holding "
+        "learn.json) is rebuilt with its recorded settings instead: the learner's fits are "
+        "replayed from its episodes' logs (hil.learn.rebuild, imported only then), which "
+        "gives the run's final policy exactly; only --method may then be given",
     )
     tr.add_argument("--method", default="crpi-kmeans", choices=list(METHODS))
     tr.add_argument(
@@ -180,6 +183,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     _check_out(args.out)
     log_report = None
     task_defaults: dict[str, Any] = {}
+    if args.from_logs is not None and len(args.from_logs) == 1:
+        if (Path(args.from_logs[0]) / "learn.json").is_file():
+            return _rebuild_learn_run(args)
     if args.from_logs is not None:
         samples, log_report = _samples_from_logs(args.from_logs, args.task, args.n_actions)
         args.task = log_report["task"]
@@ -226,6 +232,20 @@ def _cmd_train(args: argparse.Namespace) -> int:
         out["task"] = log_report["task"]
         out["logs"] = {k: v for k, v in log_report.items() if k != "files"}
     print(json.dumps(out))
+    return EXIT_OK
+
+
+def _rebuild_learn_run(args: argparse.Namespace) -> int:
+    """``crpi train --from-logs DIR`` on a ``hil learn`` folder: its final policy, rebuilt.
+    The learner lives with the controller; the library itself never imports it."""
+    from hil.learn import rebuild
+
+    method = None if args.method == "crpi-kmeans" else args.method
+    policy, info = rebuild(Path(args.from_logs[0]), method=method)
+    policy.save(args.out)
+    print(
+        json.dumps({"rebuilt": str(args.from_logs[0]), "out": str(args.out), **info}, default=str)
+    )
     return EXIT_OK
 
 

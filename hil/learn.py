@@ -94,21 +94,9 @@ class _OneEpisode:
             )
         else:
             assert self.start is not None
-            # Commands 2 and 3 carry no target node: every emulated node on the bus takes them.
-            st = [float(v) for v in self.start] + [0.0] * (4 - len(self.start))
-            enc = controller.codec.encode
-            controller.send_frame(
-                enc(
-                    "SimControl",
-                    {"command": 2, "state_0": st[0], "state_1": st[1]},
-                )
-            )
-            controller.send_frame(
-                enc(
-                    "SimControl",
-                    {"command": 3, "state_2": st[2], "state_3": st[3]},
-                )
-            )
+            from hil.run import stage_start
+
+            stage_start(controller, self.start)
         return True
 
     def done(self, state: np.ndarray, steps: int) -> bool:
@@ -349,7 +337,7 @@ class LearnFolder:
 
 
 DEFAULT_STRATEGY = "plain"
-STRATEGIES = ("plain",)
+STRATEGIES = ("dyna", "plain")
 
 
 def make_learner_from(settings: dict[str, Any]) -> Any:
@@ -366,17 +354,33 @@ def make_learner_from(settings: dict[str, Any]) -> Any:
         from hil.learning.plain import PlainLearner
 
         return PlainLearner(task, **common, **options)
+    if strategy == "dyna":
+        from hil.learning import make_learner
+
+        try:
+            if task.name == "cartpole":
+                return make_learner(
+                    task, common["method"], seed=common["seed"],
+                    eval_steps=common["goal_cycles"], **options,
+                )  # fmt: skip
+            return make_learner(task, common["method"], seed=common["seed"], **options)
+        except ValueError as exc:
+            raise LearnError(str(exc)) from None
     raise LearnError(f"unknown learning strategy {strategy!r}")
 
 
-def rebuild(root: Path) -> tuple[Any, dict[str, Any]]:
+def rebuild(root: Path, *, method: str | None = None) -> tuple[Any, dict[str, Any]]:
     """The final (best) policy of a learning run, rebuilt from its CAN logs and settings:
     the learner's fits are replayed in order (the warm start carries) up to the best
-    iteration. Returns (policy, info)."""
+    iteration. ``method`` fits another ``crpi.train`` method on the same episodes instead
+    (the baselines of ``benchmarks.learn``). Returns (policy, info)."""
     lf, history = LearnFolder.load(root)
     if lf.best_iteration is None:
         raise LearnError(f"{root}: no iteration was evaluated, so there is no policy to rebuild")
-    learner = make_learner_from(lf.settings)
+    settings = dict(lf.settings)
+    if method is not None:
+        settings["method"] = method
+    learner = make_learner_from(settings)
     policy = info = None
     for row in lf.iterations:
         it = int(row["iteration"])

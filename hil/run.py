@@ -53,6 +53,31 @@ def open_bus(interface: str | None, channel: str | None) -> Any:
         raise ConnectionError(f"cannot open the CAN bus ({interface}, {channel}): {exc}") from None
 
 
+def stage_start(controller: Controller, start: Any) -> None:
+    """Emulator only: set the plant to ``start`` (cart-pole (x, x_dot, theta, theta_dot), or
+    a P3-AT pose (x, y, theta)) through SimControl 2 (stage the first two values) and 3 (the
+    last two, then reset). Commands 2 and 3 carry no target node: every emulated node on the
+    bus takes them; a real node ignores SimControl."""
+    st = [float(v) for v in start] + [0.0] * (4 - len(start))
+    enc = controller.codec.encode
+    controller.send_frame(enc("SimControl", {"command": 2, "state_0": st[0], "state_1": st[1]}))
+    controller.send_frame(enc("SimControl", {"command": 3, "state_2": st[2], "state_3": st[3]}))
+
+
+def parse_start(text: str, task: Task) -> list[float]:
+    """``--start`` values: comma-separated, one per plant state of the task, finite."""
+    import math
+
+    n = 4 if task.name == "cartpole" else 3
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise RunError(f"--start must be {n} comma-separated numbers, got {text!r}") from None
+    if len(values) != n or not all(math.isfinite(v) and abs(v) < 80 for v in values):
+        raise RunError(f"--start must be {n} finite comma-separated numbers, got {text!r}")
+    return values
+
+
 def request_realtime() -> str:
     """Ask for SCHED_FIFO; say plainly what happened."""
     if not hasattr(os, "sched_setscheduler"):
@@ -83,6 +108,7 @@ def execute(
     signals: bool = True,
     episodes: Any = None,
     recorder_options: dict[str, Any] | None = None,
+    start: Any = None,
 ) -> dict[str, Any]:
     """One recorded controller run: open the recording and the bus, warm up, run the loop,
     close everything. Returns the summary (with ``record``, the run folder, when recorded);
@@ -124,6 +150,8 @@ def execute(
         )
         if signals:
             install_signal_handlers(controller)
+        if start is not None:
+            stage_start(controller, start)
         summary = controller.run()
     except BaseException as exc:
         if recorder is not None:  # what was recorded stays; say how the run ended
@@ -168,6 +196,7 @@ def run(args: argparse.Namespace) -> int:
         raise RunError(f"--cycles must be >= 1, got {args.cycles}")
     if args.duration is not None and args.duration <= 0:
         raise RunError(f"--duration must be > 0, got {args.duration}")
+    start = parse_start(args.start, task) if args.start is not None else None
     if args.rt:
         print(f"hil run: {request_realtime()}", file=sys.stderr)
     record = None
@@ -186,7 +215,8 @@ def run(args: argparse.Namespace) -> int:
         channel=args.channel,
         config=config,
         record=record,
-        metadata={"policy": str(args.policy)},
+        metadata={"policy": str(args.policy), "start": start},
+        start=start,
     )
     if "error" in summary:
         print(f"error: {summary['error']}", file=sys.stderr)
@@ -216,3 +246,9 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--record", help="the run folder [logs/<time>-<task>/]")
     p.add_argument("--no-record", action="store_true", help="do not record")
     p.add_argument("--rt", action="store_true", help="ask for SCHED_FIFO scheduling")
+    p.add_argument(
+        "--start",
+        metavar="VALUES",
+        help="emulator only: first set the plant through SimControl to this state, "
+        "comma-separated (cart-pole x,x_dot,theta,theta_dot; P3-AT pose x,y,theta)",
+    )

@@ -84,8 +84,10 @@ class CartPoleTask(Task):
         )
 
     def episode_outcome(self, steps: int, absorbed: bool) -> dict[str, Any]:
-        """Cycles balanced: the acted steps, every one of them inside the region."""
-        return {"cycles_balanced": int(steps), "fell": bool(absorbed)}
+        """Cycles balanced: the acted steps, every one of them inside the region (an episode
+        ends at the first state outside)."""
+        n = int(steps)
+        return {"cycles_balanced": n, "longest_balanced_run": n, "fell": bool(absorbed)}
 
     def describe(self) -> dict[str, Any]:
         return {**super().describe(), "forces": list(self.forces)}

@@ -85,6 +85,19 @@ def test_learn_records_every_episode_and_rebuilds_its_policy(tmp_path, env):
     assert info["iteration"] == doc["best_iteration"]
     assert np.array_equal(rebuilt.weights, saved.weights)
     assert np.array_equal(rebuilt.basis.eigenvectors, saved.basis.eigenvectors)
+    # The same through the command line a user runs on the folder.
+    again = tmp_path / "again.npz"
+    proc = subprocess.run(
+        [sys.executable, "-m", "crpi.cli", "train", "--from-logs", str(root), "--out", str(again)],
+        capture_output=True, text=True, env=env, timeout=240,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["iteration"] == doc["best_iteration"]
+    assert np.array_equal(load_policy(again).weights, saved.weights)
+    # The rebuild really depends on the logs: one episode less gives another policy.
+    doc["iterations"][doc["best_iteration"]]["episodes_for_fit"] -= 1
+    (root / "learn.json").write_text(json.dumps(doc))
+    assert not np.array_equal(rebuild(root)[0].weights, saved.weights)
 
 
 def _frames(log: Path) -> list[can.Message]:

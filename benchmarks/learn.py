@@ -1,0 +1,275 @@
+"""Learning on the rig, measured the way a user meets it: ``hil learn`` over the SLCAN pty
+against ``firmware-sim serve --variant N`` (a family of plants whose masses, pole length,
+friction, noise, wheel lag and slip differ from the nominal emulator), then the learned
+policy checked from new starts.
+
+    python -m benchmarks.learn [--tasks cartpole,p3at] [--variants 1-10] [--quick]
+
+Cart-pole, per variant: ``hil learn`` (person-like resets staged through SimControl, at most
+50 resets and 10 minutes of rig time), then ``hil run --cycles 10003 --start S`` from a new
+person-like start S: success when all 10,000 acted cycles (after the 3 at rest) stay inside
+|theta| <= pi/15, |x| <= 0.4 m. RPI (rpi-random) and LSPI-RBF are then fitted by the same
+learner on the same recorded episodes (``hil.learn.rebuild(method=...)``) and checked the
+same way.
+
+P3-AT, per variant: ``hil learn`` (at most 100 resets), then the learned gain schedule and
+each fixed gain set driven from (0, 0, 0) and from 20 seeded poses of the paper's box
+(``hil.run.execute`` with ``--start``, the code of ``hil run``): steps to the path.
+
+Everything runs in lockstep, so rig time is cycles x 0.05 s, not the wall clock. Results go
+to ``benchmarks/results/learn.json`` (``--out``); ``docs/RESULTS.md`` reads them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+CHECK_CYCLES = 10_000
+P3AT_POSES = 20
+P3AT_CAP = 3000
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(ROOT), "CI": os.environ.get("CI", "true")}
+
+
+def _learn(
+    task: str, channel: str, folder: Path, seed: int, extra: list[str]
+) -> tuple[dict[str, Any], float]:
+    out = folder.with_suffix(".npz")
+    cmd = [
+        sys.executable, "-m", "hil.cli", "learn", "--task", task, "--interface", "slcan",
+        "--channel", channel, "--mode", "lockstep", "--seed", str(seed), "--record",
+        str(folder), "--out", str(out), "--quiet", *extra,
+    ]  # fmt: skip
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=3600)
+    wall = time.perf_counter() - t0
+    if proc.returncode not in (0, 1):
+        raise RuntimeError(f"hil learn failed ({proc.returncode}): {proc.stderr[-2000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1]), wall
+
+
+def _hil_run(
+    task: str, channel: str, policy: Path, start: list[float], cycles: int
+) -> dict[str, Any]:
+    cmd = [
+        sys.executable, "-m", "hil.cli", "run", "--task", task, "--policy", str(policy),
+        "--interface", "slcan", "--channel", channel, "--mode", "lockstep", "--cycles",
+        str(cycles), "--no-record", "--start", ",".join(f"{v:.6f}" for v in start),
+    ]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=1800)
+    if proc.returncode not in (0, 3):
+        raise RuntimeError(f"hil run failed ({proc.returncode}): {proc.stderr[-2000:]}")
+    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
+def _balanced(summary: dict[str, Any]) -> dict[str, Any]:
+    o = summary.get("outcome", {})
+    active = int(summary.get("active_cycles", 0))
+    return {
+        "active_cycles": active,
+        "cycles_balanced": int(o.get("cycles_balanced", 0)),
+        "longest_balanced_run": int(o.get("longest_balanced_run", 0)),
+        "fault": summary.get("fault_reason"),
+        "success": active >= CHECK_CYCLES
+        and int(o.get("cycles_balanced", 0)) >= CHECK_CYCLES
+        and not summary.get("fault_reason"),
+    }
+
+
+def cartpole_variant(variant: int, work: Path, *, extra: list[str]) -> dict[str, Any]:
+    from firmware_sim.process import ServeProcess
+    from hil.learn import rebuild
+    from hil.tasks import CARTPOLE
+
+    folder = work / f"cartpole-v{variant}"
+    start = [float(v) for v in CARTPOLE.person_start(np.random.default_rng([5000, variant]))]
+    out: dict[str, Any] = {"variant": variant, "check_start": start}
+    with ServeProcess.slcan(
+        "cartpole", mode="lockstep", seed=1000 + variant, env=_env(), variant=variant
+    ) as node:
+        line, wall = _learn("cartpole", node.channel, folder, variant, extra)
+        out["learn"] = {**line, "wall_seconds": round(wall, 1)}
+        checks: dict[str, Any] = {}
+        policy = folder.with_suffix(".npz")
+        checks["crpi-kmeans"] = _balanced(
+            _hil_run("cartpole", node.channel, policy, start, CHECK_CYCLES + 3)
+        )
+        for method in ("rpi-random", "lspi-rbf"):
+            try:
+                pol, _ = rebuild(folder, method=method)
+            except Exception as exc:  # a baseline that cannot be fitted is a result too
+                checks[method] = {"success": False, "error": f"{type(exc).__name__}: {exc}"}
+                continue
+            path = folder.with_name(f"{folder.name}-{method}.npz")
+            pol.save(path)
+            checks[method] = _balanced(
+                _hil_run("cartpole", node.channel, path, start, CHECK_CYCLES + 3)
+            )
+        out["checks"] = checks
+    doc = json.loads((folder / "learn.json").read_text())
+    out["curve"] = [
+        {
+            "resets": r["resets"],
+            "rig_seconds": r["rig_seconds"],
+            "eval_steps": r["evaluation"]["steps"],
+        }
+        for r in doc["iterations"]
+    ]
+    return out
+
+
+class _Fixed:
+    """One fixed PD gain set."""
+
+    def __init__(self, action: int) -> None:
+        self.action, self.state_dim, self.n_actions, self.task = action, 2, 3, "p3at"
+
+    def act(self, state: Any) -> int:
+        return self.action
+
+
+def _p3at_steps(channel: str, policy: Any, pose: list[float]) -> int | None:
+    from hil.loop import LoopConfig
+    from hil.run import execute
+    from hil.tasks import P3AT
+
+    cfg = LoopConfig(
+        period=P3AT.period, mode="lockstep", cycles=P3AT_CAP, after_goal=0.0, status_interval=0
+    )
+    s = execute(
+        P3AT, policy, interface="slcan", channel=channel, config=cfg, record=None,
+        signals=False, start=pose,
+    )  # fmt: skip
+    c = s.get("outcome", {}).get("cycles_to_path")
+    return None if c is None else int(c)
+
+
+def p3at_variant(variant: int, work: Path, *, extra: list[str], poses: int) -> dict[str, Any]:
+    from crpi import load_policy
+    from firmware_sim.process import ServeProcess
+    from hil.tasks import P3AT
+
+    folder = work / f"p3at-v{variant}"
+    starts = [[0.0, 0.0, 0.0]] + [
+        [float(v) for v in P3AT.initial_state(np.random.default_rng([7000, i]))]
+        for i in range(poses)
+    ]
+    out: dict[str, Any] = {"variant": variant, "poses": starts}
+    with ServeProcess.slcan(
+        "p3at", mode="lockstep", seed=2000 + variant, env=_env(), variant=variant
+    ) as node:
+        line, wall = _learn("p3at", node.channel, folder, variant, extra)
+        out["learn"] = {**line, "wall_seconds": round(wall, 1)}
+        learned = load_policy(folder.with_suffix(".npz"))
+        policies: dict[str, Any] = {"learned": learned}
+        for a in range(P3AT.n_actions):
+            policies[f"fixed {P3AT.action_names[a]}"] = _Fixed(a)
+        steps = {
+            name: [_p3at_steps(node.channel, pol, s) for s in starts]
+            for name, pol in policies.items()
+        }
+    out["steps"] = steps
+    big = 10**9
+
+    def val(v: int | None) -> int:
+        return big if v is None else v
+
+    fixed = [k for k in steps if k.startswith("fixed")]
+    best_fixed = [min(val(steps[k][i]) for k in fixed) for i in range(len(starts))]
+    learned_steps = [val(v) for v in steps["learned"]]
+    out["origin"] = {
+        "learned": steps["learned"][0],
+        **{k: steps[k][0] for k in fixed},
+        "beats_every_fixed": learned_steps[0] < best_fixed[0],
+    }
+    wins = [learned_steps[i] < best_fixed[i] for i in range(1, len(starts))]
+    ties = [learned_steps[i] == best_fixed[i] for i in range(1, len(starts))]
+    out["poses_won"] = int(sum(wins))
+    out["poses_tied"] = int(sum(ties))
+    out["poses"] = len(starts) - 1
+    return out
+
+
+def _variants(text: str) -> list[int]:
+    if "-" in text:
+        a, b = text.split("-", 1)
+        return list(range(int(a), int(b) + 1))
+    return [int(v) for v in text.split(",")]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks.learn", description=__doc__.split("\n\n")[0]
+    )
+    ap.add_argument("--tasks", default="cartpole,p3at")
+    ap.add_argument("--variants", help="cart-pole variants [1-10]; p3at uses --p3at-variants")
+    ap.add_argument("--p3at-variants", help="P3-AT variants [1-5]")
+    ap.add_argument("--quick", action="store_true", help="2 variants each, 5 poses")
+    ap.add_argument("--strategy", help="hil learn --strategy (default: hil learn's)")
+    ap.add_argument(
+        "--keep", type=Path, help="keep the run folders here (default: a temporary folder)"
+    )
+    ap.add_argument(
+        "--out", type=Path, help="the JSON results [benchmarks/results/learn(-quick).json]"
+    )
+    args = ap.parse_args(argv)
+    tasks = args.tasks.split(",")
+    cv = _variants(args.variants or ("1-2" if args.quick else "1-10"))
+    pv = _variants(args.p3at_variants or ("1-2" if args.quick else "1-5"))
+    poses = 5 if args.quick else P3AT_POSES
+    extra = ["--strategy", args.strategy] if args.strategy else []
+    out_path = args.out or RESULTS / ("learn-quick.json" if args.quick else "learn.json")
+    result: dict[str, Any] = {
+        "command": "python -m benchmarks.learn " + " ".join(argv or sys.argv[1:])
+    }
+    if out_path.is_file():
+        result = {**json.loads(out_path.read_text()), "command": result["command"]}
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        work = args.keep or Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        if "cartpole" in tasks:
+            rows = []
+            for v in cv:
+                row = cartpole_variant(v, work, extra=extra)
+                rows.append(row)
+                print(
+                    json.dumps({"cartpole": v, "learn": row["learn"], "checks": row["checks"]}),
+                    file=sys.stderr,
+                    flush=True,
+                )
+            result["cartpole"] = rows
+        if "p3at" in tasks:
+            rows = []
+            for v in pv:
+                row = p3at_variant(v, work, extra=extra, poses=poses)
+                rows.append(row)
+                print(
+                    json.dumps({"p3at": v, "origin": row["origin"], "won": row["poses_won"]}),
+                    file=sys.stderr,
+                    flush=True,
+                )
+            result["p3at"] = rows
+    result["seconds"] = round(time.perf_counter() - t0, 1)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps(result, indent=1) + "\n")
+    print(json.dumps({"out": str(out_path), "seconds": result["seconds"]}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
