@@ -336,7 +336,7 @@ class LearnFolder:
         return lf, history
 
 
-DEFAULT_STRATEGY = "plain"
+DEFAULT_STRATEGY = "dyna"
 STRATEGIES = ("dyna", "plain")
 
 
