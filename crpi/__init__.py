@@ -16,6 +16,7 @@ from crpi.errors import (
     DataError,
     DisconnectedGraphWarning,
     PolicyFileError,
+    SingularExtensionWarning,
 )
 from crpi.fcm import FCMResult, fuzzy_cmeans
 from crpi.graph import GraphKernel, laplacian, smallest_eigenvectors
@@ -42,6 +43,7 @@ __all__ = [
     "PolicyFileError",
     "RBFBasis",
     "Samples",
+    "SingularExtensionWarning",
     "StateScaler",
     "__version__",
     "fuzzy_cmeans",

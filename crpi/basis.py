@@ -7,6 +7,7 @@ metadata (no pickling).
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -14,7 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from crpi._validation import as_2d_float, choice, positive_float, positive_int
-from crpi.errors import DataError
+from crpi.errors import DataError, SingularExtensionWarning
 from crpi.graph import LAPLACIANS, GraphKernel, smallest_eigenvectors, sq_distances
 from crpi.scaling import StateScaler
 
@@ -25,6 +26,11 @@ EXTENSIONS = ("nystrom", "knn")
 # Queries are evaluated in batches of this many rows, so that the (batch, K) kernel block
 # stays small (4096 x 400 floats = 13 MB) whatever the number of states.
 DEFAULT_BATCH = 4096
+
+# The combinatorial Nystrom formula divides by d(x) - lambda. Where that is at most this
+# fraction of max(d(x), lambda) it is taken as zero (a 0/0: the numerator vanishes with it on
+# the vertices), and the feature gets the safe value documented in PVFBasis.
+SINGULAR_RTOL = 1e-8
 
 
 class Basis:
@@ -44,6 +50,11 @@ class Basis:
     def _features_scaled(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
         raise NotImplementedError
 
+    def _features_counted(self, z: NDArray[np.float64]) -> tuple[NDArray[np.float64], int]:
+        """Features of scaled states and how many of them needed a safe value (no warning);
+        a basis without singular cases returns 0."""
+        return self._features_scaled(z), 0
+
     def features_one(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
         """Features (l,) of one already-scaled state (d,): the real-time path."""
         return self._features_scaled(z[None, :])[0]
@@ -55,8 +66,12 @@ class Basis:
         x = as_2d_float("states", states, n_cols=self.state_dim)
         bs = positive_int("batch_size", batch_size)
         out = np.empty((x.shape[0], self.n_features))
+        n_singular = 0
         for s in range(0, x.shape[0], bs):
-            out[s : s + bs] = self._features_scaled(self.scaler.transform(x[s : s + bs]))
+            out[s : s + bs], n_bad = self._features_counted(self.scaler.transform(x[s : s + bs]))
+            n_singular += n_bad
+        if n_singular:
+            _warn_singular(n_singular, x.shape[0])
         return out
 
     def to_arrays(self) -> tuple[dict[str, Any], dict[str, NDArray[Any]]]:
@@ -73,7 +88,13 @@ class PVFBasis(Basis):
         normalized  phi(x) = 1/(1-lambda) sum_y k(x,y) phi(y) / sqrt(d(x) d(y));
         random-walk phi(x) = 1/(1-lambda) sum_y k(x,y) phi(y) / d(x);
         combinatorial phi(x) = sum_y k(x,y) phi(y) / (d(x) - lambda),
-        with d(x) = sum_y k(x,y). On a vertex it returns the eigenvector's value exactly.
+        with d(x) = sum_y k(x,y). On a vertex it returns the eigenvector's value exactly
+        (the eigenvector equation read row by row). The combinatorial denominator may be
+        negative (a vertex whose degree is below lambda, or a state far from the vertices);
+        only where |d(x) - lambda| <= 1e-8 max(d(x), lambda) is it singular, and there the
+        feature takes a safe value, with one :class:`~crpi.SingularExtensionWarning` per
+        call: on a vertex, the eigenvector's value at that vertex; elsewhere, the kernel
+        average sum_y k(x,y) phi(y) / d(x).
     ``knn``
         The Gaussian-weighted average of the values at the k nearest vertices (RPI's
         published code); a query that coincides with a vertex returns that vertex's value.
@@ -156,23 +177,49 @@ class PVFBasis(Basis):
 
     # ------------------------------------------------------------------ evaluation
     def _features_scaled(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
+        out, n_singular = self._features_counted(z)
+        if n_singular:
+            _warn_singular(n_singular, z.shape[0])
+        return out
+
+    def _features_counted(self, z: NDArray[np.float64]) -> tuple[NDArray[np.float64], int]:
         if self.extension == "knn":
-            return self._knn_average(z)
-        w, _ = self.kernel.rows(z)
+            return self._knn_average(z), 0
+        w, d2 = self.kernel.rows(z)
         dx = w.sum(axis=1)
+        n_singular = 0
         if self.laplacian == "normalized":
             out: NDArray[np.float64] = (w @ self._psi) / np.sqrt(np.maximum(dx, 1e-300))[:, None]
         elif self.laplacian == "random-walk":
             out = (w @ self._psi) / np.maximum(dx, 1e-300)[:, None]
         else:
-            den = dx[:, None] - self.eigenvalues[None, :]
-            # Where d(x) <= lambda the formula is singular (only far from every vertex):
-            # those entries fall back to the plain kernel average.
-            den = np.where(den > 1e-9, den, np.maximum(dx, 1e-300)[:, None])
-            out = (w @ self.eigenvectors) / den
+            out, n_singular = self._combinatorial(w, d2, dx)
         # Far from every vertex all kernel weights underflow: the features go to zero.
         out[dx == 0.0] = 0.0
-        return out
+        return out, n_singular
+
+    def _combinatorial(
+        self, w: NDArray[np.float64], d2: NDArray[np.float64], dx: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], int]:
+        """phi(x) = sum_y k(x,y) phi(y) / (d(x) - lambda), of either sign, with the safe
+        values of the class doc where the denominator vanishes; and the number of states
+        that needed one."""
+        lam = self.eigenvalues[None, :]
+        num = w @ self.eigenvectors
+        den = dx[:, None] - lam
+        bad = np.abs(den) <= SINGULAR_RTOL * np.maximum(dx[:, None], lam)
+        bad &= (dx > 0.0)[:, None]  # rows without any weight are zeroed by the caller
+        if not bad.any():
+            out: NDArray[np.float64] = num / den
+            return out, 0
+        out = num / np.where(bad, 1.0, den)
+        rows, cols = np.nonzero(bad)
+        nearest = d2[rows].argmin(axis=1)
+        on_vertex = d2[rows, nearest] <= 1e-24 * (1.0 + self.kernel.sigma)
+        out[rows, cols] = np.where(
+            on_vertex, self.eigenvectors[nearest, cols], num[rows, cols] / dx[rows]
+        )
+        return out, int(np.unique(rows).size)
 
     def features_one(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
         """One scaled state (d,): the same values as the batch path with fewer, smaller
@@ -307,6 +354,16 @@ class RBFBasis(Basis):
         cls, meta: dict[str, Any], arrays: dict[str, NDArray[Any]], scaler: StateScaler
     ) -> RBFBasis:
         return cls(scaler, arrays["basis_centers"], float(meta["width"]))
+
+
+def _warn_singular(n_singular: int, n_states: int) -> None:
+    warnings.warn(
+        f"the combinatorial Nystrom extension is singular (d(x) = lambda to a relative "
+        f"{SINGULAR_RTOL:g}) for {n_singular} of {n_states} state(s); those features took "
+        "the vertex's value on a vertex, the kernel average elsewhere",
+        SingularExtensionWarning,
+        stacklevel=4,
+    )
 
 
 def basis_from_arrays(

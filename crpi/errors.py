@@ -15,6 +15,7 @@ __all__ = [
     "DataError",
     "DisconnectedGraphWarning",
     "PolicyFileError",
+    "SingularExtensionWarning",
 ]
 
 
@@ -42,4 +43,12 @@ class DisconnectedGraphWarning(UserWarning):
 
     Its Laplacian then has one zero eigenvalue per component, and the smoothest
     eigenvectors are component indicators rather than smooth functions.
+    """
+
+
+class SingularExtensionWarning(RuntimeWarning):
+    """The combinatorial Nystrom extension phi(x) = sum_y k(x,y) phi(y) / (d(x) - lambda) met
+    a state whose degree d(x) equals an eigenvalue lambda (to a relative 1e-8), where the
+    formula divides zero by zero; those features took the documented safe value instead (see
+    :class:`crpi.PVFBasis`). Issued once per evaluation call.
     """

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -32,10 +34,97 @@ def fit_basis(extension: str, laplacian: str, seed: int = 0) -> tuple[PVFBasis, 
 @pytest.mark.parametrize("seed", [0, 1], ids=["seed0", "seed1"])
 def test_extension_reproduces_eigenvectors_on_the_vertices(extension, laplacian, seed):
     basis, x = fit_basis(extension, laplacian, seed)
-    if extension == "nystrom" and laplacian == "combinatorial":
-        # The combinatorial Nystrom formula divides by d(x) - lambda: check it is defined.
-        assert np.all(basis.degrees > basis.eigenvalues.max() + 1e-3)
     np.testing.assert_allclose(basis.transform(x), basis.eigenvectors, atol=1e-8)
+
+
+# ------------------------------------------------- the combinatorial Nystrom denominator
+def combinatorial_basis(seed: int, n_features: int = 20) -> tuple[PVFBasis, np.ndarray]:
+    """With 20 of 60 eigenvectors the largest eigenvalues exceed some vertices' degrees."""
+    x = subset_states(seed)
+    scaler = StateScaler("std").fit(x)
+    basis = PVFBasis.fit(
+        x,
+        scaler=scaler,
+        n_neighbors=8,
+        n_features=n_features,
+        laplacian="combinatorial",
+        extension="nystrom",
+    )
+    return basis, x
+
+
+@pytest.mark.parametrize("seed", [0, 1], ids=["seed0", "seed1"])
+def test_combinatorial_nystrom_is_exact_on_vertices_whose_degree_is_below_lambda(seed):
+    """phi(y) = sum_z w(y,z) phi(z) / (d(y) - lambda) is the eigenvector equation, whatever
+    the sign of d(y) - lambda: every vertex gets its eigenvector's values, also those with
+    d(y) < lambda, from the batch path and from the one-state path, without a warning."""
+    basis, x = combinatorial_basis(seed)
+    below = basis.degrees[:, None] < basis.eigenvalues[None, :]
+    # The case is there, and it matters: those entries are not near zero.
+    assert below.sum() >= 5
+    assert np.abs(basis.eigenvectors[below]).max() > 0.05
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", crpi.SingularExtensionWarning)
+        batch = basis.transform(x)
+        one = np.array([basis.features_one(z) for z in basis.scaler.transform(x)])
+    np.testing.assert_allclose(batch, basis.eigenvectors, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(one, basis.eigenvectors, rtol=0, atol=1e-9)
+    # And continuous there: 1e-9 away from each vertex, (nearly) the same values.
+    near = x + 1e-9 * np.random.default_rng(3).normal(size=x.shape)
+    np.testing.assert_allclose(basis.transform(near), basis.eigenvectors, rtol=0, atol=1e-6)
+
+
+def test_combinatorial_nystrom_off_the_vertices_is_the_formula_with_either_sign():
+    """Between and beyond the vertices, the formula by hand, with negative denominators."""
+    basis, _ = combinatorial_basis(0)
+    q = np.random.default_rng(8).uniform(-1.5, 1.5, size=(200, 2)) * np.array([0.5, 4.0])
+    z = basis.scaler.transform(q)
+    w, _ = basis.kernel.rows(z)
+    d = w.sum(axis=1)
+    den = d[:, None] - basis.eigenvalues[None, :]
+    assert (den < 0).sum() > 20 and np.abs(den).min() > 1e-4
+    expected = (w @ basis.eigenvectors) / den
+    np.testing.assert_allclose(basis.transform(q), expected, rtol=1e-10, atol=1e-13)
+    one = np.array([basis.features_one(r) for r in z])
+    np.testing.assert_allclose(one, expected, rtol=1e-10, atol=1e-13)
+
+
+def test_a_singular_combinatorial_denominator_warns_once_and_takes_the_safe_values():
+    """Where d(x) equals an eigenvalue: one SingularExtensionWarning per call; the feature
+    is the eigenvector's value on a vertex and the kernel average elsewhere; the other
+    features keep the formula."""
+    fitted, x = combinatorial_basis(0, n_features=6)
+    q = np.array([[0.1, 0.3], [-0.2, 1.1]])  # two states off the vertices
+    zq = fitted.scaler.transform(q)
+    wq, _ = fitted.kernel.rows(zq)
+    dq = wq.sum(axis=1)
+    lam = fitted.eigenvalues.copy()
+    lam[3] = dq[0]  # feature 3 is singular at q[0]
+    lam[4] = fitted.degrees[7]  # feature 4 is singular on vertex 7
+    basis = PVFBasis(
+        fitted.scaler,
+        fitted.kernel,
+        lam,
+        fitted.eigenvectors,
+        laplacian="combinatorial",
+        extension="nystrom",
+    )
+    states = np.vstack([q, x[7], q[1]])
+    with pytest.warns(crpi.SingularExtensionWarning, match="2 of 4") as record:
+        out = basis.transform(states, batch_size=1)
+    assert len(record) == 1
+    assert np.all(np.isfinite(out))
+    num = wq @ fitted.eigenvectors
+    assert out[0, 3] == pytest.approx(num[0, 3] / dq[0], rel=1e-12)
+    assert out[2, 4] == pytest.approx(fitted.eigenvectors[7, 4], rel=1e-9, abs=1e-12)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        formula = num / (dq[:, None] - lam[None, :])
+    np.testing.assert_allclose(out[0, [0, 1, 2, 4, 5]], formula[0, [0, 1, 2, 4, 5]], rtol=1e-10)
+    np.testing.assert_allclose(out[[1, 3]], formula[[1, 1]], rtol=1e-10)
+    with pytest.warns(crpi.SingularExtensionWarning, match="1 of 1") as record:
+        one = basis.features_one(zq[0])
+    assert len(record) == 1
+    np.testing.assert_allclose(one, out[0], rtol=1e-12)
 
 
 @pytest.mark.parametrize("laplacian", LAPLACIANS)
