@@ -53,7 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--train",
         action="store_true",
-        help="train the policies now from random episodes instead of loading the shipped ones",
+        help="learn the policies first with hil learn on a fresh emulator (person-like resets, "
+        "recorded beside the runs) instead of loading the shipped ones",
     )
     demo.add_argument("--out", type=Path, help="the folder for both recordings [logs/<time>-demo]")
     demo.add_argument(

@@ -6,7 +6,8 @@ policy (:func:`hil.learning.learn`), until an evaluation meets the task's goal o
 
 * ``--manual-reset`` (a real rig): before each episode the stop command goes out (enable 0),
   one line on stderr says what to set and ends with ``press Enter``, one line is read from
-  stdin, then the loop reads 3 frames at rest (the filter's warm-up) and starts;
+  stdin, then the loop reads 3 frames at rest (3 periods; the filter's warm-up) and acts on
+  the 4th;
 * otherwise (the emulator): the start is staged through ``SimControl`` (commands 2 and 3) and
   set; a start the learner does not ask for is drawn from ``Task.person_start``, what a
   person could set by hand, never from the wide exploration box.
@@ -197,7 +198,12 @@ class CanRig:
         from hil.loop import LoopConfig
         from hil.run import execute
 
-        config = LoopConfig(period=self.task.period, mode=self.mode, status_interval=0)
+        config = LoopConfig(
+            period=self.task.period,
+            mode=self.mode,
+            status_interval=0,
+            warmup_cycles=WARMUP_CYCLES,
+        )
         return execute(
             self.task,
             request.policy,
@@ -217,6 +223,10 @@ class CanRig:
             log=lambda text: print(text, file=sys.stderr, flush=True),
         )
 
+
+# After a reset the loop reads this many frames at rest (enable 0) before its first action:
+# the rig has stood still for 3 periods and the filter has its velocities.
+WARMUP_CYCLES = 3
 
 SAMPLE_KEYS = ("states", "actions", "rewards", "next_states", "absorbing")
 

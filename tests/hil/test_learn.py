@@ -158,9 +158,9 @@ def test_manual_reset_prompts_after_the_stop_command_and_waits_for_enter(tmp_pat
         assert first_sync.timestamp >= t_enter - 0.05
         if e["kind"] == "explore":  # the operator chose the pose: the learner does not know it
             assert e["start"] is None
-        summary = json.loads((root / e["folder"] / "summary.json").read_text())
-        # 3 frames at rest before the first action (the filter's warm-up).
-        assert summary["cycles"] - summary["active_cycles"] >= 3
+        # 3 periods at rest (3 frames answered with enable 0) before the first action.
+        enables = [codec.decode(m)[1]["enable"] for m in frames if m.arbitration_id == cmd_id]
+        assert enables[:5] == [0, 0, 0, 0, 1]  # the stop before the prompt, then 3 at rest
 
 
 def test_sigterm_stops_consistently_and_resume_continues(tmp_path, env):
