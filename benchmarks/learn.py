@@ -68,7 +68,7 @@ def _hil_run(
     cmd = [
         sys.executable, "-m", "hil.cli", "run", "--task", task, "--policy", str(policy),
         "--interface", "slcan", "--channel", channel, "--mode", "lockstep", "--cycles",
-        str(cycles), "--no-record", "--start", ",".join(f"{v:.6f}" for v in start),
+        str(cycles), "--no-record", "--start=" + ",".join(f"{v:.6f}" for v in start),
     ]  # fmt: skip
     proc = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=1800)
     if proc.returncode not in (0, 3):
@@ -204,6 +204,65 @@ def p3at_variant(variant: int, work: Path, *, extra: list[str], poses: int) -> d
     return out
 
 
+def figures(result: dict[str, Any], suffix: str = "") -> list[Path]:
+    """docs/figures/learn-cartpole.png (best evaluation so far against resets: median and
+    range over the variants) and learn-p3at.png (paths from (0, 0, 0), learned against the
+    fixed gain sets, per variant)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    made = []
+    figs = ROOT / "docs" / "figures"
+    rows = result.get("cartpole") or []
+    if rows:
+        n = max(50, *(r["learn"]["resets"] for r in rows))
+        grid = np.arange(1, n + 1)
+        best = []
+        for r in rows:
+            b, cur = np.zeros(len(grid)), 0.0
+            pts = {c["resets"]: c["eval_steps"] for c in r["curve"]}
+            for i, k in enumerate(grid):
+                cur = max(cur, float(pts.get(int(k), 0.0)))
+                b[i] = cur
+            best.append(b)
+        m = np.array(best)
+        fig, ax = plt.subplots(figsize=(6.4, 3.6))
+        ax.fill_between(grid, m.min(axis=0), m.max(axis=0), alpha=0.25, label="range")
+        ax.plot(grid, np.median(m, axis=0), label=f"median of {len(rows)} variants")
+        ax.set_xlabel("resets (episodes on the rig, evaluations included)")
+        ax.set_ylabel("best evaluation so far (cycles balanced)")
+        ax.set_title("hil learn, cart-pole: balanced cycles against resets")
+        ax.legend(loc="lower right")
+        fig.tight_layout()
+        path = figs / f"learn-cartpole{suffix}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        made.append(path)
+    rows = result.get("p3at") or []
+    if rows:
+        fig, axes = plt.subplots(1, len(rows), figsize=(3.2 * len(rows), 3.4), squeeze=False)
+        for ax, r in zip(axes[0], rows, strict=True):
+            for name, pts in r["paths"].items():
+                xy = np.array(pts)
+                steps = r["steps"][name][0]
+                style = "-" if name == "learned" else "--"
+                ax.plot(xy[:, 0], xy[:, 1], style, label=f"{name} ({steps})")
+            ax.axhline(1.0, color="grey", lw=0.5)
+            ax.set_title(f"variant {r['variant']}")
+            ax.set_xlabel("x (m)")
+            ax.legend(fontsize=6, loc="lower right")
+        axes[0][0].set_ylabel("y (m)")
+        fig.suptitle("hil learn, P3-AT: paths from (0, 0, 0) (steps to the path)")
+        fig.tight_layout()
+        path = figs / f"learn-p3at{suffix}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        made.append(path)
+    return made
+
+
 def _variants(text: str) -> list[int]:
     if "-" in text:
         a, b = text.split("-", 1)
@@ -267,6 +326,7 @@ def main(argv: list[str] | None = None) -> int:
     result["seconds"] = round(time.perf_counter() - t0, 1)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(result, indent=1) + "\n")
+    figures(result, "-quick" if args.quick else "")
     print(json.dumps({"out": str(out_path), "seconds": result["seconds"]}))
     return 0
 

@@ -102,6 +102,13 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"proto-value functions [{DEFAULTS['n_features']}]",
     )
     tr.add_argument(
+        "--sigma",
+        type=float,
+        metavar="S2",
+        help="width of the graph's Gaussian kernel exp(-d^2/sigma), in squared scaled units, "
+        "a number > 0 [the median squared distance of the k-NN edges]",
+    )
+    tr.add_argument(
         "--laplacian", choices=LAPLACIANS, help=f"graph Laplacian [{DEFAULTS['laplacian']}]"
     )
     tr.add_argument(
@@ -198,6 +205,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         "n_subset": args.n_subset,
         "n_neighbors": args.n_neighbors,
         "n_features": args.n_features,
+        "sigma": args.sigma,
         "laplacian": args.laplacian,
         "extension": args.extension,
         "delta": args.delta,

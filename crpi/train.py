@@ -47,6 +47,7 @@ DEFAULTS: dict[str, Any] = {
     "n_subset": 100,
     "n_neighbors": 25,
     "n_features": 20,
+    "sigma": None,
     "laplacian": "normalized",
     "extension": "knn",
     "delta": 0.1,
@@ -138,9 +139,11 @@ def train(
     task : str, optional
         The task name recorded in the policy file.
     **overrides
-        Any key of ``DEFAULTS``: n_subset (K), n_neighbors (k), n_features (l), laplacian,
-        extension, delta (trajectory), gamma, ridge, max_iter, tol, constant, scale ("std",
-        "none" or per-dimension factors), rbf ("grid" or "lspi-pendulum"), add_absorbing.
+        Any key of ``DEFAULTS``: n_subset (K), n_neighbors (k), n_features (l), sigma (the
+        graph kernel's Gaussian width in squared scaled units; None, the default, takes the
+        median squared k-NN distance), laplacian, extension, delta (trajectory), gamma,
+        ridge, max_iter, tol, constant, scale ("std", "none" or per-dimension factors), rbf
+        ("grid" or "lspi-pendulum"), add_absorbing. A value of None means the default.
 
     Returns
     -------
@@ -161,6 +164,8 @@ def train(
     choice("extension", p["extension"], EXTENSIONS)
     positive_float("delta", p["delta"])
     positive_float("ridge", p["ridge"], allow_zero=True)
+    if p["sigma"] is not None:
+        p["sigma"] = positive_float("sigma", p["sigma"])
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
 
@@ -200,6 +205,7 @@ def train(
             n_features=n_feat,
             laplacian=p["laplacian"],
             extension=p["extension"],
+            sigma=p["sigma"],
         )
         timings["basis_s"] = time.perf_counter() - t0 - timings["subsample_s"]
         subset_size = int(subset.shape[0])
@@ -208,6 +214,7 @@ def train(
             for k in ("n_subset", "n_neighbors", "laplacian", "extension", "scale", "add_absorbing")
         }
         used["n_features"] = n_feat
+        used["sigma"] = p["sigma"]  # None: the median rule (the value taken is in the basis)
         if sub_name == "trajectory":
             used["delta"] = p["delta"]
             used.pop("n_subset")

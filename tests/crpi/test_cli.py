@@ -83,6 +83,14 @@ BAD_INPUTS = {
     "missing-out": (["train", "--samples", "samples.npz"], True),
     "no-command": ([], True),
     "bad-scale": (["train", "--samples", "samples.npz", "--scale", "a,b", "--out", "p.npz"], True),
+    "negative-sigma": (
+        ["train", "--samples", "samples.npz", "--sigma", "-1", "--out", "p.npz"],
+        False,
+    ),
+    "sigma-not-a-number": (
+        ["train", "--samples", "samples.npz", "--sigma", "wide", "--out", "p.npz"],
+        True,
+    ),
 }
 
 HELP = {
@@ -108,6 +116,17 @@ def runs(workdir, cli_env):
         ]
         for m in TRAIN_METHODS
     }
+    commands["train:sigma"] = [
+        "train",
+        "--samples",
+        "samples.npz",
+        "--sigma",
+        "0.7",
+        "--seed",
+        "0",
+        "--out",
+        "sigma.npz",
+    ]
     commands.update({key: args for key, (args, _) in BAD_INPUTS.items()})
     commands.update(HELP)
     results = run_all(commands, cli_env, workdir)
@@ -180,8 +199,22 @@ def test_train_help_lists_every_method_and_option(runs):
     assert proc.returncode == 0
     for method in crpi.METHODS:
         assert method in proc.stdout
-    for option in ("--samples", "--method", "--out", "--n-subset", "--seed"):
+    for option in ("--samples", "--method", "--out", "--n-subset", "--seed", "--sigma"):
         assert option in proc.stdout
+    assert "median squared distance" in " ".join(proc.stdout.split())  # --sigma default
+
+
+def test_train_sigma_round_trip(runs, workdir):
+    """--sigma 0.7 is the kernel width of the written policy and recorded in its params;
+    without it the params record None (the median rule)."""
+    proc = runs["train:sigma"]
+    assert proc.returncode == 0, proc.stderr
+    policy = crpi.load_policy(workdir / "sigma.npz")
+    assert policy.basis.kernel.sigma == 0.7
+    assert policy.params["sigma"] == 0.7
+    default = crpi.load_policy(workdir / "crpi-kmeans.npz")
+    assert default.params["sigma"] is None and default.basis.kernel.sigma != 0.7
+    assert "sigma" in runs["negative-sigma"].stderr
 
 
 def test_version(runs):

@@ -195,3 +195,30 @@ def test_features_copy_successor_rows_and_zero_absorbing_ones(trained_policies, 
     np.testing.assert_allclose(phi_next[live, :f], direct[live], rtol=0, atol=1e-12)
     assert np.all(phi_next[s.absorbing, :f] == 0.0) and s.absorbing.any()
     assert np.all(phi[:, f] == 1.0) and np.all(phi_next[:, f] == 1.0)
+
+
+# ------------------------------------------------------------------ sigma
+def test_sigma_default_is_the_median_rule_and_recorded_as_none(trained_policies):
+    policy, _ = trained_policies["crpi-kmeans"]
+    v = policy.basis.kernel.vertices
+    d2 = ((v[:, None, :] - v[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(d2, np.inf)
+    knn = np.sort(d2, axis=1)[:, : policy.basis.kernel.k]
+    assert policy.basis.kernel.sigma == pytest.approx(float(np.median(knn)), rel=1e-9)
+    assert policy.params["sigma"] is None
+
+
+def test_a_given_sigma_is_the_kernel_width_and_survives_a_save(pendulum_samples, tmp_path):
+    policy, _ = quiet_train(pendulum_samples, "crpi-kmeans", sigma=0.7)
+    assert policy.basis.kernel.sigma == 0.7 and policy.params["sigma"] == 0.7
+    policy.save(tmp_path / "p.npz")
+    loaded = crpi.load_policy(tmp_path / "p.npz")
+    assert loaded.basis.kernel.sigma == 0.7 and loaded.params["sigma"] == 0.7
+
+
+@pytest.mark.parametrize("method", ["crpi-kmeans", "lspi-rbf"])
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf"), "wide"])
+def test_sigma_must_be_a_positive_number(pendulum_samples, bad, method):
+    """Checked up front, also for a method that has no graph."""
+    with pytest.raises(crpi.DataError, match="sigma"):
+        crpi.train(pendulum_samples, method, sigma=bad)
