@@ -64,12 +64,19 @@ count). The pole angle is reported wrapped to [-pi, pi).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["CartPole", "CartPoleParams", "wrap_angle"]
+from firmware_sim.plants.params import check_variant, log_uniform, with_overrides
+
+__all__ = ["CARTPOLE_VARIANT_SEED", "CartPole", "CartPoleParams", "wrap_angle"]
+
+#: Variant n >= 1 is drawn from ``np.random.default_rng(CARTPOLE_VARIANT_SEED + n)``.
+CARTPOLE_VARIANT_SEED = 20_140_000
 
 
 def wrap_angle(angle: float) -> float:
@@ -83,7 +90,34 @@ class CartPoleParams:
 
     The translating mass is ``cart_mass + rotor_mass``: the motor rotor's inertia as seen at
     the cart through the gearbox and pinion, Kg^2 Jm / r_mp^2 = 3.71^2 * 3.90e-7 / 6.35e-3^2.
+
+    Variants (:meth:`variant`): ``variant(0)`` is this nominal rig; ``variant(n)``, n >= 1, is
+    drawn from ``np.random.default_rng(CARTPOLE_VARIANT_SEED + n)``, in this order:
+
+    * ``cart_mass`` times a factor log-uniform in [0.5, 2] (another cart, extra weights);
+    * ``pole_mass`` times a factor k_m log-uniform in [0.5, 2];
+    * ``pole_com`` times a factor k_l uniform in [0.7, 1.3];
+    * ``pole_inertia`` times k_m k_l^2: J of a rigid body scales with mass x length^2, so the
+      variant is the nominal pole's shape, heavier or lighter and scaled in length, and
+      J / (m l^2) stays that of the nominal pole;
+    * ``cart_friction`` log-uniform in [0.1, 5] N s/m (a free-running to a sticky cart);
+    * ``force_noise_std`` uniform in [0.05, 0.3] N.
+
+    Everything else is the nominal rig's, in particular ``rotor_mass`` (the same motor and
+    gearbox), the track, the force limit and the encoders. :meth:`with_overrides` sets fields
+    by name (validated) on top; ``firmware-sim plants --plant cartpole --variants 10`` prints
+    the table of docs/plants.md.
     """
+
+    #: How variant n >= 1 differs from the nominal rig, by field (the CLI's listing).
+    VARIATION: ClassVar[dict[str, str]] = {
+        "cart_mass": "x [0.5, 2], log-uniform",
+        "pole_mass": "x k_m, k_m in [0.5, 2], log-uniform",
+        "pole_com": "x k_l, k_l in [0.7, 1.3], uniform",
+        "pole_inertia": "x k_m k_l^2 (the same pole shape)",
+        "cart_friction": "[0.1, 5] N s/m, log-uniform",
+        "force_noise_std": "[0.05, 0.3] N, uniform",
+    }
 
     cart_mass: float = 0.57  # kg, IP02 cart with its cable connectors, no extra weight
     rotor_mass: float = 3.71**2 * 3.90e-7 / 6.35e-3**2  # kg, = 0.1331, reflected rotor inertia
@@ -114,6 +148,35 @@ class CartPoleParams:
             raise ValueError(
                 f"CartPoleParams.pole_counts_per_rev must be even, got {self.pole_counts_per_rev}"
             )
+
+    @classmethod
+    def variant(cls, n: int) -> CartPoleParams:
+        """Member ``n`` of the seeded family of rigs (see the class docstring): 0 is the
+        nominal rig, n >= 1 the same draw on every machine. ValueError for n < 0."""
+        n = check_variant(n)
+        nominal = cls()
+        if n == 0:
+            return nominal
+        rng = np.random.default_rng(CARTPOLE_VARIANT_SEED + n)
+        k_cart = log_uniform(rng, 0.5, 2.0)
+        k_m = log_uniform(rng, 0.5, 2.0)
+        k_l = float(rng.uniform(0.7, 1.3))
+        friction = log_uniform(rng, 0.1, 5.0)
+        noise_std = float(rng.uniform(0.05, 0.3))
+        return replace(
+            nominal,
+            cart_mass=nominal.cart_mass * k_cart,
+            pole_mass=nominal.pole_mass * k_m,
+            pole_com=nominal.pole_com * k_l,
+            pole_inertia=nominal.pole_inertia * k_m * k_l**2,
+            cart_friction=friction,
+            force_noise_std=noise_std,
+        )
+
+    def with_overrides(self, overrides: Mapping[str, object]) -> CartPoleParams:
+        """A copy with the named fields set (numbers or strings); ValueError for an unknown
+        name (listing the valid ones) or a bad value. Nothing else follows an override."""
+        return with_overrides(self, overrides)
 
     @property
     def total_cart_mass(self) -> float:

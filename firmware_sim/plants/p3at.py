@@ -44,12 +44,19 @@ Headings are wrapped to [-pi, pi).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["P3at", "P3atParams"]
+from firmware_sim.plants.params import check_variant, with_overrides
+
+__all__ = ["P3AT_VARIANT_SEED", "P3at", "P3atParams"]
+
+#: Variant n >= 1 is drawn from ``np.random.default_rng(P3AT_VARIANT_SEED + n)``.
+P3AT_VARIANT_SEED = 20_141_000
 
 
 def _wrap(angle: float) -> float:
@@ -72,7 +79,31 @@ def _arc(pose: list[float], d_left: float, d_right: float, track: float) -> None
 
 @dataclass(frozen=True)
 class P3atParams:
-    """Constants of the Pioneer 3-AT (Adept MobileRobots; ARIA's ``p3at.p``)."""
+    """Constants of the Pioneer 3-AT (Adept MobileRobots; ARIA's ``p3at.p``).
+
+    Variants (:meth:`variant`): ``variant(0)`` is this nominal robot; ``variant(n)``, n >= 1,
+    is drawn from ``np.random.default_rng(P3AT_VARIANT_SEED + n)``, in this order:
+
+    * ``wheel_time_constant`` uniform in [0.05, 0.3] s (a stiffer or a sluggish speed loop);
+    * ``slip_noise_std`` uniform in [0, 0.05] (a grippy floor to a slippery one);
+    * ``wheel_speed_noise_std`` uniform in [0.005, 0.03] m/s;
+    * ``effective_track`` times a factor uniform in [0.85, 1.15] (skid-steer resistance
+      depends on the floor and the tyres).
+
+    The set-points and the firmware odometry both use the variant's effective track, as the
+    robot's firmware would after calibration. Everything else (wheels, encoders, speed
+    limits) is the nominal robot's. :meth:`with_overrides` sets fields by name (validated)
+    on top; ``firmware-sim plants --plant p3at --variants 5`` prints the table of
+    docs/plants.md.
+    """
+
+    #: How variant n >= 1 differs from the nominal robot, by field (the CLI's listing).
+    VARIATION: ClassVar[dict[str, str]] = {
+        "wheel_time_constant": "[0.05, 0.3] s, uniform",
+        "slip_noise_std": "[0, 0.05], uniform",
+        "wheel_speed_noise_std": "[0.005, 0.03] m/s, uniform",
+        "effective_track": "x [0.85, 1.15], uniform",
+    }
 
     wheel_diameter: float = 0.2153  # m, P3-AT tyre diameter (215.3 mm)
     ticks_per_rev: int = 19920  # encoder ticks per wheel revolution: 100-tick x4 x 49.8:1
@@ -95,6 +126,32 @@ class P3atParams:
             if value < 0 or (value == 0 and not may_be_zero):
                 bound = ">= 0" if may_be_zero else "> 0"
                 raise ValueError(f"P3atParams.{f.name} must be {bound}, got {value!r}")
+
+    @classmethod
+    def variant(cls, n: int) -> P3atParams:
+        """Member ``n`` of the seeded family of robots (see the class docstring): 0 is the
+        nominal robot, n >= 1 the same draw on every machine. ValueError for n < 0."""
+        n = check_variant(n)
+        nominal = cls()
+        if n == 0:
+            return nominal
+        rng = np.random.default_rng(P3AT_VARIANT_SEED + n)
+        tau = float(rng.uniform(0.05, 0.3))
+        slip = float(rng.uniform(0.0, 0.05))
+        speed_noise = float(rng.uniform(0.005, 0.03))
+        k_track = float(rng.uniform(0.85, 1.15))
+        return replace(
+            nominal,
+            wheel_time_constant=tau,
+            slip_noise_std=slip,
+            wheel_speed_noise_std=speed_noise,
+            effective_track=nominal.effective_track * k_track,
+        )
+
+    def with_overrides(self, overrides: Mapping[str, object]) -> P3atParams:
+        """A copy with the named fields set (numbers or strings); ValueError for an unknown
+        name (listing the valid ones) or a bad value. Nothing else follows an override."""
+        return with_overrides(self, overrides)
 
     @property
     def m_per_tick(self) -> float:
