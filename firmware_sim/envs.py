@@ -7,10 +7,18 @@ quantisation or estimator); the controller over CAN sees the filtered measuremen
     import gymnasium as gym
     import firmware_sim.envs  # registers the environments
     env = gym.make("crpi-hil/CartPole-v0")
+    env = gym.make("crpi-hil/CartPole-v0", variant=3)  # plant variant 3 (docs/plants.md)
+    env = gym.make("crpi-hil/P3at-v0", variant=2, params={"slip_noise_std": 0.0})
+
+``variant=N`` builds the plant from ``Params.variant(N)`` (0, the default, is the nominal
+plant); ``params`` is either a whole parameter dataclass (then without ``variant``) or a
+mapping of overrides applied on top of the variant, as ``firmware-sim serve --variant N
+--plant-param NAME=VALUE`` does. ``env.unwrapped.params`` is the constants in use.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -21,6 +29,24 @@ from numpy.typing import NDArray
 from hil.tasks import CARTPOLE, P3AT, Task
 
 __all__ = ["CartPoleEnv", "P3atEnv", "random_episodes"]
+
+
+def _resolve_params(plant: str, params: object, variant: int | None) -> Any:
+    """The plant's constants from ``params`` (a dataclass, a mapping of overrides or None)
+    and ``variant``."""
+    from firmware_sim.plants.params import params_class, plant_params
+
+    cls = params_class(plant)
+    if params is None or isinstance(params, Mapping):
+        return plant_params(plant, 0 if variant is None else variant, params)
+    if not isinstance(params, cls):
+        raise TypeError(
+            f"params must be a {cls.__name__} or a mapping of overrides, "
+            f"got {type(params).__name__}"
+        )
+    if variant is not None:
+        raise ValueError("give variant= or a whole params dataclass, not both")
+    return params
 
 
 class _TaskEnv(gym.Env[NDArray[np.float64], np.int64]):
@@ -65,10 +91,19 @@ class _TaskEnv(gym.Env[NDArray[np.float64], np.int64]):
 
 class CartPoleEnv(_TaskEnv):
     """The cart-pole balancing task (``hil.tasks.CARTPOLE``) over the cart-pole plant.
-    ``options={"state": (x, x_dot, theta, theta_dot)}`` starts from a given state."""
+    ``options={"state": (x, x_dot, theta, theta_dot)}`` starts from a given state.
+    ``params``: a ``CartPoleParams``, or overrides {name: value} on ``variant`` (default 0)."""
 
-    def __init__(self, *, noise: bool = True, friction: bool = True) -> None:
+    def __init__(
+        self,
+        *,
+        noise: bool = True,
+        friction: bool = True,
+        params: Any = None,
+        variant: int | None = None,
+    ) -> None:
         self._noise, self._friction = noise, friction
+        self.params = _resolve_params("cartpole", params, variant)
         # Bounds the states can reach before the episode ends: the track, and rates well
         # beyond anything the force limit allows within pi/15 of upright.
         super().__init__(CARTPOLE, np.array([0.5, 20.0, np.pi, 100.0]))
@@ -76,7 +111,7 @@ class CartPoleEnv(_TaskEnv):
     def _make_plant(self, rng: np.random.Generator) -> Any:
         from firmware_sim.plants.cartpole import CartPole
 
-        return CartPole(rng=rng, noise=self._noise, friction=self._friction)
+        return CartPole(self.params, rng=rng, noise=self._noise, friction=self._friction)
 
     def _apply(self, action: int) -> None:
         obs = self.task.policy_state(self.plant.state)
@@ -86,18 +121,22 @@ class CartPoleEnv(_TaskEnv):
 class P3atEnv(_TaskEnv):
     """The P3-AT path-tracking task (``hil.tasks.P3AT``) over the P3-AT plant.
     ``options={"pose": (x, y, theta)}`` starts from a given pose. The observation is
-    (y, theta); the PD law's rate term uses the true dy/dt."""
+    (y, theta); the PD law's rate term uses the true dy/dt. ``params``: a ``P3atParams``, or
+    overrides {name: value} on ``variant`` (default 0)."""
 
     start_option = "pose"
 
-    def __init__(self, *, noise: bool = True) -> None:
+    def __init__(
+        self, *, noise: bool = True, params: Any = None, variant: int | None = None
+    ) -> None:
         self._noise = noise
+        self.params = _resolve_params("p3at", params, variant)
         super().__init__(P3AT, np.array([1e3, np.pi]))  # y (m), theta in [-pi, pi]
 
     def _make_plant(self, rng: np.random.Generator) -> Any:
         from firmware_sim.plants.p3at import P3at
 
-        return P3at(rng=rng, noise=self._noise)
+        return P3at(self.params, rng=rng, noise=self._noise)
 
     def _apply(self, action: int) -> None:
         y, theta = self.task.policy_state(self.plant.state)
@@ -114,11 +153,14 @@ gym.register(
 )
 
 
-def random_episodes(env_id: str, n_episodes: int, seed: int = 0) -> dict[str, np.ndarray]:
+def random_episodes(
+    env_id: str, n_episodes: int, seed: int = 0, **env_kwargs: Any
+) -> dict[str, np.ndarray]:
     """Random-policy episodes of a registered environment, as the arrays ``crpi.Samples``
     takes (``states, actions, rewards, next_states, absorbing, episode``). Episode e resets
-    with seed ``seed + e``; actions come from ``np.random.default_rng(seed)``."""
-    env = gym.make(env_id)
+    with seed ``seed + e``; actions come from ``np.random.default_rng(seed)``. ``env_kwargs``
+    go to ``gym.make`` (e.g. ``variant=3``)."""
+    env = gym.make(env_id, **env_kwargs)
     rng = np.random.default_rng(seed)
     rows: list[tuple[Any, ...]] = []
     for e in range(n_episodes):
