@@ -1,9 +1,12 @@
 """The ``firmware-sim`` command: serve an emulated CAN node, or list the plants.
 
 ``firmware-sim serve`` prints one JSON line on stdout once it is ready, naming the channel to
-connect to (for ``--slcan-pty``, the pty's slave path), then serves until SIGINT or SIGTERM
-and shuts down cleanly. Its statistics go to stderr as one JSON line at exit. Bad arguments
-give ``error: ...`` and exit code 2.
+connect to (for ``--slcan-pty``, the pty's slave path), the plant variant and every plant
+parameter in use, then serves until SIGINT or SIGTERM and shuts down cleanly. Its statistics
+go to stderr as one JSON line at exit. Bad arguments give ``error: ...`` and exit code 2.
+
+``firmware-sim plants`` lists the plants; with ``--plant`` a plant's parameters, with
+``--variants N`` the table of its variants 0..N (docs/plants.md).
 """
 
 from __future__ import annotations
@@ -34,7 +37,31 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    sub.add_parser("plants", help="list the plants this emulator models")
+    plants = sub.add_parser(
+        "plants",
+        help="list the plants, a plant's parameters, or its variants",
+        description="Without options: list the plants this emulator models. With --plant: "
+        "that plant's parameters (name, nominal value, how the variants change it, and the "
+        "value in --variant N). With --plant and --variants N: a Markdown table of variants "
+        "0..N of the parameters the variants change. --json prints JSON lines instead, with "
+        'every parameter: {"plant", "variant", "plant_params"}.',
+    )
+    plants.add_argument(
+        "--plant", choices=("cartpole", "p3at"), help="the plant whose parameters to list"
+    )
+    plants_what = plants.add_mutually_exclusive_group()
+    plants_what.add_argument(
+        "--variant",
+        type=int,
+        metavar="N",
+        help="with --plant: also show (or, with --json, print) the values of variant N",
+    )
+    plants_what.add_argument(
+        "--variants", type=int, metavar="N", help="with --plant: the table of variants 0..N"
+    )
+    plants.add_argument(
+        "--json", action="store_true", help="with --plant: JSON lines with every parameter"
+    )
     serve = sub.add_parser(
         "serve",
         help="serve one emulated node on a CAN bus",
@@ -66,6 +93,22 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--seed", type=int, help="seed of the plant noise and exploration starts")
     serve.add_argument("--no-noise", action="store_true", help="switch the plant noise off")
     serve.add_argument(
+        "--variant",
+        type=int,
+        default=0,
+        metavar="N",
+        help="the plant's variant: 0 the nominal plant, N >= 1 a seeded, physically "
+        "consistent variant (firmware-sim plants --plant P --variants N lists them) [0]",
+    )
+    serve.add_argument(
+        "--plant-param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="set one plant parameter after the variant (repeatable; firmware-sim plants "
+        "--plant P lists the names); the ready line reports every parameter in use",
+    )
+    serve.add_argument(
         "--max-seconds", type=float, help="stop by itself after this many seconds (for scripts)"
     )
     serve.add_argument(
@@ -81,10 +124,72 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _overrides(assignments: Sequence[str]) -> dict[str, str]:
+    """``--plant-param NAME=VALUE`` flags as a dict; a name given twice is an error."""
+    from firmware_sim.plants.params import parse_assignment
+
+    out: dict[str, str] = {}
+    for text in assignments:
+        name, value = parse_assignment(text)
+        if name in out:
+            raise ValueError(f"--plant-param {name} given twice")
+        out[name] = value
+    return out
+
+
+def _plants(args: argparse.Namespace) -> int:
+    if args.plant is None:
+        if args.variant is not None or args.variants is not None or args.json:
+            raise ValueError("--variant, --variants and --json need --plant")
+        for name, text in PLANTS.items():
+            print(f"{name:16s} {text}")
+        return 0
+    from firmware_sim.plants.params import params_class, params_dict
+
+    cls = params_class(args.plant)
+    if args.variants is not None:
+        if not 0 <= args.variants <= 100_000:
+            raise ValueError(f"--variants must be in [0, 100000], got {args.variants}")
+        family = [(n, cls.variant(n)) for n in range(args.variants + 1)]
+        if args.json:
+            for n, p in family:
+                print(
+                    json.dumps({"plant": args.plant, "variant": n, "plant_params": params_dict(p)})
+                )
+            return 0
+        varied = list(cls.VARIATION)
+        print("| variant | " + " | ".join(f"`{v}`" for v in varied) + " |")
+        print("|---:|" + "---:|" * len(varied))
+        for n, p in family:
+            values = params_dict(p)
+            print(f"| {n} | " + " | ".join(f"{values[v]:.4g}" for v in varied) + " |")
+        return 0
+    shown = None if args.variant is None else cls.variant(args.variant)
+    if args.json:
+        n = 0 if args.variant is None else args.variant
+        line = {"plant": args.plant, "variant": n, "plant_params": params_dict(shown or cls())}
+        print(json.dumps(line))
+        return 0
+    nominal = params_dict(cls())
+    shown_values = None if shown is None else params_dict(shown)
+    head = f"{'name':24s} {'nominal':>12s}  {'variants 1..':36s}"
+    if shown_values is not None:
+        head += f" variant {args.variant}"
+    print(f"{args.plant}: {cls.__name__} (firmware-sim serve --plant-param NAME=VALUE)")
+    print(head.rstrip())
+    for name, value in nominal.items():
+        row = f"{name:24s} {value:12.6g}  {cls.VARIATION.get(name, 'nominal'):36s}"
+        if shown_values is not None:
+            row += f" {shown_values[name]:.6g}"
+        print(row.rstrip())
+    return 0
+
+
 def _serve(args: argparse.Namespace) -> int:
     import can
 
     from firmware_sim.node import NodeFirmware
+    from firmware_sim.plants.params import params_dict, plant_params
 
     if args.channel is not None and args.interface is None:
         raise ValueError("--channel needs --interface")
@@ -97,12 +202,17 @@ def _serve(args: argparse.Namespace) -> int:
     check_transport(args.interface, allow_network=args.allow_network)
     if args.bus_load is not None and not 0 < args.bus_load <= 20_000:
         raise ValueError(f"--bus-load must be in (0, 20000] frames/s, got {args.bus_load:g}")
+    if args.variant < 0:
+        raise ValueError(f"--variant must be >= 0, got {args.variant}")
+    params = plant_params(args.plant, args.variant, _overrides(args.plant_param))
     bus: can.BusABC
     ready: dict[str, Any] = {
         "ready": True,
         "plant": args.plant,
         "mode": args.mode,
         "pid": os.getpid(),
+        "variant": args.variant,
+        "plant_params": params_dict(params),
     }
     if args.interface is None:
         from firmware_sim.slcan import SlcanPtyBus
@@ -118,7 +228,12 @@ def _serve(args: argparse.Namespace) -> int:
         ready.update(interface=args.interface, channel=args.channel)
     try:
         node = NodeFirmware(
-            bus, args.plant, mode=args.mode, seed=args.seed, noise=not args.no_noise
+            bus,
+            args.plant,
+            mode=args.mode,
+            seed=args.seed,
+            noise=not args.no_noise,
+            params=params,
         )
         ready["node_id"] = node.node_id
 
@@ -154,9 +269,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.command == "plants":
-            for name, text in PLANTS.items():
-                print(f"{name:16s} {text}")
-            return 0
+            return _plants(args)
         if args.command == "proxy":
             from firmware_sim.faults import run_proxy
 

@@ -31,7 +31,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import can
 import numpy as np
@@ -47,6 +47,10 @@ from hil.protocol import (
     ProtocolError,
 )
 from hil.tasks import get_task
+
+if TYPE_CHECKING:
+    from firmware_sim.plants.cartpole import CartPoleParams
+    from firmware_sim.plants.p3at import P3atParams
 
 Mode = Literal["lockstep", "realtime"]
 
@@ -80,25 +84,37 @@ class Injection:
 
 
 class _PlantAdapter:
-    """What the firmware needs of a plant: apply a command, advance, sample, reset."""
+    """What the firmware needs of a plant: apply a command, advance, sample, reset.
 
-    def __init__(self, kind: str, rng: np.random.Generator, *, noise: bool = True) -> None:
+    ``params`` (the plant's parameter dataclass, or None for its defaults) is used for every
+    plant the adapter makes, including the rebuild after a reseed."""
+
+    def __init__(
+        self,
+        kind: str,
+        rng: np.random.Generator,
+        *,
+        noise: bool = True,
+        params: CartPoleParams | P3atParams | None = None,
+    ) -> None:
         self.kind = kind
         self.rng = rng
         self.noise = noise
+        self.params = params
         self.plant: Any = None
         self.command: tuple[float, ...] = (0.0,) if kind == "cartpole" else (0.0, 0.0)
         self.make()
 
     def make(self) -> None:
+        params: Any = self.params  # the plant checks its type
         if self.kind == "cartpole":
             from firmware_sim.plants.cartpole import CartPole
 
-            self.plant = CartPole(rng=self.rng, noise=self.noise)
+            self.plant = CartPole(params, rng=self.rng, noise=self.noise)
         else:
             from firmware_sim.plants.p3at import P3at
 
-            self.plant = P3at(rng=self.rng, noise=self.noise)
+            self.plant = P3at(params, rng=self.rng, noise=self.noise)
 
     def zero(self) -> None:
         self.command = (0.0,) if self.kind == "cartpole" else (0.0, 0.0)
@@ -175,6 +191,10 @@ class NodeFirmware:
         Seeds the plant noise and the exploration starts.
     noise : bool
         Plant noise on (default) or off.
+    params : CartPoleParams or P3atParams, optional
+        The plant's constants (for instance ``CartPoleParams.variant(3)``); its defaults when
+        omitted. Every plant the node builds uses them, also after a SimControl reseed.
+        ``self.params`` is the constants in use.
     """
 
     def __init__(
@@ -186,6 +206,7 @@ class NodeFirmware:
         seed: int | None = None,
         noise: bool = True,
         period: float = 0.05,
+        params: CartPoleParams | P3atParams | None = None,
     ) -> None:
         if plant not in NODE_IDS:
             raise ValueError(f"unknown plant {plant!r}; choose one of {', '.join(NODE_IDS)}")
@@ -199,7 +220,8 @@ class NodeFirmware:
         self.task = get_task(plant)
         self.codec = Codec()
         self.rng = np.random.default_rng(seed)
-        self.adapter = _PlantAdapter(plant, self.rng, noise=noise)
+        self.adapter = _PlantAdapter(plant, self.rng, noise=noise, params=params)
+        self.params: CartPoleParams | P3atParams = self.adapter.plant.params
         self.sender = E2ESender(self.codec, self.task.measurement_message)
         self.cmd_rx = E2EReceiver(self.codec, self.task.command_message)
         self.state = NodeState.BOOT

@@ -12,11 +12,26 @@ from collections.abc import Mapping, Sequence
 from types import TracebackType
 from typing import Any
 
-__all__ = ["EmulatorError", "ServeProcess"]
+__all__ = ["EmulatorError", "ServeProcess", "plant_args"]
 
 
 class EmulatorError(RuntimeError):
     """The emulator did not start, or did not stop when asked."""
+
+
+def plant_args(variant: int | None, plant_params: Mapping[str, object] | None) -> list[str]:
+    """The ``--variant`` and ``--plant-param`` flags for ``variant`` and ``plant_params``.
+    Floats are written with ``repr``, so the emulator gets exactly the value given."""
+    out: list[str] = []
+    if variant is not None:
+        out += ["--variant", str(int(variant))]
+    for name, value in (plant_params or {}).items():
+        if isinstance(value, str | int):  # a bool becomes "True", which the emulator refuses
+            text = str(value)
+        else:
+            text = repr(float(value))  # type: ignore[arg-type]
+        out += ["--plant-param", f"{name}={text}"]
+    return out
 
 
 class ServeProcess:
@@ -25,6 +40,10 @@ class ServeProcess:
     ``ready`` is that line, parsed; ``channel`` the channel it names (the pty path for
     ``--slcan-pty``). ``stop()`` sends SIGTERM and returns the exit code and the statistics
     the emulator prints on stderr at exit. Usable as a context manager.
+
+    ``variant`` and ``plant_params`` ({name: value}) add ``--variant N`` and one
+    ``--plant-param NAME=VALUE`` each; the ready line's ``variant`` and ``plant_params`` say
+    what the emulator runs.
     """
 
     def __init__(
@@ -33,7 +52,10 @@ class ServeProcess:
         *,
         env: Mapping[str, str] | None = None,
         ready_timeout: float = 20.0,
+        variant: int | None = None,
+        plant_params: Mapping[str, object] | None = None,
     ) -> None:
+        args = [*args, *plant_args(variant, plant_params)]
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "firmware_sim.cli", "serve", *args],
             stdout=subprocess.PIPE,
@@ -61,14 +83,17 @@ class ServeProcess:
         mode: str = "lockstep",
         seed: int = 0,
         bus_load: float | None = None,
+        variant: int | None = None,
+        plant_params: Mapping[str, object] | None = None,
         **kw: Any,
     ) -> ServeProcess:
         """The usual case: one node behind an emulated SLCAN adapter on a pty; ``bus_load``
-        adds that many frames/s of unrelated traffic (``--bus-load``)."""
+        adds that many frames/s of unrelated traffic (``--bus-load``); ``variant`` and
+        ``plant_params`` choose the plant (``--variant``, ``--plant-param``)."""
         args = ["--plant", plant, "--slcan-pty", "--mode", mode, "--seed", str(seed)]
         if bus_load is not None:
             args += ["--bus-load", f"{bus_load:g}"]
-        return cls(args, **kw)
+        return cls(args, variant=variant, plant_params=plant_params, **kw)
 
     @property
     def channel(self) -> str:
