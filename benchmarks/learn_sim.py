@@ -170,7 +170,12 @@ def check(policy: Any, params: Any, seed: int, cycles: int = CHECK_CYCLES) -> di
 
 
 def run_variant(
-    variant: int, method: str, seed: int, options: dict[str, Any], budget: Budget
+    variant: int,
+    method: str,
+    seed: int,
+    options: dict[str, Any],
+    budget: Budget,
+    compare: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     from hil.learning import learn, make_learner
     from hil.tasks import CARTPOLE
@@ -200,6 +205,16 @@ def run_variant(
         out["check"] = check(res.policy, params, seed=900_000 + 1_000 * variant + seed)
     else:
         out["check"] = {"success": False, "balanced": 0}
+    # The other methods on the same episodes: one fit on everything the run recorded (the
+    # same model and synthetic data, only the policy learner differs), then the same check.
+    out["compare"] = {}
+    last = len(res.rows) - 1 if res.rows else 0
+    for other in compare:
+        lo = make_learner(CARTPOLE, method=other, seed=seed, **options)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            pol, _ = lo.fit(last, res.episodes)
+        out["compare"][other] = check(pol, params, seed=900_000 + 1_000 * variant + seed)
     return out
 
 
@@ -221,7 +236,7 @@ def _variants(text: str) -> list[int]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="variants 1-3 only")
+    ap.add_argument("--quick", action="store_true", help="variants 1-3, budget 20 resets")
     ap.add_argument("--variants", default=None, help="e.g. 1-10 or 1,4,7 (default 1-10)")
     ap.add_argument("--method", default="crpi-kmeans")
     ap.add_argument("--seed", type=int, default=0)
@@ -229,14 +244,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-resets", type=int, default=50)
     ap.add_argument("--max-rig-seconds", type=float, default=600.0)
     ap.add_argument("--out", default=None)
+    ap.add_argument(
+        "--compare",
+        default="",
+        help="methods refitted on the same episodes, e.g. rpi-random,lspi-rbf",
+    )
     args = ap.parse_args(argv)
     variants = _variants(args.variants or ("1-3" if args.quick else "1-10"))
     options = _parse_options(args.option)
-    budget = Budget(args.max_resets, args.max_rig_seconds)
+    budget = Budget(
+        min(args.max_resets, 20) if args.quick else args.max_resets, args.max_rig_seconds
+    )
     t0 = time.perf_counter()
     runs = []
     for v in variants:
-        r = run_variant(v, args.method, args.seed, options, budget)
+        compare = tuple(m for m in args.compare.split(",") if m)
+        r = run_variant(v, args.method, args.seed, options, budget, compare)
         runs.append(r)
         print(json.dumps(r), file=sys.stderr, flush=True)
     ok = [r for r in runs if r["check"]["success"]]
@@ -254,6 +277,10 @@ def main(argv: list[str] | None = None) -> int:
         "mean_rig_seconds_to_success": (
             round(float(np.mean([r["rig_seconds_to_success"] for r in goal])), 1) if goal else None
         ),
+        "compare_check_success": {
+            m: sum(1 for r in runs if r["compare"].get(m, {}).get("success"))
+            for m in {m for r in runs for m in r["compare"]}
+        },
         "wall_s": round(time.perf_counter() - t0, 1),
         "runs": runs,
     }

@@ -25,7 +25,15 @@ from numpy.typing import NDArray
 
 from hil.learning.api import EpisodeRequest, EpisodeResult
 from hil.learning.loop import RecordedEpisode
-from hil.learning.model import LinearModel, fit_linear_model, model_rollout, synthetic_episodes
+from hil.learning.model import (
+    ArxModel,
+    BatchFilter,
+    filtered_episodes,
+    fit_arx_model,
+    fit_linear_model,
+    model_rollout,
+    synthetic_episodes,
+)
 
 __all__ = ["DEFAULTS", "CartPoleLearner", "EpsilonPolicy", "RandomPolicy"]
 
@@ -37,6 +45,11 @@ DEFAULTS: dict[str, Any] = {
     "method": "crpi-kmeans",
     "train": None,  # crpi.train overrides; None: the task's train_settings
     "gamma": None,  # None: the task's gamma (0.95)
+    # "paper": 0 inside, -1 on leaving (the task's); "quadratic": also -w ((x/x_lim)^2 +
+    # (theta/theta_lim)^2) / 2 inside, w = reward_weight * (1 - gamma), so that staying inside
+    # forever always beats leaving
+    "reward": "paper",
+    "reward_weight": 1.0,
     "warm_start": False,  # carry each candidate's K-means / FCM subsampler across iterations
     # exploration on the rig
     "first_explore": 8,  # random-action episodes in iteration 0
@@ -45,15 +58,25 @@ DEFAULTS: dict[str, Any] = {
     "explore_steps": 200,  # cap of an exploration episode
     "eval_steps": 1000,  # cap of an evaluation episode; the goal is to run it out
     # the model and its synthetic data
-    "model": "linear",  # or "none": train on the rig's transitions only
+    # "arx": an input-output model of the positions, seen through the loop's own filter;
+    # "linear": s' = A s + B u + c on the filtered states; "none": the rig's data only
+    "model": "arx",
     "dyna_episodes": 3000,
     "dyna_steps": 200,
     "dyna_box": None,  # None: the task's start_spread
     "model_ridge": 1e-6,
+    # model-based policy iteration: rounds of synthetic episodes with the chosen policy
+    # (plus random actions) through the model, then CRPI again on everything
+    "dyna_rounds": 0,
+    "dyna_policy_episodes": 500,
+    "dyna_policy_steps": 400,
+    "dyna_epsilon": 0.2,
     # choosing among candidates in the model before a reset is spent
     "candidates": 4,
     "select_starts": 8,
     "select_steps": 2000,
+    "select_noise": 1.0,  # the model's residual noise times this in the ranking rollouts
+    "keep_best": False,  # the best policy evaluated so far competes in the ranking too
     "person_box": (0.1, 0.0, 0.05, 0.0),  # |x|, |x_dot|, |theta|, |theta_dot| of a person's start
 }
 
@@ -118,13 +141,16 @@ class CartPoleLearner:
         self.seed = int(seed)
         self.options = {**DEFAULTS, **options}
         o = self.options
-        if o["model"] not in ("linear", "none"):
-            raise ValueError(f"model must be 'linear' or 'none', got {o['model']!r}")
+        if o["reward"] not in ("paper", "quadratic"):
+            raise ValueError(f"reward must be 'paper' or 'quadratic', got {o['reward']!r}")
+        if o["model"] not in ("arx", "linear", "none"):
+            raise ValueError(f"model must be 'arx', 'linear' or 'none', got {o['model']!r}")
         self.method = str(o["method"])
         self.action_input = np.array([task.forces[a] for a in range(task.n_actions)], float)
         self._policies: dict[int, Any] = {}
         self._subsamplers: dict[int, Any] = {}
-        self.model: LinearModel | None = None
+        self.model: Any = None
+        self._filter: Any = None
 
     # -- helpers ---------------------------------------------------------------------------
 
@@ -139,7 +165,14 @@ class CartPoleLearner:
         return ~self._inside(s)
 
     def _reward(self, s: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.where(self._inside(s), 0.0, -1.0)
+        inside = self._inside(s)
+        if self.options["reward"] == "paper":
+            return np.where(inside, 0.0, -1.0)
+        t = self.task
+        gamma = t.gamma if self.options["gamma"] is None else float(self.options["gamma"])
+        w = float(self.options["reward_weight"]) * (1.0 - gamma)
+        cost = 0.5 * ((s[:, 0] / t.position_limit) ** 2 + (s[:, 2] / t.angle_limit) ** 2)
+        return np.where(inside, -w * np.minimum(cost, 1.0), -1.0)
 
     def _box_starts(self, box: Sequence[float]) -> Any:
         spread = np.asarray(box, dtype=np.float64)
@@ -199,40 +232,132 @@ class CartPoleLearner:
     def fit(
         self, iteration: int, episodes: Sequence[RecordedEpisode]
     ) -> tuple[Any, dict[str, Any]]:
-        from crpi import Samples, train
-        from crpi.subsampling import make_subsampler
-        from crpi.train import METHODS
 
         o, task = self.options, self.task
         real = _samples_of(episodes)
+        if real:
+            real["rewards"] = self._reward(real["next_states"])
         info: dict[str, Any] = {"real_samples": len(real.get("actions", ()))}
         data = dict(real)
-        model = None
-        if o["model"] == "linear" and real:
-            u = self.action_input[real["actions"]]
-            model = fit_linear_model(
-                real["states"], u, real["next_states"], ridge=float(o["model_ridge"])
-            )
-            self.model = model
-            info["model_noise_std"] = np.round(np.sqrt(np.diag(model.noise_cov)), 5).tolist()
+        model = self._fit_model(episodes, real) if real else None
+        if model is not None:
+            info["model_noise_std"] = np.round(np.sqrt(np.diag(model.noise_cov)), 6).tolist()
             if int(o["dyna_episodes"]) > 0:
                 box = task.start_spread if o["dyna_box"] is None else o["dyna_box"]
-                syn = synthetic_episodes(
-                    model,
-                    n_episodes=int(o["dyna_episodes"]),
-                    starts=self._box_starts(box),
-                    action_input=self.action_input,
-                    reward=self._reward,
-                    absorbing=self._absorbing,
-                    rng=self._rng(iteration, _DYNA),
-                    max_steps=int(o["dyna_steps"]),
-                )
+                syn = self._simulate(
+                    model, int(o["dyna_episodes"]), box, self._rng(iteration, _DYNA),
+                    int(o["dyna_steps"]),
+                )  # fmt: skip
                 info["synthetic_samples"] = len(syn["actions"])
                 base = int(real["episode"].max()) + 1
                 data = {
                     k: np.concatenate([real[k], syn[k] + (base if k == "episode" else 0)])
                     for k in real
                 }
+        rounds = int(o["dyna_rounds"]) if model is not None else 0
+        champion = None
+        scores = self._scores(episodes, iteration)
+        if o["keep_best"] and scores:
+            champion = self._policies[max(scores, key=lambda k: (scores[k], k))]
+        chosen, policy, tinfo, tseed, sel = self._train_select(
+            iteration, 0, data, model, champion if rounds == 0 else None
+        )
+        box = task.start_spread if o["dyna_box"] is None else o["dyna_box"]
+        for rnd in range(1, rounds + 1):
+            assert model is not None
+            syn = self._simulate(
+                model, int(o["dyna_policy_episodes"]), box, self._rng(iteration, _DYNA, rnd),
+                int(o["dyna_policy_steps"]), policy, float(o["dyna_epsilon"]),
+            )  # fmt: skip
+            base = int(data["episode"].max()) + 1
+            data = {
+                k: np.concatenate([data[k], syn[k] + (base if k == "episode" else 0)]) for k in data
+            }
+            chosen, policy, tinfo, tseed, sel = self._train_select(
+                iteration, rnd, data, model, champion if rnd == rounds else None
+            )
+        info.update(
+            {
+                "samples": len(data["actions"]),
+                "candidate": chosen,
+                "champion_kept": bool(tinfo.get("champion", False)),
+                "train_seed": tseed,
+                "model_scores": sel,
+                "lspi_iterations": tinfo.get("lspi_iterations"),
+                "train_seconds": tinfo.get("seconds"),
+            }
+        )
+        self._policies[iteration] = policy
+        return policy, info
+
+    def _fit_model(self, episodes: Sequence[RecordedEpisode], real: dict[str, NDArray[Any]]) -> Any:
+        o = self.options
+        if o["model"] == "linear":
+            u = self.action_input[real["actions"]]
+            self.model = fit_linear_model(
+                real["states"], u, real["next_states"], ridge=float(o["model_ridge"])
+            )
+            return self.model
+        if o["model"] == "arx":
+            positions, inputs = [], []
+            for e in episodes:
+                smp = e.result.samples
+                if len(smp.get("actions", ())) == 0:
+                    continue
+                st = np.asarray(smp["states"], dtype=np.float64)
+                last = np.asarray(smp["next_states"], dtype=np.float64)[-1:]
+                positions.append(np.vstack([st, last])[:, [0, 2]])
+                inputs.append(self.action_input[np.asarray(smp["actions"])])
+            self.model = fit_arx_model(positions, inputs, ridge=float(o["model_ridge"]))
+            return self.model
+        return None
+
+    def _simulate(
+        self,
+        model: Any,
+        n: int,
+        box: Sequence[float],
+        rng: np.random.Generator,
+        steps: int,
+        policy: Any = None,
+        epsilon: float = 1.0,
+        balanced_only: bool = False,
+        noise_scale: float = 1.0,
+    ) -> Any:
+        """Episodes through the fitted model: Samples arrays, or the steps balanced."""
+        starts = self._box_starts(box)
+        if isinstance(model, ArxModel):
+            if self._filter is None:
+                from hil.estimation import CartPoleEstimator
+
+                self._filter = BatchFilter(CartPoleEstimator(self.task.period))
+            return filtered_episodes(
+                model, self._filter, n_episodes=n, starts=starts,
+                action_input=self.action_input, reward=self._reward, absorbing=self._absorbing,
+                rng=rng, max_steps=steps, period=self.task.period, act_batch=policy,
+                epsilon=epsilon, balanced_only=balanced_only, noise_scale=noise_scale,
+            )  # fmt: skip
+        if balanced_only:
+            return model_rollout(
+                model, policy, starts(rng, n), action_input=self.action_input,
+                absorbing=self._absorbing, steps=steps, rng=rng,
+            )  # fmt: skip
+        return synthetic_episodes(
+            model, n_episodes=n, starts=starts, action_input=self.action_input,
+            reward=self._reward, absorbing=self._absorbing, rng=rng, max_steps=steps,
+            act_batch=policy, epsilon=epsilon,
+        )  # fmt: skip
+
+    def _train_select(
+        self, iteration: int, rnd: int, data: dict[str, Any], model: Any, champion: Any = None
+    ) -> tuple[int, Any, dict[str, Any], int, list[float] | None]:
+        """Train the CRPI candidates on ``data``; the one that balances longest in the model
+        from person-like starts (the first when there is no model or one candidate)."""
+        from crpi import Samples, train
+        from crpi.subsampling import make_subsampler
+        from crpi.train import METHODS
+
+        o, task = self.options, self.task
         samples = Samples(**data, n_actions=task.n_actions)
         kw = self._train_kw()
         n_cand = max(1, int(o["candidates"]))
@@ -242,7 +367,7 @@ class CartPoleLearner:
             tseed = (
                 self.seed * 1000 + c
                 if o["warm_start"]
-                else int(self._rng(iteration, _TRAIN, c).integers(2**31))
+                else int(self._rng(iteration, _TRAIN, c, rnd).integers(2**31))
             )
             sub = None
             if o["warm_start"] and sub_name in ("kmeans", "fcm"):
@@ -256,36 +381,21 @@ class CartPoleLearner:
                     samples, self.method, seed=tseed, subsampler=sub, task=task.name, **kw
                 )
             cands.append((policy, tinfo, tseed))
+        if champion is not None:
+            cands.append((champion, {"champion": True}, -1))
         chosen, sel = 0, None
-        if n_cand > 1 and model is not None:
-            rng = self._rng(iteration, _SELECT)
-            starts = self._box_starts(o["person_box"])(rng, int(o["select_starts"]))
+        if len(cands) > 1 and model is not None:
             sel = []
             for c, (policy, _, _) in enumerate(cands):
-                bal = model_rollout(
-                    model,
-                    policy,
-                    starts,
-                    action_input=self.action_input,
-                    absorbing=self._absorbing,
-                    steps=int(o["select_steps"]),
-                    rng=self._rng(iteration, _SELECT, c + 1),
-                )
+                bal = self._simulate(
+                    model, int(o["select_starts"]), o["person_box"],
+                    self._rng(iteration, _SELECT, c + 1, rnd), int(o["select_steps"]),
+                    policy, 0.0, balanced_only=True, noise_scale=float(o["select_noise"]),
+                )  # fmt: skip
                 sel.append(float(bal.mean()))
             chosen = int(np.argmax(sel))
         policy, tinfo, tseed = cands[chosen]
-        info.update(
-            {
-                "samples": len(samples),
-                "candidate": chosen,
-                "train_seed": tseed,
-                "model_scores": sel,
-                "lspi_iterations": tinfo.get("lspi_iterations"),
-                "train_seconds": tinfo.get("seconds"),
-            }
-        )
-        self._policies[iteration] = policy
-        return policy, info
+        return chosen, policy, tinfo, tseed, sel
 
     def evaluate_request(self, iteration: int, policy: Any) -> EpisodeRequest:
         return EpisodeRequest(

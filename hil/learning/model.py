@@ -9,7 +9,7 @@ its inputs and in the generator it is given.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -104,10 +104,14 @@ def synthetic_episodes(
     rng: np.random.Generator,
     max_steps: int = 200,
     noise: bool = True,
+    act_batch: Callable[[NDArray[np.float64]], NDArray[np.int64]] | None = None,
+    epsilon: float = 1.0,
 ) -> dict[str, NDArray[Any]]:
-    """Random-action episodes through the model, all at once: ``crpi.Samples`` arrays in
-    episode order (an episode's rows are consecutive). ``action_input[a]`` is the model input
-    of action ``a``; ``reward`` / ``absorbing`` take a batch of next states."""
+    """Episodes through the model, all at once: ``crpi.Samples`` arrays in episode order (an
+    episode's rows are consecutive). Actions are uniform random, or with ``act_batch`` (a
+    batch greedy policy) that policy's, replaced by a random one with probability
+    ``epsilon``. ``action_input[a]`` is the model input of action ``a``; ``reward`` /
+    ``absorbing`` take a batch of next states."""
     n_actions = len(action_input)
     s = starts(rng, n_episodes)
     alive = np.ones(n_episodes, dtype=bool)
@@ -120,6 +124,10 @@ def synthetic_episodes(
         if idx.size == 0:
             break
         a = rng.integers(n_actions, size=idx.size)
+        if act_batch is not None:
+            greedy = rng.random(idx.size) >= epsilon
+            if greedy.any():
+                a[greedy] = np.asarray(act_batch(s[idx[greedy]]), dtype=np.int64)
         u = action_input[a]
         nxt = model.sample(s[idx], u, rng) if noise else model.predict(s[idx], u)
         done = absorbing(nxt)
@@ -163,3 +171,196 @@ def model_rollout(
         alive[idx[done]] = False
         s[idx] = nxt
     return balanced
+
+
+# ---------------------------------------------------------------------------------------------
+# The plant seen through the loop's own filter: an output model (ARX) on the positions, then
+# the encoders' quantisation and the loop's Kalman filter, so that the synthetic states are
+# what the policy will see on the rig (the filter's lag and its nominal-model bias included).
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ArxModel:
+    """``q_t+1 = A1 q_t + A2 q_t-1 + B1 u_t + B2 u_t-1 + c + e`` on the measured positions
+    ``q`` (the cart-pole's (x, theta)): for a 4-state plant observed through 2 positions
+    (observability index 2) this is the exact discrete-time input-output form."""
+
+    W: NDArray[np.float64]  # (2 * p + 2 * m + 1, p), rows: q_t, q_t-1, u_t, u_t-1, 1
+    noise_cov: NDArray[np.float64]
+    n_samples: int = 0
+
+    def predict(
+        self, q: NDArray[np.float64], q_prev: NDArray[np.float64], u: NDArray[np.float64],
+        u_prev: NDArray[np.float64],
+    ) -> NDArray[np.float64]:  # fmt: skip
+        n = q.shape[0]
+        X = np.hstack([q, q_prev, u.reshape(n, -1), u_prev.reshape(n, -1), np.ones((n, 1))])
+        out: NDArray[np.float64] = X @ self.W
+        return out
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "W": np.round(self.W, 6).tolist(),
+            "noise_std": np.round(np.sqrt(np.diag(self.noise_cov)), 7).tolist(),
+            "samples": self.n_samples,
+        }
+
+
+def fit_arx_model(
+    positions: Sequence[NDArray[np.float64]],
+    inputs: Sequence[NDArray[np.float64]],
+    *,
+    ridge: float = 1e-6,
+) -> ArxModel | None:
+    """Fit :class:`ArxModel` on episodes: ``positions[e]`` (T_e + 1, p) the measured positions
+    at each step's state and the last next state, ``inputs[e]`` (T_e, m) the inputs applied.
+    An episode's first step has no previous position in the record, so the rows start at its
+    second step. None when there are too few transitions."""
+    X, Y = [], []
+    for q, u in zip(positions, inputs, strict=True):
+        q = np.asarray(q, dtype=np.float64)
+        u = np.asarray(u, dtype=np.float64).reshape(q.shape[0] - 1, -1)
+        if q.shape[0] < 3:
+            continue
+        X.append(np.hstack([q[1:-1], q[:-2], u[1:], u[:-1], np.ones((u.shape[0] - 1, 1))]))
+        Y.append(q[2:])
+    if not X:
+        return None
+    Xa, Ya = np.vstack(X), np.vstack(Y)
+    n, k = Xa.shape
+    if n < k + 2:
+        return None
+    scale = np.sqrt(np.mean(Xa * Xa, axis=0)) + 1e-12
+    Xs = Xa / scale
+    W = np.linalg.solve(Xs.T @ Xs + ridge * n * np.eye(k), Xs.T @ Ya) / scale[:, None]
+    resid = Ya - Xa @ W
+    cov = resid.T @ resid / max(n - k, 1) + 1e-20 * np.eye(Ya.shape[1])
+    return ArxModel(W=W, noise_cov=cov, n_samples=n)
+
+
+class BatchFilter:
+    """The loop's linear Kalman filter run on many episodes at once. Every episode gets a
+    measurement each cycle and starts from the same covariance, so the gain sequence is
+    common and the batch is exact: ``x = F x + G u; x += K_t (z - H x)``.
+
+    F, G, H, Q, R and P0 come from the filter object (``hil.estimation.CartPoleEstimator``
+    after ``reset``); ``quanta`` are the encoders' resolutions (measurements are rounded to
+    them, as the node does)."""
+
+    def __init__(self, estimator: Any) -> None:
+        kf = estimator.kf
+        self.F, self.G, self.H = np.array(kf.F), np.array(kf.B), np.array(kf.H)
+        self.Q, self.R = np.array(kf.Q), np.array(kf.R)
+        self.quanta = np.asarray(estimator.quanta, dtype=np.float64)
+        r = np.sqrt(np.diag(self.R))
+        sv = estimator.model.start_velocity_std
+        self.P0 = np.diag(np.square([r[0], sv[0], r[1], sv[1]]))
+        self.max_force = float(estimator.model.max_force)
+        self._gains: list[NDArray[np.float64]] = []
+        self._P: NDArray[np.float64] = self.P0
+
+    def gain(self, t: int) -> NDArray[np.float64]:
+        """The Kalman gain of the t-th update after the reset (t >= 1)."""
+        while len(self._gains) < t:
+            P = self.F @ self._P @ self.F.T + self.Q
+            S = self.H @ P @ self.H.T + self.R
+            K = P @ self.H.T @ np.linalg.inv(S)
+            ikh = np.eye(P.shape[0]) - K @ self.H
+            self._P = ikh @ P @ ikh.T + K @ self.R @ K.T
+            self._gains.append(K)
+        return self._gains[t - 1]
+
+    def measure(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
+        out: NDArray[np.float64] = np.floor(q / self.quanta + 0.5) * self.quanta
+        return out
+
+    def reset(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
+        x = np.zeros((z.shape[0], 4))
+        x[:, 0], x[:, 2] = z[:, 0], z[:, 1]
+        return x
+
+    def step(
+        self, x: NDArray[np.float64], z: NDArray[np.float64], u: NDArray[np.float64], t: int
+    ) -> NDArray[np.float64]:
+        u = np.clip(u, -self.max_force, self.max_force)
+        x = x @ self.F.T + np.outer(u, self.G[:, 0])
+        out: NDArray[np.float64] = x + (z - x @ self.H.T) @ self.gain(t).T
+        return out
+
+
+def filtered_episodes(
+    model: ArxModel,
+    filt: BatchFilter,
+    *,
+    n_episodes: int,
+    starts: Callable[[np.random.Generator, int], NDArray[np.float64]],
+    action_input: NDArray[np.float64],
+    reward: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+    absorbing: Callable[[NDArray[np.float64]], NDArray[np.bool_]],
+    rng: np.random.Generator,
+    max_steps: int = 200,
+    warmup: int = 2,
+    period: float = 0.05,
+    act_batch: Callable[[NDArray[np.float64]], NDArray[np.int64]] | None = None,
+    epsilon: float = 1.0,
+    balanced_only: bool = False,
+    noise_scale: float = 1.0,
+) -> Any:
+    """Episodes as the rig runs them, through the ARX model: start (x, x_dot, theta,
+    theta_dot) -> the filter starts on the first reading -> ``warmup`` cycles at zero input
+    -> acting on the filtered state; the residual noise times ``noise_scale``. Returns
+    ``crpi.Samples`` arrays in episode order, or, with ``balanced_only``, the steps each
+    episode stayed non-absorbing."""
+    n_actions = len(action_input)
+    s0 = starts(rng, n_episodes)
+    q = s0[:, [0, 2]].copy()
+    q_prev = q - s0[:, [1, 3]] * period
+    u_prev = np.zeros(n_episodes)
+    x = filt.reset(filt.measure(q))
+    t = 0
+    chol = np.linalg.cholesky(model.noise_cov) * float(noise_scale)
+
+    def advance(u: NDArray[np.float64], idx: NDArray[np.int64]) -> None:
+        nonlocal x
+        nq = model.predict(q[idx], q_prev[idx], u, u_prev[idx])
+        nq += rng.standard_normal(nq.shape) @ chol.T
+        q_prev[idx], q[idx], u_prev[idx] = q[idx], nq, u
+        x[idx] = filt.step(x[idx], filt.measure(nq), u, t)
+
+    all_idx = np.arange(n_episodes)
+    for _ in range(warmup):
+        t += 1
+        advance(np.zeros(n_episodes), all_idx)
+    alive = ~absorbing(x)
+    balanced = np.zeros(n_episodes, dtype=np.int64)
+    keys = ("states", "actions", "rewards", "next_states", "absorbing", "episode")
+    out: dict[str, list[NDArray[Any]]] = {k: [] for k in keys}
+    for _ in range(max_steps):
+        idx = np.flatnonzero(alive)
+        if idx.size == 0:
+            break
+        s = x[idx].copy()
+        a = rng.integers(n_actions, size=idx.size)
+        if act_batch is not None:
+            greedy = rng.random(idx.size) >= epsilon
+            if greedy.any():
+                a[greedy] = np.asarray(act_batch(s[greedy]), dtype=np.int64)
+        t += 1
+        advance(action_input[a], idx)
+        nxt = x[idx].copy()
+        done = absorbing(nxt)
+        balanced[idx[~done]] += 1
+        alive[idx[done]] = False
+        if not balanced_only:
+            out["states"].append(s)
+            out["actions"].append(a)
+            out["rewards"].append(reward(nxt))
+            out["next_states"].append(nxt)
+            out["absorbing"].append(done)
+            out["episode"].append(idx)
+    if balanced_only:
+        return balanced
+    cat = {k: np.concatenate(v) for k, v in out.items()}
+    order = np.argsort(cat["episode"], kind="stable")
+    return {k: v[order] for k, v in cat.items()}

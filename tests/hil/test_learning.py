@@ -10,7 +10,12 @@ import pytest
 from hil.estimation import CartPoleModel, zoh_discretise
 from hil.learning import Budget, EpisodeRequest, EpisodeResult, learn, make_learner
 from hil.learning.cartpole import CartPoleLearner
-from hil.learning.model import fit_linear_model, synthetic_episodes
+from hil.learning.model import (
+    BatchFilter,
+    fit_arx_model,
+    fit_linear_model,
+    synthetic_episodes,
+)
 from hil.tasks import CARTPOLE
 
 # Small settings so that a fit takes a fraction of a second.
@@ -124,6 +129,45 @@ def test_model_fit_recovers_a_known_linear_system() -> None:
         max_steps=500,
     )
     assert syn["absorbing"].sum() == 50 and np.all(np.diff(syn["episode"]) >= 0)
+
+
+def test_arx_fit_recovers_a_known_plant_and_the_batch_filter_is_the_loops() -> None:
+    from hil.estimation import CartPoleEstimator
+
+    A, B = CartPoleModel(cart_friction=0.5, pole_mass=0.3).continuous()
+    F, G = zoh_discretise(A, B, 0.05)
+    rng = np.random.default_rng(2)
+    positions, inputs, states = [], [], []
+    for _ in range(40):
+        s = np.concatenate([rng.uniform(-0.05, 0.05, 1), [0.0], rng.uniform(-0.05, 0.05, 1), [0.0]])
+        qs, us = [s[[0, 2]]], []
+        for _ in range(15):
+            u = float(rng.choice([-8.0, 0.0, 8.0]))
+            s = F @ s + G[:, 0] * u
+            qs.append(s[[0, 2]])
+            us.append(u)
+        positions.append(np.array(qs))
+        inputs.append(np.array(us))
+        states.append(s)
+    m = fit_arx_model(positions, inputs, ridge=0.0)
+    assert m is not None
+    # noise-free data: the one-step prediction from (q, q_prev, u, u_prev) is exact
+    q, u = positions[3], inputs[3]
+    pred = m.predict(q[1:-1], q[:-2], u[1:], u[:-1])
+    np.testing.assert_allclose(pred, q[2:], atol=1e-7)
+    assert np.all(np.sqrt(np.diag(m.noise_cov)) < 1e-6)
+    # the batch filter is the loop's CartPoleEstimator, step for step
+    est = CartPoleEstimator(0.05)
+    bf = BatchFilter(est)
+    z = np.array([[0.01, 0.02]])
+    est.reset({"cart_position": 0.01, "pole_angle": 0.02})
+    x = bf.reset(z)
+    for t in range(1, 25):
+        f = float(rng.choice([-8.0, 0.0, 8.0]))
+        z = z + rng.normal(0, 0.003, 2)
+        est.step({"cart_position": z[0, 0], "pole_angle": z[0, 1]}, command={"force": f})
+        x = bf.step(x, z, np.array([f]), t)
+    np.testing.assert_allclose(x[0], est.state, atol=1e-12)
 
 
 @pytest.mark.parametrize(("resets", "seconds"), [(5, 600.0), (50, 9.0), (6, 8.0)])
