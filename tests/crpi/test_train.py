@@ -197,6 +197,230 @@ def test_features_copy_successor_rows_and_zero_absorbing_ones(trained_policies, 
     assert np.all(phi[:, f] == 1.0) and np.all(phi_next[:, f] == 1.0)
 
 
+# ------------------------------------------------------------------ wiring: train by hand
+def by_hand(
+    samples,
+    method="crpi-kmeans",
+    *,
+    seed=0,
+    cluster_scaled=True,
+    absorbing=True,
+    **overrides,
+):
+    """train()'s result computed from the parts: the std scaler, the same subsampler with the
+    same seed, PVFBasis.fit on the subset, features with zero next features at absorbing
+    transitions, and crpi.lspi.lspi with the absorbing flags. ``cluster_scaled=False``
+    clusters the raw states instead; ``absorbing=False`` treats no transition as absorbing."""
+    from crpi import PVFBasis, StateScaler
+    from crpi.lspi import lspi
+    from crpi.subsampling import FCMSubsampler, KMeansSubsampler
+
+    p = {**crpi.DEFAULTS, **overrides}
+    scaler = StateScaler(p["scale"]).fit(samples.states)
+    z = scaler.transform(samples.states)
+    make = {"crpi-kmeans": KMeansSubsampler, "crpi-fcm": FCMSubsampler}[method]
+    sub = make(n_clusters=p["n_subset"], seed=seed).fit(z if cluster_scaled else samples.states)
+    subset = samples.states[sub.subset_indices_]
+    basis = PVFBasis.fit(
+        subset,
+        scaler=scaler,
+        n_neighbors=p["n_neighbors"],
+        n_features=min(p["n_features"], len(subset)),
+        laplacian=p["laplacian"],
+        extension=p["extension"],
+        sigma=p["sigma"],
+    )
+    ones = np.ones((len(samples), 1))
+    phi = np.hstack([basis.transform(samples.states), ones])
+    phi_next = np.hstack([basis.transform(samples.next_states), ones])
+    flags = samples.absorbing if absorbing else np.zeros(len(samples), dtype=bool)
+    phi_next[flags] = 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", crpi.ConvergenceWarning)
+        result = lspi(
+            phi,
+            samples.actions,
+            samples.rewards,
+            phi_next,
+            flags,
+            samples.n_actions,
+            gamma=p["gamma"],
+            ridge=p["ridge"],
+            max_iter=p["max_iter"],
+            tol=p["tol"],
+        )
+    return result.weights, sub.subset_indices_
+
+
+@pytest.mark.parametrize("method", ["crpi-kmeans", "crpi-fcm"])
+def test_train_weights_equal_the_pipeline_computed_by_hand(pendulum_samples, method):
+    """The data end in falls: train() must hand LSPI the absorbing flags (its next-state rows
+    keep the constant 1 there, so dropping the flags changes the weights)."""
+    assert pendulum_samples.absorbing.sum() >= 20
+    policy, _ = quiet_train(pendulum_samples, method)
+    weights, _ = by_hand(pendulum_samples, method)
+    np.testing.assert_allclose(policy.weights, weights, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("method", ["crpi-kmeans", "crpi-fcm"])
+def test_the_by_hand_comparison_sees_scaling_and_absorbing_flags(pendulum_samples, method):
+    """On these data clustering the raw states, or ignoring the absorbing transitions, gives
+    other weights: the equality above would catch either mistake in train()."""
+    policy, _ = quiet_train(pendulum_samples, method)
+    _, subset = by_hand(pendulum_samples, method)
+    raw, raw_subset = by_hand(pendulum_samples, method, cluster_scaled=False)
+    assert not np.array_equal(np.sort(subset), np.sort(raw_subset))
+    assert np.abs(raw - policy.weights).max() > 1e-3
+    no_absorbing, _ = by_hand(pendulum_samples, method, absorbing=False)
+    assert np.abs(no_absorbing - policy.weights).max() > 1e-3
+
+
+# ------------------------------------------------------------------ wiring: every override
+@pytest.fixture
+def lspi_calls(monkeypatch):
+    """The keyword arguments of every call train() makes to lspi."""
+    calls = []
+    real = TRAIN_MODULE.lspi
+
+    def spy(*args, **kwargs):
+        calls.append(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(TRAIN_MODULE, "lspi", spy)
+    return calls
+
+
+def _scaled(policy, states):
+    return policy.basis.scaler.transform(np.asarray(states, dtype=float))
+
+
+def _is_vertex_set(policy, states):
+    v = policy.basis.kernel.vertices
+    z = _scaled(policy, states)
+    d2 = ((z[:, None, :] - v[None, :, :]) ** 2).sum(-1)
+    return bool(np.all(d2.min(axis=1) <= 1e-20))
+
+
+def _check_combinatorial(policy, samples):
+    b = policy.basis
+    w = b.kernel.weights()
+    lap = np.diag(w.sum(axis=1)) - w
+    assert b.laplacian == "combinatorial"
+    np.testing.assert_allclose(lap @ b.eigenvectors, b.eigenvectors * b.eigenvalues, atol=1e-8)
+
+
+def _check_delta(policy, samples):
+    from crpi.subsampling import TrajectorySubsampler
+
+    z = _scaled(policy, samples.states)
+    idx = TrajectorySubsampler(0.5).fit(z).subset_indices_
+    np.testing.assert_array_equal(policy.basis.kernel.vertices, z[idx])
+
+
+def _check_add_absorbing(policy, samples):
+    assert _is_vertex_set(policy, samples.next_states[samples.absorbing])
+
+
+def _check_rbf(policy, samples):
+    grid = [[a, b] for a in (-np.pi / 4, 0.0, np.pi / 4) for b in (-1.0, 0.0, 1.0)]
+    np.testing.assert_array_equal(policy.basis.centers, grid)
+    np.testing.assert_array_equal(policy.basis.scaler.scale_, [1.0, 1.0])
+
+
+# (method, overrides, check(policy, info, lspi kwargs, samples)): each check must hold with
+# the override and fail with the defaults.
+OVERRIDES = {
+    "n_subset-random": (
+        "rpi-random",
+        {"n_subset": 37},
+        lambda p, i, c, s: p.basis.n_vertices == 37,
+    ),
+    "n_subset-kmeans": (
+        "crpi-kmeans",
+        {"n_subset": 30},
+        lambda p, i, c, s: 2 <= p.basis.n_vertices <= 30 and p.params["n_subset"] == 30,
+    ),
+    "n_neighbors": ("crpi-kmeans", {"n_neighbors": 7}, lambda p, i, c, s: p.basis.kernel.k == 7),
+    "n_features": (
+        "crpi-kmeans",
+        {"n_features": 7},
+        lambda p, i, c, s: p.basis.n_features == 7 and p.weights.shape == (3, 8),
+    ),
+    "sigma": ("crpi-kmeans", {"sigma": 0.7}, lambda p, i, c, s: p.basis.kernel.sigma == 0.7),
+    "laplacian": (
+        "crpi-kmeans",
+        {"laplacian": "combinatorial"},
+        lambda p, i, c, s: _check_combinatorial(p, s) is None,
+    ),
+    "extension": (
+        "crpi-kmeans",
+        {"extension": "nystrom"},
+        lambda p, i, c, s: p.basis.extension == "nystrom",
+    ),
+    "gamma": ("crpi-kmeans", {"gamma": 0.5}, lambda p, i, c, s: c[0]["gamma"] == 0.5),
+    "ridge": ("crpi-kmeans", {"ridge": 0.5}, lambda p, i, c, s: c[0]["ridge"] == 0.5),
+    "max_iter": (
+        "crpi-kmeans",
+        {"max_iter": 2},
+        lambda p, i, c, s: c[0]["max_iter"] == 2 and i["lspi_iterations"] <= 2,
+    ),
+    "tol": (
+        "crpi-kmeans",
+        {"tol": 1e9},
+        lambda p, i, c, s: c[0]["tol"] == 1e9 and i["lspi_iterations"] == 1 and i["converged"],
+    ),
+    "scale-none": (
+        "crpi-kmeans",
+        {"scale": "none"},
+        lambda p, i, c, s: (
+            np.array_equal(p.basis.scaler.scale_, [1, 1])
+            and np.array_equal(p.basis.scaler.offset_, [0, 0])
+        ),
+    ),
+    "scale-factors": (
+        "crpi-kmeans",
+        {"scale": [3.0, 1.0]},
+        lambda p, i, c, s: np.array_equal(p.basis.scaler.scale_, [3.0, 1.0]),
+    ),
+    "delta": ("rpi-trajectory", {"delta": 0.5}, lambda p, i, c, s: _check_delta(p, s) is None),
+    "constant": (
+        "crpi-kmeans",
+        {"constant": False},
+        lambda p, i, c, s: p.constant is False and p.weights.shape == (3, 20),
+    ),
+    "add_absorbing": (
+        "crpi-kmeans",
+        {"add_absorbing": True},
+        lambda p, i, c, s: _check_add_absorbing(p, s) is None,
+    ),
+    "rbf": ("lspi-rbf", {"rbf": "lspi-pendulum"}, lambda p, i, c, s: _check_rbf(p, s) is None),
+}
+
+
+def test_every_default_has_an_override_case():
+    keys = {k for _, overrides, _ in OVERRIDES.values() for k in overrides}
+    assert keys == set(crpi.DEFAULTS)
+
+
+@pytest.mark.parametrize("case", list(OVERRIDES))
+def test_each_override_reaches_the_basis_or_lspi(pendulum_samples, lspi_calls, case):
+    method, overrides, check = OVERRIDES[case]
+
+    def holds(policy, info):
+        try:
+            return bool(check(policy, info, lspi_calls[-1:], pendulum_samples))
+        except AssertionError:
+            return False
+
+    default, d_info = quiet_train(pendulum_samples, method)
+    assert not holds(default, d_info), "the check must fail with the defaults"
+    policy, info = quiet_train(pendulum_samples, method, **overrides)
+    assert holds(policy, info)
+    for key, value in overrides.items():
+        if key in policy.params:
+            assert policy.params[key] == value
+
+
 # ------------------------------------------------------------------ sigma
 def test_sigma_default_is_the_median_rule_and_recorded_as_none(trained_policies):
     policy, _ = trained_policies["crpi-kmeans"]
@@ -222,3 +446,61 @@ def test_sigma_must_be_a_positive_number(pendulum_samples, bad, method):
     """Checked up front, also for a method that has no graph."""
     with pytest.raises(crpi.DataError, match="sigma"):
         crpi.train(pendulum_samples, method, sigma=bad)
+
+
+# ------------------------------------------------------------------ references
+def test_knn_features_away_from_the_vertices_are_the_brute_force_average(trained_policies):
+    """The trained basis's k-NN extension: over all vertices, the k nearest, Gaussian weights
+    exp(-d^2 / sigma), normalised, times the eigenvector values."""
+    policy, _ = trained_policies["crpi-kmeans"]
+    basis = policy.basis
+    assert basis.extension == "knn"
+    v, sigma, k = basis.kernel.vertices, basis.kernel.sigma, crpi.DEFAULTS["n_neighbors"]
+    q = np.random.default_rng(6).uniform([-0.8, -3.0], [0.8, 3.0], size=(300, 2))
+    z = basis.scaler.transform(q)
+    expected = np.empty((len(q), basis.n_features))
+    for i, zi in enumerate(z):
+        d2 = ((v - zi) ** 2).sum(axis=1)
+        near = np.argsort(d2)[:k]
+        g = np.exp(-d2[near] / sigma)
+        expected[i] = (g / g.sum()) @ basis.eigenvectors[near]
+        assert d2.min() > 1e-8  # away from the vertices
+    np.testing.assert_allclose(basis.transform(q), expected, rtol=1e-10, atol=1e-12)
+    one = np.array([basis.features_one(r) for r in z])
+    np.testing.assert_allclose(one, expected, rtol=1e-10, atol=1e-12)
+    q_expected = np.hstack([expected, np.ones((len(q), 1))]) @ policy.weights.T
+    np.testing.assert_allclose(policy.q_values(q), q_expected, rtol=1e-9, atol=1e-10)
+
+
+def test_lstdq_ridge_is_a_direct_solve_of_a_plus_ridge_i(pendulum_samples):
+    """One LSPI iteration from zero weights (every next action 0) with ridge 5 is
+    w = (A + 5 I)^-1 b, A and b built from explicitly stacked state-action features."""
+    s = pendulum_samples
+    ridge, gamma = 5.0, crpi.DEFAULTS["gamma"]
+    policy, info = quiet_train(s, "rpi-random", ridge=ridge, max_iter=1)
+    assert info["lspi_iterations"] == 1
+    f = policy.basis.n_features + 1
+    phi = np.hstack([policy.basis.transform(s.states), np.ones((len(s), 1))])
+    phi_next = np.hstack([policy.basis.transform(s.next_states), np.ones((len(s), 1))])
+    phi_next[s.absorbing] = 0.0
+    n_act = s.n_actions
+    stacked = np.zeros((len(s), n_act * f))
+    stacked_next = np.zeros((len(s), n_act * f))
+    for i, a in enumerate(s.actions):
+        stacked[i, a * f : (a + 1) * f] = phi[i]
+        stacked_next[i, :f] = phi_next[i]  # the greedy action of zero weights is 0
+    a_mat = stacked.T @ (stacked - gamma * stacked_next)
+    b_vec = stacked.T @ s.rewards
+    w = np.linalg.solve(a_mat + ridge * np.eye(n_act * f), b_vec).reshape(n_act, f)
+    np.testing.assert_allclose(policy.weights, w, rtol=1e-9, atol=1e-10)
+    # The ridge matters here: without it the solution is another one.
+    w0 = np.linalg.lstsq(a_mat, b_vec, rcond=None)[0].reshape(n_act, f)
+    assert np.abs(w0 - w).max() > 1e-3
+    # And lstdq() itself builds the same A and b.
+    from crpi.lspi import lstdq
+
+    a2, b2 = lstdq(
+        phi, s.actions, s.rewards, phi_next, s.absorbing, np.zeros(len(s), int), n_act, gamma
+    )
+    np.testing.assert_allclose(a2, a_mat, rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(b2, b_vec, rtol=1e-10, atol=1e-9)
