@@ -360,6 +360,9 @@ class CartPoleLearner:
         o, task = self.options, self.task
         samples = Samples(**data, n_actions=task.n_actions)
         kw = self._train_kw()
+        if "n_subset" in kw:  # little data (no model): at most half the samples as centres
+            kw["n_subset"] = max(2, min(int(kw["n_subset"]), len(samples) // 2))
+            kw["n_neighbors"] = max(1, min(int(kw.get("n_neighbors", 20)), kw["n_subset"] - 1))
         n_cand = max(1, int(o["candidates"]))
         sub_name = METHODS[self.method]
         cands = []
