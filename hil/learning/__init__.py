@@ -25,7 +25,8 @@ def make_learner(task: Any, method: str = "crpi-kmeans", *, seed: int = 0, **opt
     method : a ``crpi.train`` method (crpi-kmeans, crpi-fcm, rpi-random, rpi-trajectory,
         lspi-rbf)
     seed : every random choice of the learner derives from (seed, iteration, purpose)
-    options : the keys of ``hil.learning.cartpole.DEFAULTS`` (cart-pole)
+    options : the keys of ``hil.learning.cartpole.DEFAULTS`` (cart-pole) or the fields of
+        ``hil.learning.p3at.P3atLearnerOptions`` (P3-AT)
     """
     if isinstance(task, str):
         from hil.tasks import get_task
@@ -35,4 +36,8 @@ def make_learner(task: Any, method: str = "crpi-kmeans", *, seed: int = 0, **opt
         from hil.learning.cartpole import CartPoleLearner
 
         return CartPoleLearner(task, seed=seed, method=method, **options)
-    raise ValueError(f"no learner for task {task.name!r} yet (cartpole only)")
+    if task.name == "p3at":
+        from hil.learning.p3at import make_p3at_learner
+
+        return make_p3at_learner(method, seed=seed, **options)
+    raise ValueError(f"no learner for task {task.name!r}")
