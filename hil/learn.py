@@ -373,7 +373,9 @@ def make_learner_from(settings: dict[str, Any]) -> Any:
                     task, common["method"], seed=common["seed"],
                     eval_steps=common["goal_cycles"], **options,
                 )  # fmt: skip
-            return make_learner(task, common["method"], seed=common["seed"], **options)
+            from hil.learning.p3at import make_p3at_learner
+
+            return make_p3at_learner(common["method"], seed=common["seed"], **options)
         except ValueError as exc:
             raise LearnError(str(exc)) from None
     raise LearnError(f"unknown learning strategy {strategy!r}")

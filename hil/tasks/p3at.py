@@ -93,8 +93,15 @@ class P3atTask(Task):
         )
 
     def episode_outcome(self, steps: int, absorbed: bool) -> dict[str, Any]:
-        """Steps to the path: the actions taken until the state was in the path band."""
-        return {"reached_path": bool(absorbed), "steps_to_path": int(steps) if absorbed else None}
+        """Steps to the path: the actions taken until the state was in the path band; and
+        ``cycles_to_path`` as ``hil run`` counts it (the acting cycle that saw the band: one
+        more than the actions before it)."""
+        n = int(steps)
+        return {
+            "reached_path": bool(absorbed),
+            "steps_to_path": n if absorbed else None,
+            "cycles_to_path": n + 1 if absorbed else None,
+        }
 
     def describe(self) -> dict[str, Any]:
         return {
