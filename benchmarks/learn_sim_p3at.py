@@ -13,12 +13,24 @@ episode ends (without acting) at the first absorbing filtered state or after ``m
 acted steps.
 rig_seconds = cycles * 0.05 (the warm-up included). Every episode is one reset.
 
+``--feasibility`` first asks whether switching can win at all: on the noise-free plant (the
+same rig, noise off) it improves "always set 0" by a one-step lookahead over blocks of held
+actions (try each set for the next block, then set 0 to the path; keep the best; repeat), the
+rollout algorithm, whose result is never slower than its base; from (0, 0, 0) on each variant
+and, on variant 0, from the 20 box poses (with "set 1 while |e| > 0.9, then set 0" where set 0
+never reaches the path).
+
 The CLI learns with ``hil.learning.learn`` and ``hil.learning.p3at.make_p3at_learner`` on each
 plant variant and prints JSON: per variant the resets used, the steps from (0, 0, 0) of the
 learned schedule and of each fixed gain set, and on how many of 20 seeded poses of the paper's
 box the learned schedule beats the best fixed set there.
 
     python -m benchmarks.learn_sim_p3at [--variants 0 1 2 3 4] [--quick] [--out FILE]
+        [--options JSON] [--resets 100] [--test-runs 5] [--poses 20] [--feasibility]
+
+From (0, 0, 0) each policy (learned and fixed) runs ``--test-runs`` times on a test rig with
+other noise seeds and the medians are compared; from each box pose once. None: not within
+3,000 steps.
 """
 
 from __future__ import annotations
@@ -193,6 +205,70 @@ def run_policy(rig: SimP3atRig, policy: Any, start: Any, cap: int = 3000) -> int
     return res.outcome.get("cycles_to_path")
 
 
+class _Sequence:
+    """Play ``seq``, then ``base`` for ever."""
+
+    def __init__(self, seq: list[int], base: int) -> None:
+        self.seq, self.base, self.i = seq, base, 0
+
+    def act(self, state: Any) -> int:
+        a = self.seq[self.i] if self.i < len(self.seq) else self.base
+        self.i += 1
+        return a
+
+
+class _Threshold:
+    """Set 1 while |e| > 0.9, then set 0."""
+
+    def act(self, state: Any) -> int:
+        return 1 if abs(P3AT.y_goal - state[0]) > 0.9 else 0
+
+
+def _steps(rig: SimP3atRig, seq: list[int], base: int, pose: Any) -> float:
+    got = run_policy(rig, _Sequence(seq, base), pose)
+    return float("inf") if got is None else float(got)
+
+
+def rollout_schedule(
+    rig: SimP3atRig, pose: Any, base: int = 0, block: int = 5, horizon: int = 200
+) -> tuple[float, list[int]]:
+    """The rollout improvement of "always ``base``" over blocks of ``block`` steps for the
+    first ``horizon`` steps: (steps to the path, the schedule's first ``horizon`` actions)."""
+    seq: list[int] = []
+    best = _steps(rig, seq, base, pose)
+    while len(seq) < horizon:
+        c = [_steps(rig, seq + [a] * block, base, pose) for a in range(P3AT.n_actions)]
+        a = int(np.argmin(c))
+        if c[a] > best:  # never worse than the base (ties keep the base's block)
+            a = base
+        seq += [a] * block
+        best = min(best, c[a])
+    return best, seq
+
+
+def feasibility(variants: list[int], poses: int) -> dict[str, Any]:
+    out: dict[str, Any] = {"origin": [], "poses_variant0": []}
+    for n in variants:
+        rig = SimP3atRig(variant_params(n), noise=False)
+        fixed = [_steps(rig, [], a, [0.0, 0.0, 0.0]) for a in range(3)]
+        best, seq = rollout_schedule(rig, [0.0, 0.0, 0.0])
+        out["origin"].append(
+            {"variant": n, "fixed": fixed, "switching": best,
+             "schedule_per_5_steps": "".join(str(a) for a in seq[::5])}
+        )  # fmt: skip
+    rig = SimP3atRig(variant_params(0), noise=False)
+    for pose in box_poses(poses):
+        fixed = [_steps(rig, [], a, pose) for a in range(3)]
+        row: dict[str, Any] = {"pose": [round(p, 3) for p in pose], "fixed": fixed}
+        if math.isfinite(fixed[0]):
+            row["switching"] = rollout_schedule(rig, pose, 0, block=10)[0]
+        else:
+            got = run_policy(rig, _Threshold(), pose)
+            row["set1_then_set0"] = float("inf") if got is None else got
+        out["poses_variant0"].append(row)
+    return out
+
+
 def _one_variant(n: int, args: argparse.Namespace) -> dict[str, Any]:
     from hil.learning.p3at import make_p3at_learner
 
@@ -280,7 +356,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--options", default="", help="JSON of make_p3at_learner options")
     ap.add_argument("--quick", action="store_true", help="variant 0 only, 5 poses")
     ap.add_argument("--out", default="")
+    ap.add_argument("--feasibility", action="store_true", help="the switching search only")
     args = ap.parse_args(argv)
+    if args.feasibility:
+        text = json.dumps(feasibility(args.variants, args.poses), indent=1).replace(
+            "Infinity", "null"
+        )
+        if args.out:
+            with open(args.out, "w") as f:
+                f.write(text + "\n")
+        print(text)
+        return 0
     if args.quick:
         args.variants, args.poses = args.variants[:1], min(args.poses, 5)
     out: dict[str, Any] = {
