@@ -3,7 +3,8 @@
 1. For each task it starts ``firmware-sim serve --slcan-pty`` in a subprocess: the emulated
    device firmware and plant behind an emulated SLCAN USB-CAN adapter on a pty.
 2. It loads the CRPI policy that ships in the package (``hil.policies``), or with
-   ``--train`` trains one in seconds from random-policy episodes of the task.
+   ``--train`` learns one first with ``hil learn`` against a fresh emulator (person-like
+   resets, recorded under ``<folder>/<task>-learn``).
 3. It connects to the pty with python-can's ``slcan`` interface and runs the controller:
    the cart-pole balances for 20 s in real time, then the P3-AT drives from (0, 0, 0) to
    the path y = 1 m (and a few seconds along it).
@@ -43,32 +44,51 @@ def demo_folder(root: str | Path = "logs") -> Path:
     return default_run_folder("demo", root)
 
 
-def demo_policy(task_name: str, *, train: bool, seed: int, log: Callable[[str], None]) -> Any:
-    """The shipped policy of the task, or (``train``) one trained now."""
+def demo_policy(
+    task_name: str,
+    *,
+    train: bool,
+    seed: int,
+    log: Callable[[str], None],
+    folder: Path | None = None,
+) -> Any:
+    """The shipped policy of the task, or (``train``) one learned now by ``hil learn`` on a
+    fresh emulator (lockstep; person-like resets staged through SimControl), recorded in
+    ``folder``."""
     import crpi
     from hil.policies import shipped_policy_path
 
     if not train:
         return crpi.load_policy(shipped_policy_path(task_name))
-    from firmware_sim.envs import random_episodes
-    from hil.tasks import get_task
+    import os
+    import subprocess
+    import tempfile
 
-    task = get_task(task_name)
-    env_id = {"cartpole": "crpi-hil/CartPole-v0", "p3at": "crpi-hil/P3at-v0"}[task_name]
+    from firmware_sim.process import ServeProcess
+
+    root = Path(folder) if folder is not None else Path(tempfile.mkdtemp()) / f"{task_name}-learn"
+    out = root.with_name(f"{root.name}.npz")
+    root.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    samples = crpi.Samples(
-        **random_episodes(env_id, task.explore_episodes, seed=seed), n_actions=task.n_actions
-    )
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", crpi.ConvergenceWarning)
-        policy, _ = crpi.train(
-            samples, "crpi-kmeans", seed=seed, task=task_name, **task.train_settings
-        )
+    with ServeProcess.slcan(task_name, mode="lockstep", seed=seed) as node:
+        proc = subprocess.run(
+            [
+                sys.executable, "-m", "hil.cli", "learn", "--task", task_name,
+                "--interface", "slcan", "--channel", node.channel, "--mode", "lockstep",
+                "--seed", str(seed), "--record", str(root), "--out", str(out), "--quiet",
+            ],
+            capture_output=True, text=True, env={**os.environ}, timeout=3600,
+        )  # fmt: skip
+    if proc.returncode not in (0, 1) or not out.is_file():
+        tail = proc.stderr.strip().splitlines()[-1:] or ["no output"]
+        raise RuntimeError(f"hil learn for {task_name} failed ({proc.returncode}): {tail[0]}")
+    line = json.loads(proc.stdout.strip().splitlines()[-1])
     log(
-        f"hil demo: trained CRPI for {task_name} on {len(samples)} samples "
-        f"({task.explore_episodes} random episodes) in {time.perf_counter() - t0:.1f} s"
+        f"hil demo: hil learn for {task_name}: {line['status']} after {line['resets']} resets, "
+        f"{line['rig_seconds']:.0f} s of rig time, {line['samples']} samples "
+        f"({time.perf_counter() - t0:.1f} s); recorded in {root}"
     )
-    return policy
+    return crpi.load_policy(out)
 
 
 def run_task(
@@ -128,7 +148,9 @@ def run_demo(
     folder = Path(out) if out is not None else demo_folder()
     runs: dict[str, Any] = {}
     for task_name, seconds in (("cartpole", cartpole_seconds), ("p3at", p3at_seconds)):
-        policy = demo_policy(task_name, train=train, seed=seed, log=say)
+        policy = demo_policy(
+            task_name, train=train, seed=seed, log=say, folder=folder / f"{task_name}-learn"
+        )
         runs[task_name] = run_task(
             task_name,
             policy,

@@ -122,7 +122,10 @@ def test_demo_train_learns_policies_that_do_the_job(
     assert proc.returncode == 0, proc.stderr
     res = json.loads(proc.stdout)
     assert res["ok"] is True
-    assert proc.stderr.count("trained CRPI") == 2
+    assert proc.stderr.count("hil demo: hil learn for") == 2
+    for task in ("cartpole", "p3at"):  # each learning run is recorded beside its demo run
+        doc = json.loads((out / f"{task}-learn" / "learn.json").read_text())
+        assert doc["task"] == task and doc["episodes"]
 
 
 @pytest.mark.parametrize(
