@@ -19,7 +19,16 @@ of upright, both at rest.
 The CLI runs ``hil.learning.learn`` with ``hil.learning.make_learner`` on each variant
 (50 resets, 600 s of rig time) and then the check: the final policy from a new person-like
 start for 10,000 cycles, counting the cycles the TRUE state stays inside |theta| <= pi/15,
-|x| <= 0.4 m. Prints one JSON object.
+|x| <= 0.4 m. Prints one JSON object. ``--compare rpi-random,lspi-rbf`` also fits those
+methods on the same recorded episodes (same model, same synthetic data) and checks them.
+
+Measured (2026-12-16, one core, ``CartPoleParams.variant(1..10)``, seed 0, defaults of
+``hil.learning.cartpole.DEFAULTS``): ``--variants 1-10 --compare rpi-random,lspi-rbf``:
+the goal (a 1,000-step evaluation run out) in 9/10 variants, 11.2 resets and 61 s of rig
+time on average (9 resets, 54 s in 7 of them); the 10,000-cycle check 5/10 for crpi-kmeans,
+0/10 for rpi-random and 8/10 for lspi-rbf on the same episodes. Short of the target (9/10):
+policies that run out 1,000 or 2,000 steps and then drift off within 10,000, and the two
+lowest-friction variants (3 and 9).
 """
 
 from __future__ import annotations
