@@ -26,7 +26,8 @@ Measured (2026-12-16, one core, ``CartPoleParams.variant(1..10)``, seed 0, defau
 ``hil.learning.cartpole.DEFAULTS``): ``--variants 1-10 --compare rpi-random,lspi-rbf``:
 the goal (a 1,000-step evaluation run out) in 9/10 variants, 11.2 resets and 61 s of rig
 time on average (9 resets, 54 s in 7 of them); the 10,000-cycle check 5/10 for crpi-kmeans,
-0/10 for rpi-random and 8/10 for lspi-rbf on the same episodes. Short of the target (9/10):
+0/10 for rpi-random and 8/10 for lspi-rbf on the same episodes (``--option warm_start=true``:
+goal 8/10, check 6/10, within the seed-to-seed spread). Short of the target (9/10):
 policies that run out 1,000 or 2,000 steps and then drift off within 10,000, and the two
 lowest-friction variants (3 and 9).
 """
