@@ -152,8 +152,8 @@ def test_arx_fit_recovers_a_known_plant_and_the_batch_filter_is_the_loops() -> N
     m = fit_arx_model(positions, inputs, ridge=0.0)
     assert m is not None
     # noise-free data: the one-step prediction from (q, q_prev, u, u_prev) is exact
-    q, u = positions[3], inputs[3]
-    pred = m.predict(q[1:-1], q[:-2], u[1:], u[:-1])
+    q, us3 = positions[3], inputs[3]
+    pred = m.predict(q[1:-1], q[:-2], us3[1:], us3[:-1])
     np.testing.assert_allclose(pred, q[2:], atol=1e-7)
     assert np.all(np.sqrt(np.diag(m.noise_cov)) < 1e-6)
     # the batch filter is the loop's CartPoleEstimator, step for step
