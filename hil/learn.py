@@ -31,7 +31,8 @@ import json
 import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -72,7 +73,9 @@ class _OneEpisode:
         manual: bool,
         prompt: Callable[[str], None],
         header: str,
+        signals: Signals | None = None,
     ) -> None:
+        self.signals = signals
         self.task = task
         self.request = request
         self.start = start
@@ -88,11 +91,19 @@ class _OneEpisode:
         if self.started:
             return False  # one episode per run
         self.started = True
+        if self.signals is not None:
+            self.signals.controller = controller
         if self.manual:
             controller.send_stop()
-            self.prompt(
-                f"{self.header}: {self.task.reset_instructions(self.start)}, then press Enter"
-            )
+            text = f"{self.header}: {self.task.reset_instructions(self.start)}, then press Enter"
+            if self.signals is not None:
+                self.signals.check()  # a signal before the prompt: no prompt
+                self.signals.prompting = True
+            try:
+                self.prompt(text)
+            finally:
+                if self.signals is not None:
+                    self.signals.prompting = False
         else:
             assert self.start is not None
             from hil.run import stage_start
@@ -112,7 +123,7 @@ def _ask(text: str, stdin: TextIO) -> None:
     print(text, file=sys.stderr, flush=True)
     line = stdin.readline()
     if line == "":
-        raise LearnError("stdin closed while waiting for the operator (--manual-reset)")
+        raise Stopped(2, "stdin closed while waiting for the operator (--manual-reset)")
 
 
 class CanRig:
@@ -130,7 +141,7 @@ class CanRig:
         seed: int,
         first_index: int = 0,
         stdin: TextIO | None = None,
-        after_run: Callable[[], None] | None = None,
+        signals: Signals | None = None,
     ) -> None:
         self.task = task
         self.folder = folder
@@ -141,7 +152,7 @@ class CanRig:
         self.seed = seed
         self.index = first_index
         self.stdin = stdin if stdin is not None else sys.stdin
-        self.after_run = after_run  # e.g. put back the signal handlers execute() replaced
+        self.signals = signals
         self.last_summary: dict[str, Any] = {}
 
     def episode_folder(self, index: int, kind: str) -> Path:
@@ -163,13 +174,16 @@ class CanRig:
             manual=self.manual_reset,
             prompt=lambda text: _ask(text, self.stdin),
             header=header,
+            signals=self.signals,
         )
         folder = self.episode_folder(index, request.kind)
         try:
             summary = self._execute(request, hook, folder, index, start)
         finally:
-            if self.after_run is not None:
-                self.after_run()
+            if self.signals is not None:
+                self.signals.controller = None
+        if self.signals is not None:
+            self.signals.check()  # one that came while the run was closing
         self.last_summary = summary
         code = int(summary.get("exit_code", 0) or 0)
         if "error" in summary:
@@ -221,6 +235,7 @@ class CanRig:
             },
             episodes=hook,
             log=lambda text: print(text, file=sys.stderr, flush=True),
+            signals=self.signals is None,  # hil learn's own handler forwards them
         )
 
 
@@ -404,16 +419,50 @@ def rebuild(root: Path, *, method: str | None = None) -> tuple[Any, dict[str, An
 
 
 # --------------------------------------------------------------------------- the command
-class _Signals:
-    """Between episodes SIGINT/SIGTERM raise :class:`Stopped`; during an episode the
-    controller's own handlers stop the loop (and send the stop command)."""
+class Signals:
+    """SIGINT and SIGTERM for the whole of ``hil learn``, in one handler.
+
+    During an episode the running controller is asked to stop (it finishes its cycle and
+    sends the stop command); at the operator's prompt and between episodes :class:`Stopped`
+    is raised at once, except inside :meth:`bookkeeping`, where it is raised when the block
+    ends, so that ``learn.json`` and ``best.npz`` are always written together."""
 
     def __init__(self) -> None:
         self.previous: dict[int, Any] = {}
+        self.code: int | None = None
+        self.controller: Any = None  # the controller of the running episode
+        self.prompting = False  # waiting for the operator's Enter
+        self._critical = 0
+        self._raised = False
 
     def handler(self, signum: int, frame: Any) -> None:
+        from hil.loop import ExitCode
+
         code = 143 if signum == signal.SIGTERM else 130
-        raise Stopped(code, "interrupted")
+        if self.code is None:
+            self.code = code
+        if self.controller is not None and not self.prompting:
+            self.controller.request_stop(ExitCode(code))
+            return
+        if self._critical == 0 and not self._raised:
+            self._raised = True
+            raise Stopped(code, "interrupted")
+
+    def check(self) -> None:
+        """Raise :class:`Stopped` if a signal came (once: the stop is then under way)."""
+        if self.code is not None and not self._raised:
+            self._raised = True
+            raise Stopped(self.code, "interrupted")
+
+    @contextmanager
+    def bookkeeping(self) -> Iterator[None]:
+        self._critical += 1
+        try:
+            yield
+        finally:
+            self._critical -= 1
+        if self._critical == 0:
+            self.check()
 
     def install(self) -> None:
         for s in (signal.SIGINT, signal.SIGTERM):
@@ -450,37 +499,99 @@ def _check(args: argparse.Namespace, task: Task) -> None:
         raise LearnError(f"the folder of --out {out} does not exist")
 
 
+# Options whose value a resumed run takes from its learn.json: given again, they must agree.
+RESUME_FIXED = {
+    "method": "method",
+    "seed": "seed",
+    "goal_cycles": "goal_cycles",
+    "strategy": ("learner", "strategy"),
+}
+
+
+def _resume_settings(args: argparse.Namespace, lf: LearnFolder, task: Task) -> dict[str, Any]:
+    settings = lf.settings
+    if settings["task"] != task.name:
+        raise LearnError(
+            f"--resume {lf.root} is a learning run of task {settings['task']}, not {task.name}"
+        )
+    for option, key in RESUME_FIXED.items():
+        given = getattr(args, option)
+        recorded = settings[key[0]].get(key[1]) if isinstance(key, tuple) else settings[key]
+        if given is not None and given != recorded:
+            flag = "--" + option.replace("_", "-")
+            raise LearnError(
+                f"{flag} {given} differs from the run being resumed ({recorded}); "
+                f"a resumed run keeps its settings (leave {flag} out)"
+            )
+    if args.manual_reset and not settings["manual_reset"]:
+        raise LearnError("--manual-reset: the run being resumed used the emulator's resets")
+    for key, value in (("max_resets", args.max_resets), ("max_minutes", args.max_minutes)):
+        if value is not None:  # a resumed run may be given a larger budget
+            settings[key] = value
+    settings["interface"], settings["channel"] = args.interface, args.channel
+    settings["mode"] = args.mode
+    return settings
+
+
+def _set_aside_cut_episodes(root: Path, listed: int) -> list[str]:
+    """Episode folders past the ``listed`` ones that learn.json counts (an episode a signal
+    cut short) go to ``interrupted/``: kept, never used, and their index runs again."""
+    moved = []
+    folder = root / "episodes"
+    if not folder.is_dir():
+        return moved
+    for d in sorted(folder.iterdir()):
+        head = d.name.split("-", 1)[0]
+        if d.is_dir() and head.isdigit() and int(head) >= listed:
+            dest = root / "interrupted" / d.name
+            n = 1
+            while dest.exists():
+                n += 1
+                dest = root / "interrupted" / f"{d.name}-{n}"
+            dest.parent.mkdir(exist_ok=True)
+            d.rename(dest)
+            moved.append(str(dest.relative_to(root)))
+    return moved
+
+
+def _copy_atomic(src: Path, dest: Path) -> None:
+    import os
+    import shutil
+    import tempfile
+
+    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
+    os.close(fd)
+    try:
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, dest)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 def learn_command(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from hil.learning import learn
-    from hil.recording import default_run_folder
+    from hil.recording import default_run_folder, write_json_atomic
 
     task = get_task(args.task)
     _check(args, task)
     if args.resume is not None:
         root = Path(args.resume)
         lf, history = LearnFolder.load(root)
-        if lf.settings["task"] != task.name:
-            raise LearnError(
-                f"--resume {root} is a learning run of task {lf.settings['task']}, not {task.name}"
-            )
-        settings = lf.settings
-        for key, value in (
-            ("max_resets", args.max_resets),
-            ("max_minutes", args.max_minutes),
-        ):  # a resumed run may be given a larger budget
-            if value is not None:
-                settings[key] = value
-        settings["interface"], settings["channel"] = args.interface, args.channel
+        settings = _resume_settings(args, lf, task)
+        while lf.iterations and lf.iterations[-1].get("evaluation") is None:
+            lf.iterations.pop()  # a fit the budget left unevaluated: evaluated now
+            lf.best_iteration = lf.iterations[-1]["best_iteration"] if lf.iterations else None
     else:
         root = Path(args.record) if args.record else default_run_folder(f"{task.name}-learn")
         if root.exists() and any(root.iterdir()):
             raise LearnError(f"--record {root} exists and is not empty (use --resume to continue)")
         settings = {
             "task": task.name,
-            "method": args.method,
-            "seed": int(args.seed),
+            "method": args.method or "crpi-kmeans",
+            "seed": 0 if args.seed is None else int(args.seed),
             "goal_cycles": int(args.goal_cycles or 2000),
             "max_resets": args.max_resets or DEFAULT_RESETS[task.name],
             "max_minutes": args.max_minutes or DEFAULT_MINUTES[task.name],
@@ -488,18 +599,21 @@ def learn_command(args: argparse.Namespace) -> int:
             "manual_reset": bool(args.manual_reset),
             "interface": args.interface,
             "channel": args.channel,
-            "learner": {"strategy": args.strategy},
+            "learner": {"strategy": args.strategy or DEFAULT_STRATEGY},
         }
         history = []
         lf = LearnFolder(root, settings)
     learner = make_learner_from(settings)  # bad settings fail here, before anything moves
     root.mkdir(parents=True, exist_ok=True)
-    from hil.recording import write_json_atomic
-
+    moved = _set_aside_cut_episodes(root, len(history)) if args.resume is not None else []
+    if moved:
+        print(
+            f"hil learn: set aside {len(moved)} cut episode(s): {', '.join(moved)}", file=sys.stderr
+        )
     write_json_atomic(root / "run.json", {"command": "hil learn", **settings})
     lf.status = "running"
     lf.write()
-    signals = _Signals()
+    signals = Signals()
     budget = Budget(
         max_resets=int(settings["max_resets"]),
         max_rig_seconds=float(settings["max_minutes"]) * 60.0,
@@ -513,7 +627,7 @@ def learn_command(args: argparse.Namespace) -> int:
         manual_reset=bool(settings["manual_reset"]),
         seed=int(settings["seed"]),
         first_index=len(history),
-        after_run=lambda: signals.install(),
+        signals=signals,
     )
     bar = tqdm(
         total=budget.max_resets,
@@ -525,9 +639,11 @@ def learn_command(args: argparse.Namespace) -> int:
     )
 
     def on_episode(rec: RecordedEpisode) -> None:
-        index = len(lf.episodes)
-        lf.episodes.append(_episode_row(index, rec, rig.episode_folder(index, rec.kind), root))
-        lf.write()
+        with signals.bookkeeping():
+            index = len(lf.episodes)
+            folder = rig.episode_folder(index, rec.kind)
+            lf.episodes.append(_episode_row(index, rec, folder, root))
+            lf.write()
         bar.update(1)
         bar.set_postfix(
             it=rec.iteration,
@@ -537,32 +653,39 @@ def learn_command(args: argparse.Namespace) -> int:
         )
 
     def on_iteration(row: dict[str, Any], best: Any) -> None:
-        lf.iterations.append(row)
-        if row["best_iteration"] != lf.best_iteration and best is not None:
-            best.save(root / BEST)
-        lf.best_iteration = row["best_iteration"]
-        lf.write()
+        with signals.bookkeeping():
+            lf.iterations.append(row)
+            if row["best_iteration"] != lf.best_iteration and best is not None:
+                best.save(root / BEST)
+            lf.best_iteration = row["best_iteration"]
+            lf.write()
 
-    signals.install()
     exit_code = 1
     result = None
+    error: BaseException | None = None
+    signals.install()
     try:
-        try:
-            result = learn(
-                rig,
-                learner,
-                budget,
-                period=task.period,
-                history=history,
-                rows=lf.iterations,
-                on_episode=on_episode,
-                on_iteration=on_iteration,
-            )
-        except Stopped as exc:
+        result = learn(
+            rig,
+            learner,
+            budget,
+            period=task.period,
+            history=history,
+            rows=lf.iterations,
+            on_episode=on_episode,
+            on_iteration=on_iteration,
+        )
+    except Stopped as exc:
+        with signals.bookkeeping():
             lf.status = "interrupted" if exc.exit_code in (130, 143) else "stopped"
             lf.write(stop_reason=str(exc))
-            exit_code = exc.exit_code
-            print(f"hil learn: {exc}; the run folder {root} can be resumed", file=sys.stderr)
+        exit_code = exc.exit_code
+        print(f"hil learn: {exc}; the run folder {root} can be resumed", file=sys.stderr)
+    except Exception as exc:  # the rig may have moved: say what was done, then the error
+        error = exc
+        lf.status = "error"
+        lf.write(stop_reason=f"{type(exc).__name__}: {exc}")
+        exit_code = 2
     finally:
         signals.restore()
         bar.close()
@@ -570,15 +693,10 @@ def learn_command(args: argparse.Namespace) -> int:
         lf.status = "goal" if result.goal_reached else f"budget ({result.stopped})"
         lf.best_iteration = result.best_iteration
         exit_code = 0 if result.goal_reached else 1
-        policy = result.policy
-        if policy is not None:
-            policy.save(root / BEST)
     best_path = root / BEST
     wrote = None
     if best_path.is_file():
-        import shutil
-
-        shutil.copyfile(best_path, args.out)
+        _copy_atomic(best_path, Path(args.out))
         wrote = str(args.out)
     lf.write()
     last = lf.iterations[-1]["evaluation"] if lf.iterations else None
@@ -598,6 +716,8 @@ def learn_command(args: argparse.Namespace) -> int:
         "exit_code": exit_code,
     }
     print(json.dumps(line), flush=True)
+    if error is not None:
+        raise error
     return exit_code
 
 
@@ -641,16 +761,19 @@ def add_parser(sub: Any) -> None:
     )
     from crpi.train import METHODS
 
-    p.add_argument("--method", choices=tuple(METHODS), default="crpi-kmeans")
+    p.add_argument(
+        "--method",
+        choices=tuple(METHODS),
+        help="the crpi.train method of every fit [crpi-kmeans]",
+    )
     p.add_argument(
         "--strategy",
         choices=STRATEGIES,
-        default=DEFAULT_STRATEGY,
         help="how episodes and retraining alternate (docs/learn.md): plain = explore with "
         "the current policy plus random actions, retrain on the rig's samples "
         f"[{DEFAULT_STRATEGY}]",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the learner [0]")
+    p.add_argument("--seed", type=int, help="seed of the learner (and of the drawn starts) [0]")
     p.add_argument("--record", help="the run folder [logs/<time>-<task>-learn/]")
     p.add_argument(
         "--resume",

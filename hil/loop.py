@@ -534,7 +534,12 @@ class Controller:
     def _begin_episode(self) -> None:
         assert self.episodes is not None
         if not self.episodes.begin(self):
-            self._stop_request = ExitCode.OK
+            if self._stop_request is None:  # a signal's code is kept
+                self._stop_request = ExitCode.OK
+        else:
+            # What queued while the rig was reset (an operator may take minutes on a busy
+            # bus) is consumed now, as before the first Sync, so the next answer is not late.
+            self.stats.drained_at_start += self._drain_queued()
         self._rebase = True  # a reset or a wait for the operator: restart the schedule
 
     def send_frame(self, msg: can.Message) -> bool:

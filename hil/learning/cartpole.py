@@ -77,6 +77,10 @@ DEFAULTS: dict[str, Any] = {
     "select_steps": 2000,
     "select_noise": 1.0,  # the model's residual noise times this in the ranking rollouts
     "keep_best": False,  # the best policy evaluated so far competes in the ranking too
+    # A policy whose evaluation runs out is evaluated again from new starts, this many times,
+    # without retraining, before the goal counts: one run from one start says little about
+    # 10,000 cycles from another (docs/RESULTS.md, "Learning on the rig").
+    "confirm": 1,
     "person_box": (0.1, 0.0, 0.05, 0.0),  # |x|, |x_dot|, |theta|, |theta_dot| of a person's start
 }
 
@@ -199,10 +203,38 @@ class CartPoleLearner:
 
     # -- the Learner protocol --------------------------------------------------------------
 
+    def _passed(self, result: EpisodeResult) -> bool:
+        """An evaluation that ran out its cap without leaving the region."""
+        return bool(
+            result.steps >= int(self.options["eval_steps"])
+            and result.outcome.get("longest_balanced_run", 0) >= result.steps
+        )
+
+    def _streak(self, iteration: int, episodes: Sequence[RecordedEpisode]) -> int:
+        """Consecutive passed evaluations of one policy, ending with iteration's (0 if it
+        failed): the iterations after a pass re-evaluate the same policy (``confirm``)."""
+        evals = {e.iteration: e.result for e in episodes if e.kind == "evaluate"}
+        n, it = 0, iteration
+        while it in evals and self._passed(evals[it]):
+            n += 1
+            if n > int(self.options["confirm"]) or not self._confirming(it, episodes):
+                break
+            it -= 1
+        return n
+
+    def _confirming(self, iteration: int, episodes: Sequence[RecordedEpisode]) -> bool:
+        """Whether ``iteration`` re-evaluates the previous iteration's policy."""
+        if iteration == 0 or int(self.options["confirm"]) <= 0:
+            return False
+        streak = self._streak(iteration - 1, episodes)
+        return 0 < streak <= int(self.options["confirm"])
+
     def explore_requests(
         self, iteration: int, episodes: Sequence[RecordedEpisode]
     ) -> list[EpisodeRequest]:
         o, n_a = self.options, self.task.n_actions
+        if self._confirming(iteration, episodes):
+            return []  # the same policy again, from a new start
         if iteration == 0:
             return [
                 EpisodeRequest(
@@ -232,6 +264,12 @@ class CartPoleLearner:
     def fit(
         self, iteration: int, episodes: Sequence[RecordedEpisode]
     ) -> tuple[Any, dict[str, Any]]:
+        if self._confirming(iteration, episodes):
+            self._streak_before = self._streak(iteration - 1, episodes)
+            policy = self._policies[iteration - 1]
+            self._policies[iteration] = policy
+            return policy, {"confirmation": self._streak_before, "of_iteration": iteration - 1}
+        self._streak_before = 0
 
         o, task = self.options, self.task
         real = _samples_of(episodes)
@@ -406,10 +444,10 @@ class CartPoleLearner:
         )
 
     def goal_reached(self, result: EpisodeResult) -> bool:
-        return bool(
-            result.steps >= int(self.options["eval_steps"])
-            and result.outcome.get("longest_balanced_run", 0) >= result.steps
-        )
+        """This evaluation ran out, and so did the ``confirm`` ones of the same policy
+        before it."""
+        before = getattr(self, "_streak_before", 0)
+        return self._passed(result) and before + 1 >= 1 + int(self.options["confirm"])
 
     def score(self, result: EpisodeResult) -> float:
         return float(result.outcome.get("longest_balanced_run", result.steps))

@@ -90,6 +90,34 @@ def _fits(
     return ""
 
 
+def _row(
+    iteration: int,
+    episodes: Sequence[RecordedEpisode],
+    n_fit: int,
+    train_s: float,
+    info: dict[str, Any],
+    evaluation: EpisodeResult | None,
+    score: float | None,
+    goal: bool,
+) -> dict[str, Any]:
+    """One iteration's row of learn.json."""
+    return {
+        "iteration": iteration,
+        "resets": len(episodes),
+        "rig_seconds": round(sum(e.result.rig_seconds for e in episodes), 3),
+        "samples": int(sum(len(e.result.samples.get("actions", ())) for e in episodes[:n_fit])),
+        "episodes_for_fit": n_fit,
+        "train_seconds": round(train_s, 3),
+        "training": info,
+        "evaluation": None
+        if evaluation is None
+        else {"steps": evaluation.steps, **evaluation.outcome},
+        "score": score,
+        "goal": goal,
+        "best_iteration": None,
+    }
+
+
 def learn(
     rig: Rig,
     learner: Learner,
@@ -104,7 +132,10 @@ def learn(
     """Learn until the goal or the budget. ``history`` and ``rows`` continue an earlier run
     (its episodes and its per-iteration rows): the learner's fits are replayed first."""
     episodes = list(history)
-    out = LearnResult(episodes=episodes, rows=list(rows))
+    rows = list(rows)
+    while rows and rows[-1].get("evaluation") is None:
+        rows.pop()  # a fit the budget left unevaluated: this run evaluates it
+    out = LearnResult(episodes=episodes, rows=rows)
     best = -float("inf")
     # Replay the completed iterations: the fits carry their warm start in order.
     for row in out.rows:
@@ -129,40 +160,41 @@ def learn(
             episodes.append(rec)
             if on_episode is not None:
                 on_episode(rec)
+        # Resumed after this iteration's evaluation was recorded but before its row was: the
+        # fit sees what it saw then (the episodes before the evaluation), and the recorded
+        # evaluation is used instead of a new one.
+        recorded = [e for e in episodes if e.iteration == iteration and e.kind == "evaluate"]
+        n_fit = episodes.index(recorded[0]) if recorded else len(episodes)
         t0 = time.perf_counter()
-        n_fit = len(episodes)
-        policy, info = learner.fit(iteration, episodes)
+        policy, info = learner.fit(iteration, episodes[:n_fit])
         train_s = time.perf_counter() - t0
         request = learner.evaluate_request(iteration, policy)
-        why = _fits(budget, episodes, request, period)
-        if why:
-            # No evaluation fits any more: the new policy is kept only if nothing was
-            # evaluated yet (it is then the best guess there is).
-            if out.policy is None:
-                out.policy, out.best_iteration = policy, iteration
-            out.stopped = why
-            return out
-        rec = RecordedEpisode(iteration, "evaluate", request.label, rig.run_episode(request))
-        episodes.append(rec)
-        if on_episode is not None:
-            on_episode(rec)
+        if recorded:
+            rec = recorded[0]
+        else:
+            why = _fits(budget, episodes, request, period)
+            if why:
+                out.stopped = why
+                if out.policy is None:
+                    # Nothing was evaluated: the last fit is the best guess there is. Its row
+                    # (no evaluation) lets the folder rebuild it; a resume evaluates it.
+                    out.policy, out.best_iteration = policy, iteration
+                    row = _row(iteration, episodes, n_fit, train_s, info, None, None, False)
+                    row["best_iteration"] = iteration
+                    out.rows.append(row)
+                    if on_iteration is not None:
+                        on_iteration(row, policy)
+                return out
+            rec = RecordedEpisode(iteration, "evaluate", request.label, rig.run_episode(request))
+            episodes.append(rec)
+            if on_episode is not None:
+                on_episode(rec)
         score = float(learner.score(rec.result))
         goal = bool(learner.goal_reached(rec.result))
         if score > best:
             best, out.policy, out.best_iteration = score, policy, iteration
-        row = {
-            "iteration": iteration,
-            "resets": len(episodes),
-            "rig_seconds": round(sum(e.result.rig_seconds for e in episodes), 3),
-            "samples": int(sum(len(e.result.samples.get("actions", ())) for e in episodes[:n_fit])),
-            "episodes_for_fit": n_fit,
-            "train_seconds": round(train_s, 3),
-            "training": info,
-            "evaluation": {"steps": rec.result.steps, **rec.result.outcome},
-            "score": score,
-            "goal": goal,
-            "best_iteration": out.best_iteration,
-        }
+        row = _row(iteration, episodes, n_fit, train_s, info, rec.result, score, goal)
+        row["best_iteration"] = out.best_iteration
         out.rows.append(row)
         if on_iteration is not None:
             on_iteration(row, out.policy)

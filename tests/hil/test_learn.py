@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -201,7 +202,73 @@ def test_sigterm_stops_consistently_and_resume_continues(tmp_path, env):
     assert line["resets"] == len(doc["episodes"]) == 14
     assert [e["index"] for e in doc["episodes"]] == list(range(14))
     assert [r["iteration"] for r in doc["iterations"]] == list(range(len(doc["iterations"])))
+    evaluations = [e["iteration"] for e in doc["episodes"] if e["kind"] == "evaluate"]
+    assert evaluations == sorted(set(evaluations))  # one evaluation per iteration, never two
     assert out.is_file()
+
+
+def _operator(proc: subprocess.Popen[str], master: int, answer: Any) -> list[str]:
+    """Answer the prompts on the pty: ``answer(n)`` says what to do at prompt n (1-based):
+    "enter" or a signal number to send instead."""
+    assert proc.stderr is not None
+    prompts: list[str] = []
+    deadline = time.monotonic() + 180
+    while proc.poll() is None and time.monotonic() < deadline:
+        ready, _, _ = select.select([proc.stderr], [], [], 1.0)
+        if not ready:
+            continue
+        text = proc.stderr.readline()
+        if "press Enter" in text:
+            prompts.append(text)
+            what = answer(len(prompts))
+            if what == "enter":
+                os.write(master, b"\n")
+            else:
+                time.sleep(0.2)
+                proc.send_signal(what)
+    return prompts
+
+
+def test_a_signal_at_the_prompt_stops_and_resume_sets_the_cut_episode_aside(tmp_path, env):
+    root, out = tmp_path / "run", tmp_path / "policy.npz"
+    with ServeProcess.slcan("p3at", seed=2, env=env) as node:
+        args = hil_learn("p3at", node.channel, "--manual-reset", "--max-resets", "6",
+                         "--record", str(root), "--out", str(out), "--quiet")  # fmt: skip
+        master, slave = pty.openpty()
+        proc = subprocess.Popen(args, stdin=slave, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, env=env, text=True)  # fmt: skip
+        os.close(slave)
+        try:
+            # The operator walks away at the third prompt; SIGTERM must not wait for Enter.
+            prompts = _operator(proc, master, lambda n: "enter" if n < 3 else signal.SIGTERM)
+            proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            os.close(master)
+        assert proc.returncode == 143 and len(prompts) == 3
+        doc = json.loads((root / "learn.json").read_text())
+        assert doc["status"] == "interrupted" and len(doc["episodes"]) == 2
+        cut = root / "episodes" / "0002-explore"
+        assert json.loads((cut / "summary.json").read_text())["exit_code"] is None  # cut short
+        master, slave = pty.openpty()
+        proc = subprocess.Popen([*args[:-5], "--resume", str(root), "--out", str(out), "--quiet"],
+                                stdin=slave, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                env=env, text=True)  # fmt: skip
+        os.close(slave)
+        try:
+            prompts = _operator(proc, master, lambda n: "enter")
+            stdout, _ = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            os.close(master)
+    assert proc.returncode in (0, 1), stdout
+    doc = json.loads((root / "learn.json").read_text())
+    assert len(prompts) == 4 and len(doc["episodes"]) == 6
+    assert [e["index"] for e in doc["episodes"]] == list(range(6))
+    assert (root / "interrupted" / "0002-explore" / "summary.json").is_file()
+    assert (root / "episodes" / "0002-explore" / "summary.json").is_file()  # run again
 
 
 @pytest.mark.parametrize(

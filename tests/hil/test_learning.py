@@ -221,3 +221,33 @@ def test_resume_from_history_equals_an_uninterrupted_run(stop_after: int) -> Non
 def test_unknown_option_is_refused() -> None:
     with pytest.raises(ValueError, match="unknown learner option"):
         CartPoleLearner(CARTPOLE, bogus=1)
+
+
+def _eval(iteration: int, steps: int, fell: bool) -> Any:
+    from hil.learning import RecordedEpisode
+
+    outcome = {"cycles_balanced": steps, "longest_balanced_run": steps, "fell": fell}
+    result = EpisodeResult({}, steps, steps + 4, 0.05 * (steps + 4), None, outcome)
+    return RecordedEpisode(iteration, "evaluate", f"evaluate {iteration}", result)
+
+
+@pytest.mark.parametrize("confirm", [0, 1, 2])
+def test_a_passed_evaluation_is_confirmed_from_new_starts_before_the_goal(confirm: int) -> None:
+    learner = make_learner(CARTPOLE, seed=0, eval_steps=100, confirm=confirm)
+    assert isinstance(learner, CartPoleLearner)
+    episodes = [_eval(0, 100, False)]  # iteration 0 ran out its cap
+    # Iteration 1 re-evaluates iteration 0's policy (no exploration, no retraining) while
+    # confirmations are due; with confirm = 0 it trains anew.
+    learner._policies[0] = object()  # what fit(0) left
+    assert learner._confirming(1, episodes) is (confirm >= 1)
+    assert (learner.explore_requests(1, episodes) == []) is (confirm >= 1)
+    if confirm >= 1:
+        policy, info = learner.fit(1, episodes)
+        assert policy is learner._policies[0] and info["confirmation"] == 1
+        # A second pass completes the goal only when one confirmation was asked for.
+        assert learner.goal_reached(_eval(1, 100, False).result) is (confirm == 1)
+        assert not learner.goal_reached(_eval(1, 60, True).result)
+        episodes.append(_eval(1, 100, False))
+        assert learner._confirming(2, episodes) is (confirm == 2)
+        # A failed confirmation sends the learner back to training.
+        assert not learner._confirming(2, [episodes[0], _eval(1, 60, True)])
