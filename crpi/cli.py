@@ -82,7 +82,11 @@ def build_parser() -> argparse.ArgumentParser:
         "replayed from its episodes' logs (hil.learn.rebuild, imported only then), which "
         "gives the run's final policy exactly; only --method may then be given",
     )
-    tr.add_argument("--method", default="crpi-kmeans", choices=list(METHODS))
+    tr.add_argument(
+        "--method",
+        choices=list(METHODS),
+        help="the learning method [crpi-kmeans; a hil learn folder: the one it recorded]",
+    )
     tr.add_argument(
         "--n-subset",
         type=int,
@@ -222,7 +226,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         overrides["constant"] = False
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        policy, info = train(samples, args.method, seed=args.seed, task=args.task, **overrides)
+        method = args.method or "crpi-kmeans"
+        policy, info = train(samples, method, seed=args.seed, task=args.task, **overrides)
     for w in caught:
         print(f"warning: {w.message}", file=sys.stderr)
     policy.save(args.out)
@@ -248,7 +253,18 @@ def _rebuild_learn_run(args: argparse.Namespace) -> int:
     The learner lives with the controller; the library itself never imports it."""
     from hil.learn import rebuild
 
-    method = None if args.method == "crpi-kmeans" else args.method
+    given = [
+        "--" + k.replace("_", "-")
+        for k in ("n_subset", "n_neighbors", "n_features", "laplacian", "extension", "delta",
+                  "scale", "gamma", "ridge", "max_iter", "rbf", "sigma", "seed", "task")
+        if getattr(args, k, None) is not None
+    ] + (["--no-constant"] if args.no_constant else [])  # fmt: skip
+    if given:
+        raise ValueError(
+            f"{args.from_logs[0]} is a hil learn folder, rebuilt with the settings it recorded; "
+            f"only --method may be given, not {', '.join(given)}"
+        )
+    method = args.method  # None: the method the run recorded
     policy, info = rebuild(Path(args.from_logs[0]), method=method)
     policy.save(args.out)
     print(

@@ -95,6 +95,13 @@ def test_learn_records_every_episode_and_rebuilds_its_policy(tmp_path, env):
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["iteration"] == doc["best_iteration"]
     assert np.array_equal(load_policy(again).weights, saved.weights)
+    # Other training settings would not rebuild the run: they are refused.
+    proc = subprocess.run(
+        [sys.executable, "-m", "crpi.cli", "train", "--from-logs", str(root), "--out", str(again),
+         "--n-subset", "50"],
+        capture_output=True, text=True, env=env, timeout=240,
+    )  # fmt: skip
+    assert proc.returncode == 2 and "only --method may be given" in proc.stderr
     # The rebuild really depends on the logs: one episode less gives another policy.
     doc["iterations"][doc["best_iteration"]]["episodes_for_fit"] -= 1
     (root / "learn.json").write_text(json.dumps(doc))
