@@ -70,10 +70,16 @@ def _hil_run(
         "--interface", "slcan", "--channel", channel, "--mode", "lockstep", "--cycles",
         str(cycles), "--no-record", "--start=" + ",".join(f"{v:.6f}" for v in start),
     ]  # fmt: skip
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=1800)
-    if proc.returncode not in (0, 3):
-        raise RuntimeError(f"hil run failed ({proc.returncode}): {proc.stderr[-2000:]}")
-    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+    for _ in range(3):
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=1800)
+        if proc.returncode not in (0, 3):
+            raise RuntimeError(f"hil run failed ({proc.returncode}): {proc.stderr[-2000:]}")
+        summary = dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+        # A fault of the loop itself (no answer within lockstep's 1 s on a loaded machine) is
+        # no result: run again. A safety fault (the pole fell past the limits) is one.
+        if "no valid frame" not in str(summary.get("fault_reason")):
+            return summary
+    return summary
 
 
 def _balanced(summary: dict[str, Any]) -> dict[str, Any]:
@@ -142,20 +148,45 @@ class _Fixed:
         return self.action
 
 
-def _p3at_steps(channel: str, policy: Any, pose: list[float]) -> int | None:
+def _p3at_steps(
+    channel: str, policy: Any, pose: list[float], record: Path | None = None
+) -> int | None:
+    """Cycles from ``pose`` until the state is in the path band (as ``hil run`` counts
+    them), or None within the cap. A run the loop faulted (no answer in lockstep on a loaded
+    machine) is run again, at most twice, and then an error: it is no result."""
+    import shutil
+
     from hil.loop import LoopConfig
     from hil.run import execute
     from hil.tasks import P3AT
 
     cfg = LoopConfig(
-        period=P3AT.period, mode="lockstep", cycles=P3AT_CAP, after_goal=0.0, status_interval=0
-    )
-    s = execute(
-        P3AT, policy, interface="slcan", channel=channel, config=cfg, record=None,
-        signals=False, start=pose,
+        period=P3AT.period, mode="lockstep", cycles=P3AT_CAP, after_goal=0.0,
+        status_interval=0, lockstep_timeout=5.0,
     )  # fmt: skip
-    c = s.get("outcome", {}).get("cycles_to_path")
-    return None if c is None else int(c)
+    for _ in range(3):
+        if record is not None and record.exists():
+            shutil.rmtree(record)
+        s = execute(
+            P3AT, policy, interface="slcan", channel=channel, config=cfg, record=record,
+            signals=False, start=pose, log=lambda text: None,
+        )  # fmt: skip
+        if not s.get("fault_reason"):
+            c = s.get("outcome", {}).get("cycles_to_path")
+            return None if c is None else int(c)
+    raise RuntimeError(f"the P3-AT run from {pose} faulted three times: {s.get('fault_reason')}")
+
+
+def _path_of(folder: Path) -> list[list[float]]:
+    """The measured (x, y) of every cycle of a recorded run, from its CAN log."""
+    from hil.logs import load_cycles
+
+    _, cycles, _ = load_cycles(folder, "p3at")
+    return [
+        [round(c.measured["x"], 4), round(c.measured["y"], 4)]
+        for c in cycles
+        if c.measured is not None
+    ]
 
 
 def p3at_variant(variant: int, work: Path, *, extra: list[str], poses: int) -> dict[str, Any]:
@@ -178,11 +209,15 @@ def p3at_variant(variant: int, work: Path, *, extra: list[str], poses: int) -> d
         policies: dict[str, Any] = {"learned": learned}
         for a in range(P3AT.n_actions):
             policies[f"fixed {P3AT.action_names[a]}"] = _Fixed(a)
-        steps = {
-            name: [_p3at_steps(node.channel, pol, s) for s in starts]
-            for name, pol in policies.items()
-        }
+        steps: dict[str, list[int | None]] = {}
+        paths: dict[str, list[list[float]]] = {}
+        for name, pol in policies.items():
+            rec = work / f"p3at-v{variant}-origin-{name.replace(' ', '_').replace('=', '')}"
+            steps[name] = [_p3at_steps(node.channel, pol, starts[0], rec)]
+            paths[name] = _path_of(rec)
+            steps[name] += [_p3at_steps(node.channel, pol, s) for s in starts[1:]]
     out["steps"] = steps
+    out["paths"] = paths
     big = 10**9
 
     def val(v: int | None) -> int:

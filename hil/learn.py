@@ -217,6 +217,9 @@ class CanRig:
             mode=self.mode,
             status_interval=0,
             warmup_cycles=WARMUP_CYCLES,
+            # Lockstep has no deadline (the plant waits for the Sync): a loaded machine must
+            # not turn a slow answer into a fault that ends the learning run.
+            lockstep_timeout=LOCKSTEP_TIMEOUT,
         )
         return execute(
             self.task,
@@ -242,6 +245,7 @@ class CanRig:
 # After a reset the loop reads this many frames at rest (enable 0) before its first action:
 # the rig has stood still for 3 periods and the filter has its velocities.
 WARMUP_CYCLES = 3
+LOCKSTEP_TIMEOUT = 5.0  # s
 
 SAMPLE_KEYS = ("states", "actions", "rewards", "next_states", "absorbing")
 
