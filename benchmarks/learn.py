@@ -138,16 +138,6 @@ def cartpole_variant(variant: int, work: Path, *, extra: list[str]) -> dict[str,
     return out
 
 
-class _Fixed:
-    """One fixed PD gain set."""
-
-    def __init__(self, action: int) -> None:
-        self.action, self.state_dim, self.n_actions, self.task = action, 2, 3, "p3at"
-
-    def act(self, state: Any) -> int:
-        return self.action
-
-
 def _p3at_steps(
     channel: str, policy: Any, pose: list[float], record: Path | None = None
 ) -> int | None:
@@ -192,6 +182,7 @@ def _path_of(folder: Path) -> list[list[float]]:
 def p3at_variant(variant: int, work: Path, *, extra: list[str], poses: int) -> dict[str, Any]:
     from crpi import load_policy
     from firmware_sim.process import ServeProcess
+    from hil.learning.policies import FixedAction
     from hil.tasks import P3AT
 
     folder = work / f"p3at-v{variant}"
@@ -208,7 +199,7 @@ def p3at_variant(variant: int, work: Path, *, extra: list[str], poses: int) -> d
         learned = load_policy(folder.with_suffix(".npz"))
         policies: dict[str, Any] = {"learned": learned}
         for a in range(P3AT.n_actions):
-            policies[f"fixed {P3AT.action_names[a]}"] = _Fixed(a)
+            policies[f"fixed {P3AT.action_names[a]}"] = FixedAction(a)
         steps: dict[str, list[int | None]] = {}
         paths: dict[str, list[list[float]]] = {}
         for name, pol in policies.items():

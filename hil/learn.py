@@ -504,7 +504,7 @@ def _check(args: argparse.Namespace, task: Task) -> None:
 
 
 # Options whose value a resumed run takes from its learn.json: given again, they must agree.
-RESUME_FIXED = {
+RESUME_FIXED: dict[str, str | tuple[str, str]] = {
     "method": "method",
     "seed": "seed",
     "goal_cycles": "goal_cycles",
@@ -540,7 +540,7 @@ def _resume_settings(args: argparse.Namespace, lf: LearnFolder, task: Task) -> d
 def _set_aside_cut_episodes(root: Path, listed: int) -> list[str]:
     """Episode folders past the ``listed`` ones that learn.json counts (an episode a signal
     cut short) go to ``interrupted/``: kept, never used, and their index runs again."""
-    moved = []
+    moved: list[str] = []
     folder = root / "episodes"
     if not folder.is_dir():
         return moved

@@ -34,6 +34,7 @@ from hil.learning.model import (
     model_rollout,
     synthetic_episodes,
 )
+from hil.learning.policies import EpsilonPolicy, RandomPolicy
 
 __all__ = ["DEFAULTS", "CartPoleLearner", "EpsilonPolicy", "RandomPolicy"]
 
@@ -83,31 +84,6 @@ DEFAULTS: dict[str, Any] = {
     "confirm": 1,
     "person_box": (0.1, 0.0, 0.05, 0.0),  # |x|, |x_dot|, |theta|, |theta_dot| of a person's start
 }
-
-
-class RandomPolicy:
-    """Uniform random actions from a seeded generator (one draw per call)."""
-
-    def __init__(self, n_actions: int, seed: Sequence[int]) -> None:
-        self.n_actions = n_actions
-        self.rng = np.random.default_rng(list(seed))
-
-    def act(self, state: Any) -> int:
-        return int(self.rng.integers(self.n_actions))
-
-
-class EpsilonPolicy:
-    """``policy``'s action, replaced by a uniform random one with probability ``epsilon``.
-    Two draws per call, whatever happens, so the stream does not depend on the states."""
-
-    def __init__(self, policy: Any, n_actions: int, epsilon: float, seed: Sequence[int]) -> None:
-        self.policy, self.n_actions, self.epsilon = policy, n_actions, float(epsilon)
-        self.rng = np.random.default_rng(list(seed))
-
-    def act(self, state: Any) -> int:
-        coin = self.rng.random()
-        rand = int(self.rng.integers(self.n_actions))
-        return rand if coin < self.epsilon else int(self.policy.act(state))
 
 
 def _samples_of(episodes: Sequence[RecordedEpisode]) -> dict[str, NDArray[Any]]:

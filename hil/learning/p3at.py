@@ -61,6 +61,7 @@ from numpy.typing import NDArray
 
 from hil.learning.api import EpisodeRequest, EpisodeResult
 from hil.learning.loop import RecordedEpisode
+from hil.learning.policies import FixedAction
 from hil.tasks import P3AT
 
 __all__ = [
@@ -76,14 +77,7 @@ __all__ = [
 FIXED_LABEL = "fixed gains"
 
 
-class FixedGains:
-    """One fixed PD gain set, as a policy."""
-
-    def __init__(self, action: int) -> None:
-        self.action = int(action)
-
-    def act(self, state: Any) -> int:
-        return self.action
+FixedGains = FixedAction  # one fixed PD gain set, as a policy
 
 
 class PerturbedPolicy:

@@ -12,34 +12,10 @@ import numpy as np
 
 from hil.learning.api import EpisodeRequest, EpisodeResult
 from hil.learning.loop import RecordedEpisode
+from hil.learning.policies import EpsilonPolicy, RandomPolicy
 from hil.tasks import Task
 
-__all__ = ["EpsilonGreedy", "PlainLearner", "RandomActions", "samples_of"]
-
-
-class RandomActions:
-    """Uniformly random actions from a seeded generator."""
-
-    def __init__(self, n_actions: int, rng: np.random.Generator) -> None:
-        self.n_actions, self.rng = n_actions, rng
-        self.state_dim, self.task = 0, None  # fits every task (hil.run.check_policy)
-
-    def act(self, state: Any) -> int:
-        return int(self.rng.integers(self.n_actions))
-
-
-class EpsilonGreedy:
-    """The greedy action of ``policy``; with probability ``epsilon`` a random one instead."""
-
-    def __init__(self, policy: Any, epsilon: float, rng: np.random.Generator) -> None:
-        self.policy, self.epsilon, self.rng = policy, float(epsilon), rng
-        self.n_actions = policy.n_actions
-        self.state_dim, self.task = policy.state_dim, policy.task
-
-    def act(self, state: Any) -> int:
-        if self.rng.random() < self.epsilon:
-            return int(self.rng.integers(self.n_actions))
-        return int(self.policy.act(state))
+__all__ = ["PlainLearner", "samples_of"]
 
 
 def samples_of(task: Task, episodes: Sequence[RecordedEpisode]) -> Any:
@@ -92,11 +68,11 @@ class PlainLearner:
         out = []
         n = self.first_episodes if iteration == 0 else self.explore_episodes
         for k in range(n):
-            rng = self._rng(iteration, k)
+            seed = (self.seed, iteration, k)
             pol: Any = (
-                RandomActions(self.task.n_actions, rng)
+                RandomPolicy(self.task.n_actions, seed)
                 if self.policy is None
-                else EpsilonGreedy(self.policy, self.epsilon, rng)
+                else EpsilonPolicy(self.policy, self.task.n_actions, self.epsilon, seed)
             )
             out.append(
                 EpisodeRequest(

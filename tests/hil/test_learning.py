@@ -69,7 +69,7 @@ class LinearRig:
 
 def _episodes(seed: int = 0, n: int = 4) -> list[Any]:
     from hil.learning import RecordedEpisode
-    from hil.learning.cartpole import RandomPolicy
+    from hil.learning.policies import RandomPolicy
 
     rig = LinearRig(seed)
     return [
