@@ -289,6 +289,60 @@ def figures(result: dict[str, Any], suffix: str = "") -> list[Path]:
     return made
 
 
+def tables(result: dict[str, Any]) -> str:
+    """The Markdown tables of docs/RESULTS.md, "Learning on the rig", from the JSON."""
+    out: list[str] = []
+    rows = result.get("cartpole") or []
+    if rows:
+        out += [
+            "| variant | resets | rig time (s) | learning goal | 10,000-cycle check: CRPI | "
+            "RPI (random) | LSPI-RBF |",
+            "|---:|---:|---:|---|---|---|---|",
+        ]
+        for r in rows:
+            lr, c = r["learn"], r["checks"]
+
+            def cell(m: str, c: dict[str, Any] = c) -> str:
+                v = c.get(m, {})
+                if v.get("success"):
+                    return "yes"
+                return f"no ({v.get('cycles_balanced', 0):,})" if "cycles_balanced" in v else "no"
+
+            out.append(
+                f"| {r['variant']} | {lr['resets']} | {lr['rig_seconds']:.0f} | "
+                f"{'reached' if lr['goal_reached'] else 'not reached'} | {cell('crpi-kmeans')} | "
+                f"{cell('rpi-random')} | {cell('lspi-rbf')} |"
+            )
+        n = len(rows)
+        ok = {m: sum(bool(r["checks"].get(m, {}).get("success")) for r in rows)
+              for m in ("crpi-kmeans", "rpi-random", "lspi-rbf")}  # fmt: skip
+        out.append(
+            f"| all {n} | median {np.median([r['learn']['resets'] for r in rows]):.0f} | "
+            f"median {np.median([r['learn']['rig_seconds'] for r in rows]):.0f} | "
+            f"{sum(r['learn']['goal_reached'] for r in rows)}/{n} | {ok['crpi-kmeans']}/{n} | "
+            f"{ok['rpi-random']}/{n} | {ok['lspi-rbf']}/{n} |"
+        )
+        out.append("")
+    rows = result.get("p3at") or []
+    if rows:
+        out += [
+            "| variant | resets | rig time (s) | from (0, 0, 0): learned | (27, 117) | "
+            "(10.8, 126) | (9, 135) | beats every fixed set | box poses won / tied |",
+            "|---:|---:|---:|---:|---:|---:|---:|---|---|",
+        ]
+        for r in rows:
+            o, lr = r["origin"], r["learn"]
+            fixed = [v for k, v in o.items() if k.startswith("fixed")]
+            out.append(
+                f"| {r['variant']} | {lr['resets']} | {lr['rig_seconds']:.0f} | {o['learned']} | "
+                + " | ".join(str(v) for v in fixed)
+                + f" | {'yes' if o['beats_every_fixed'] else 'no'} | "
+                f"{r['poses_won']} / {r['poses_tied']} of {r['poses']} |"
+            )
+        out.append("")
+    return "\n".join(out)
+
+
 def _variants(text: str) -> list[int]:
     if "-" in text:
         a, b = text.split("-", 1)
@@ -306,6 +360,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="2 variants each, 5 poses")
     ap.add_argument("--strategy", help="hil learn --strategy (default: hil learn's)")
     ap.add_argument(
+        "--report", action="store_true", help="only print the tables and redraw the figures"
+    )
+    ap.add_argument(
         "--keep", type=Path, help="keep the run folders here (default: a temporary folder)"
     )
     ap.add_argument(
@@ -318,6 +375,11 @@ def main(argv: list[str] | None = None) -> int:
     poses = 5 if args.quick else P3AT_POSES
     extra = ["--strategy", args.strategy] if args.strategy else []
     out_path = args.out or RESULTS / ("learn-quick.json" if args.quick else "learn.json")
+    if args.report:
+        done = json.loads(out_path.read_text())
+        figures(done, "-quick" if args.quick else "")
+        print(tables(done))
+        return 0
     result: dict[str, Any] = {
         "command": "python -m benchmarks.learn " + " ".join(argv or sys.argv[1:])
     }

@@ -1,17 +1,23 @@
-"""Rebuild the shipped examples: ``python -m hil.policies.build [--task T]``.
+"""Rebuild the shipped examples: ``python -m hil.policies.build [--task T] [--explore]``.
 
-For each task, the loop a user runs on a rig, on the emulator:
+For each task, what a user does on a rig, on the emulator (``firmware-sim serve --slcan-pty``
+in lockstep, seed 2014, the nominal plant):
 
-1. ``hil collect``: ``firmware-sim serve --slcan-pty`` in lockstep (seed 2014) and
-   ``Task.explore_episodes`` random-policy episodes from the task's exploration distribution,
-   recorded; the CAN log is kept, gzipped, as ``logs/examples/<task>-explore/can.log.gz``
-   with its ``run.json`` and ``summary.json`` (the rerun recording is not kept: 15-25 MB);
-2. ``crpi train --from-logs`` on that log, CRPI with K-means and the task's
-   ``train_settings``; the policy goes to ``hil/policies/<task>.npz``, in the package, where
-   ``hil demo`` loads it.
+1. ``hil learn`` with its defaults (person-like resets staged through SimControl, the task's
+   learning strategy, seed 2014). The run folder is kept as
+   ``logs/examples/<task>-learn/``: ``learn.json``, ``run.json`` and, per episode, the CAN
+   log gzipped with its ``run.json`` and ``summary.json`` (the rerun recordings are left out:
+   ``hil replay`` rebuilds them from the logs);
+2. the shipped policy ``hil/policies/<task>.npz`` is then rebuilt from that folder alone
+   (``hil.learn.rebuild``, what ``crpi train --from-logs logs/examples/<task>-learn`` does),
+   and checked to equal the policy ``hil learn`` wrote.
+
+``--explore`` also records the random-policy exploration logs of ``hil collect``
+(``logs/examples/<task>-explore/``, ``Task.explore_episodes`` episodes from the task's wide
+box): the example of training from recorded traffic in ``docs/logs.md``.
 
 Prints one JSON line per task. Everything is seeded, so a rebuild on the same library
-versions gives the same log and the same policy.
+versions gives the same logs and the same policies.
 """
 
 from __future__ import annotations
@@ -64,9 +70,8 @@ def collect_log(task_name: str, folder: Path, *, seed: int = SEED) -> dict[str, 
     return summary
 
 
-def build(task_name: str, out: Path, examples: Path, *, seed: int = SEED) -> dict[str, Any]:
-    import crpi
-    from hil.logs import extract
+def build_explore(task_name: str, examples: Path, *, seed: int = SEED) -> dict[str, Any]:
+    """The exploration example: ``hil collect`` recorded into ``<task>-explore/``."""
     from hil.tasks import get_task
 
     task = get_task(task_name)
@@ -79,23 +84,79 @@ def build(task_name: str, out: Path, examples: Path, *, seed: int = SEED) -> dic
             shutil.copyfileobj(src, dst)
         for name in ("run.json", "summary.json"):
             shutil.copyfile(run / name, dest / name)
-    arrays, report = extract([dest / "can.log.gz"], task.name)
-    samples = crpi.Samples(**arrays, n_actions=task.n_actions)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", crpi.ConvergenceWarning)
-        policy, info = crpi.train(
-            samples, "crpi-kmeans", seed=seed, task=task.name, **task.train_settings
-        )
+    return {"task": task.name, "log": str(dest / "can.log.gz")}
+
+
+def _keep(run: Path, dest: Path) -> int:
+    """Copy a hil learn folder without its rerun recordings, each CAN log gzipped; bytes."""
+    if dest.exists():
+        shutil.rmtree(dest)
+    total = 0
+    for f in sorted(run.rglob("*")):
+        if not f.is_file() or f.suffix == ".rrd" or f.name == "best.npz":
+            continue
+        target = dest / f.relative_to(run)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if f.name == "can.log":
+            target = target.with_name("can.log.gz")
+            with f.open("rb") as src, gzip.open(target, "wb", 9) as dst:
+                shutil.copyfileobj(src, dst)
+        else:
+            shutil.copyfile(f, target)
+        total += target.stat().st_size
+    return total
+
+
+def build(task_name: str, out: Path, examples: Path, *, seed: int = SEED) -> dict[str, Any]:
+    """``hil learn`` on the emulator, its folder kept in ``examples``, and the shipped policy
+    rebuilt from that folder."""
+    import os
+    import subprocess
+
+    import numpy as np
+
+    import crpi
+    from firmware_sim.process import ServeProcess
+    from hil.learn import rebuild
+    from hil.tasks import get_task
+
+    task = get_task(task_name)
+    dest = examples / f"{task.name}-learn"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "CI": os.environ.get("CI", "true")}
+    with tempfile.TemporaryDirectory() as tmp:
+        run, learned = Path(tmp) / "run", Path(tmp) / "learned.npz"
+        with ServeProcess.slcan(task.name, mode="lockstep", seed=seed, env=env) as node:
+            proc = subprocess.run(
+                [
+                    sys.executable, "-m", "hil.cli", "learn", "--task", task.name,
+                    "--interface", "slcan", "--channel", node.channel, "--mode", "lockstep",
+                    "--seed", str(seed), "--record", str(run), "--out", str(learned),
+                    "--quiet",
+                ],
+                capture_output=True, text=True, env=env, timeout=3600,
+            )  # fmt: skip
+        if proc.returncode != 0:
+            raise RuntimeError(f"{task_name}: hil learn did not reach its goal: {proc.stderr}")
+        line = json.loads(proc.stdout.strip().splitlines()[-1])
+        staged = dest.with_name(f".{dest.name}.new")
+        size = _keep(run, staged)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", crpi.ConvergenceWarning)
+            policy, _ = rebuild(staged)
+        if not np.array_equal(policy.weights, crpi.load_policy(learned).weights):
+            shutil.rmtree(staged)
+            raise RuntimeError(f"{task_name}: the policy rebuilt from the kept logs differs")
+        if dest.exists():  # the old example goes only once the new one is checked
+            shutil.rmtree(dest)
+        staged.rename(dest)
     path = policy.save(out / SHIPPED[task.name])
     return {
         "task": task.name,
-        "log": str(dest / "can.log.gz"),
-        "log_bytes": (dest / "can.log.gz").stat().st_size,
+        "folder": str(dest),
+        "bytes": size,
         "policy": str(path),
-        "episodes": report["episodes"],
-        "absorbing": int(samples.absorbing.sum()),
-        "ambiguous_actions": report["ambiguous_actions"],
-        **info,
+        **{k: line[k] for k in ("resets", "rig_seconds", "samples", "iterations", "status")},
+        "last_evaluation": line["last_evaluation"],
     }
 
 
@@ -109,9 +170,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path(__file__).parent, help="[the package]")
     parser.add_argument("--examples", type=Path, default=EXAMPLES, help="[logs/examples]")
     parser.add_argument("--seed", type=int, default=SEED, help=f"[{SEED}]")
+    parser.add_argument(
+        "--explore", action="store_true", help="also record the hil collect exploration examples"
+    )
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     for name in args.task or sorted(SHIPPED):
+        if args.explore:
+            print(json.dumps(build_explore(name, args.examples, seed=args.seed)), flush=True)
         print(json.dumps(build(name, args.out, args.examples, seed=args.seed)), flush=True)
     return 0
 

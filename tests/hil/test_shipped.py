@@ -1,5 +1,6 @@
-"""The shipped examples: the exploration logs in logs/examples and the policies trained from
-them in hil/policies, as `python -m hil.policies.build` makes them."""
+"""The shipped examples: the hil learn runs and the exploration logs in logs/examples, and the
+policies in hil/policies rebuilt from the learning runs, as `python -m hil.policies.build`
+makes them."""
 
 from __future__ import annotations
 
@@ -23,23 +24,36 @@ def test_the_examples_stay_under_5_mb() -> None:
     assert 0 < total < 5_000_000, total
 
 
-@pytest.mark.parametrize("task_name, episodes", [("cartpole", 3000), ("p3at", 2355)])
-def test_the_shipped_policy_is_what_its_shipped_log_trains(task_name: str, episodes: int) -> None:
-    task = get_task(task_name)
-    arrays, report = extract([EXAMPLES / f"{task_name}-explore"], task_name)
-    assert report["episodes"] == episodes and report["cut_files"] == []
-    assert report["bad_crc"] == report["late_answers"] == report["sync_gaps"] == 0
-    samples = crpi.Samples(**arrays, n_actions=task.n_actions)
+@pytest.mark.parametrize("task_name", ["cartpole", "p3at"])
+def test_the_shipped_policy_is_what_its_learning_run_rebuilds(task_name: str) -> None:
+    """The shipped policy is the final policy of the hil learn run kept in logs/examples,
+    rebuilt from that run's CAN logs alone: bit for bit."""
+    import json
+
+    from hil.learn import rebuild
+
+    folder = EXAMPLES / f"{task_name}-learn"
+    doc = json.loads((folder / "learn.json").read_text())
+    assert doc["status"] == "goal" and doc["settings"]["seed"] == SEED
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", crpi.ConvergenceWarning)
-        policy, _ = crpi.train(
-            samples, "crpi-kmeans", seed=SEED, task=task_name, **task.train_settings
-        )
+        policy, info = rebuild(folder)
     shipped = crpi.load_policy(shipped_policy_path(task_name))
-    check_policy(shipped, task)
-    states = samples.states[np.random.default_rng(0).choice(len(samples), 2000, replace=False)]
+    check_policy(shipped, get_task(task_name))
+    assert info["iteration"] == doc["best_iteration"]
+    # Bit for bit on the machine that built it (hil.policies.build checks that); here, with
+    # whatever BLAS this machine has, the same actions on the states of the run.
+    arrays, _ = extract([folder], task_name)
+    states = arrays["states"]
     agree = np.mean(policy(states) == shipped(states))
     assert agree >= 0.99, agree
+
+
+@pytest.mark.parametrize("task_name, episodes", [("cartpole", 3000), ("p3at", 2355)])
+def test_the_exploration_examples_are_complete(task_name: str, episodes: int) -> None:
+    _, report = extract([EXAMPLES / f"{task_name}-explore"], task_name)
+    assert report["episodes"] == episodes and report["cut_files"] == []
+    assert report["bad_crc"] == report["late_answers"] == report["sync_gaps"] == 0
 
 
 def test_shipped_policy_path_errors() -> None:
