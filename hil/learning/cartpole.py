@@ -49,8 +49,14 @@ DEFAULTS: dict[str, Any] = {
     # "paper": 0 inside, -1 on leaving (the task's); "quadratic": also -w ((x/x_lim)^2 +
     # (theta/theta_lim)^2) / 2 inside, w = reward_weight * (1 - gamma), so that staying inside
     # forever always beats leaving
-    "reward": "paper",
-    "reward_weight": 1.0,
+    # The default, measured (docs/RESULTS.md, "Learning on the rig"; python -m
+    # benchmarks.learn_sim --variants 1-10 --option eval_steps=2000 ...): with the paper's
+    # reward 4 of the first 9 variants passed the 10,000-cycle check, with "quadratic" at
+    # weight 4 5 of the first 6 (the paper's reward saw 3 of those 6). The 0/-1 reward with
+    # gamma 0.95 looks about one second ahead; the cart's slow drift to the track's end is
+    # what the policies of the paper's reward failed on after thousands of cycles.
+    "reward": "quadratic",
+    "reward_weight": 4.0,
     "warm_start": False,  # carry each candidate's K-means / FCM subsampler across iterations
     # exploration on the rig
     "first_explore": 8,  # random-action episodes in iteration 0
