@@ -380,11 +380,8 @@ def main(argv: list[str] | None = None) -> int:
         figures(done, "-quick" if args.quick else "")
         print(tables(done))
         return 0
-    result: dict[str, Any] = {
-        "command": "python -m benchmarks.learn " + " ".join(argv or sys.argv[1:])
-    }
-    if out_path.is_file():
-        result = {**json.loads(out_path.read_text()), "command": result["command"]}
+    command = "python -m benchmarks.learn " + " ".join(argv or sys.argv[1:])
+    result: dict[str, Any] = {}
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         work = args.keep or Path(tmp)
@@ -400,6 +397,8 @@ def main(argv: list[str] | None = None) -> int:
                     flush=True,
                 )
             result["cartpole"] = rows
+            result["cartpole_command"] = command
+            result["cartpole_seconds"] = round(time.perf_counter() - t0, 1)
         if "p3at" in tasks:
             rows = []
             for v in pv:
@@ -411,8 +410,12 @@ def main(argv: list[str] | None = None) -> int:
                     flush=True,
                 )
             result["p3at"] = rows
+            result["p3at_command"] = command
     result["seconds"] = round(time.perf_counter() - t0, 1)
     out_path.parent.mkdir(parents=True, exist_ok=True)
+    # The tasks not run here keep what the file had (read now: another run may have written).
+    old = json.loads(out_path.read_text()) if out_path.is_file() else {}
+    result = {**old, **result, "command": command}
     out_path.write_text(json.dumps(result, indent=1) + "\n")
     figures(result, "-quick" if args.quick else "")
     print(json.dumps({"out": str(out_path), "seconds": result["seconds"]}))
