@@ -11,6 +11,11 @@ says only "near (0, 0, 0, 0)". We first used +-0.05 in every component: random e
 last about 7.5 steps, the cart never travels far enough for the position limit to be seen,
 and no method we tried learned a policy that balanced for more than ~70 steps
 (docs/learning-cartpole.md). The wider box puts the track limits into the data.
+
+``hil learn`` starts every episode where a person can (``person_start``) and learns from a
+fitted model's synthetic episodes over that wide box; its learner trains CRPI with a quadratic
+reward inside the region by default, measured better over 10 plant variants than this task's
+0/-1 reward (``hil/learning/cartpole.py``, docs/learn.md), which stays the task's reward.
 """
 
 from __future__ import annotations
