@@ -1,8 +1,8 @@
 """The policies that ship with the package, used by ``hil demo``.
 
-``cartpole.npz`` and ``p3at.npz`` are CRPI (K-means) policies trained, with each task's
-``train_settings``, from the exploration CAN logs shipped in ``logs/examples/`` (recorded by
-``hil collect`` against the emulator). Regenerate logs and policies with::
+``cartpole.npz`` and ``p3at.npz`` are CRPI (K-means) policies learned by ``hil learn``
+against the emulator, each rebuilt from the learning run kept in
+``logs/examples/<task>-learn/``. Regenerate runs and policies with::
 
     python -m hil.policies.build
 
