@@ -37,6 +37,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 CHECK_CYCLES = 10_000
+REUSE = False  # --reuse
 P3AT_POSES = 20
 P3AT_CAP = 3000
 
@@ -49,6 +50,21 @@ def _learn(
     task: str, channel: str, folder: Path, seed: int, extra: list[str]
 ) -> tuple[dict[str, Any], float]:
     out = folder.with_suffix(".npz")
+    if REUSE and (folder / "learn.json").is_file() and out.is_file():
+        # --reuse: the learning run is already there; only the checks run again.
+        doc = json.loads((folder / "learn.json").read_text())
+        line = {
+            **doc["totals"],
+            "task": task,
+            "goal_reached": doc["status"] == "goal",
+            "status": doc["status"],
+            "best_iteration": doc["best_iteration"],
+            "policy": str(out),
+            "last_evaluation": doc["iterations"][-1]["evaluation"] if doc["iterations"] else None,
+            "record": str(folder),
+            "reused": True,
+        }
+        return line, float("nan")
     cmd = [
         sys.executable, "-m", "hil.cli", "learn", "--task", task, "--interface", "slcan",
         "--channel", channel, "--mode", "lockstep", "--seed", str(seed), "--record",
@@ -363,6 +379,11 @@ def main(argv: list[str] | None = None) -> int:
         "--report", action="store_true", help="only print the tables and redraw the figures"
     )
     ap.add_argument(
+        "--reuse",
+        action="store_true",
+        help="with --keep: reuse the learning runs already in it, run only the checks",
+    )
+    ap.add_argument(
         "--keep", type=Path, help="keep the run folders here (default: a temporary folder)"
     )
     ap.add_argument(
@@ -375,6 +396,8 @@ def main(argv: list[str] | None = None) -> int:
     poses = 5 if args.quick else P3AT_POSES
     extra = ["--strategy", args.strategy] if args.strategy else []
     out_path = args.out or RESULTS / ("learn-quick.json" if args.quick else "learn.json")
+    global REUSE
+    REUSE = bool(args.reuse)
     if args.report:
         done = json.loads(out_path.read_text())
         figures(done, "-quick" if args.quick else "")
