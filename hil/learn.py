@@ -1,23 +1,24 @@
 """``hil learn``: learn a controller on the rig itself, from a few dozen resets.
 
 It alternates episodes on the rig, retraining with CRPI and evaluation episodes of the greedy
-policy (:func:`hil.learning.learn`), until an evaluation meets the task's goal or the budget
+policy (hil.learning.learn), until an evaluation meets the task's goal or the budget
 (resets, rig minutes) is spent. Every episode, evaluation included, is one reset:
 
-* ``--manual-reset`` (a real rig): before each episode the stop command goes out (enable 0),
-  one line on stderr says what to set and ends with ``press Enter``, one line is read from
+* --manual-reset (a real rig): before each episode the stop command goes out (enable 0),
+  one line on stderr says what to set and ends with "press Enter", one line is read from
   stdin, then the loop reads 3 frames at rest (3 periods; the filter's warm-up) and acts on
   the 4th;
-* otherwise (the emulator): the start is staged through ``SimControl`` (commands 2 and 3) and
-  set; a start the learner does not ask for is drawn from ``Task.person_start``, what a
-  person could set by hand, never from the wide exploration box.
+* otherwise (the emulator): the start is staged through SimControl (commands 2 and 3) and
+  set; a start the learner does not ask for is drawn from Task.person_start, what a person
+  could set by hand, never from the wide exploration box.
 
-Each episode is one recorded controller run (``episodes/NNNN-<kind>/``: ``can.log``, rerun
-``run.rrd``, ``run.json``, ``summary.json``); the learner trains on the samples replayed from
-those CAN logs (``hil.logs``), exactly what ``crpi train --from-logs`` reads, so that the
-final policy can be rebuilt from the folder (:func:`rebuild`). ``learn.json`` holds the
+Each episode is one recorded controller run (episodes/NNNN-<kind>/: can.log, rerun run.rrd,
+run.json, summary.json); the learner trains on the samples replayed from those CAN logs
+(hil.logs), exactly what crpi train --from-logs reads, so that the
+final policy can be rebuilt from the folder (crpi train --from-logs DIR). learn.json holds the
 settings, one row per iteration and one per episode, rewritten atomically after each
-episode; ``best.npz`` is the best policy so far. ``--resume DIR`` continues a stopped run.
+episode; best.npz is the best policy so far. --resume DIR continues a stopped run with its
+recorded settings (docs/learn.md).
 
 Exit codes: 0 the goal was reached, 1 the budget ran out first (the best policy so far is
 written all the same), 2 bad input, 3 a safety check stopped an episode, 4 no bus, 5 the bus
