@@ -35,9 +35,7 @@ lowest-friction variants (3 and 9).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import math
 import sys
 import time
 import warnings
@@ -57,30 +55,10 @@ CHECK_CYCLES = 10_000
 
 
 def cartpole_variant(n: int) -> Any:
-    """``CartPoleParams.variant(n)`` when the plants have it; else our own stand-in over the
-    same ranges (masses x[0.5, 2], pole length x[0.7, 1.3] with its inertia scaled as a rod,
-    cart friction [0.1, 5] N s/m, force noise std [0.05, 0.3] N); n = 0 is nominal."""
+    """``CartPoleParams.variant(n)``: 0 is the nominal plant (docs/plants.md)."""
     from firmware_sim.plants.cartpole import CartPoleParams
 
-    if hasattr(CartPoleParams, "variant"):
-        return CartPoleParams.variant(n)
-    base = CartPoleParams()
-    if n == 0:
-        return base
-    rng = np.random.default_rng(7_000 + n)
-    mass = lambda: float(np.exp(rng.uniform(math.log(0.5), math.log(2.0))))  # noqa: E731
-    km, kr, kp = mass(), mass(), mass()
-    kl = float(rng.uniform(0.7, 1.3))
-    return dataclasses.replace(
-        base,
-        cart_mass=base.cart_mass * km,
-        rotor_mass=base.rotor_mass * kr,
-        pole_mass=base.pole_mass * kp,
-        pole_com=base.pole_com * kl,
-        pole_inertia=base.pole_inertia * kp * kl * kl,
-        cart_friction=float(rng.uniform(0.1, 5.0)),
-        force_noise_std=float(rng.uniform(0.05, 0.3)),
-    )
+    return CartPoleParams.variant(n)
 
 
 def person_start(rng: np.random.Generator) -> np.ndarray:

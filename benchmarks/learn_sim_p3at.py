@@ -68,22 +68,8 @@ def _wrap_counts(value: float, resolution: float, bits: int) -> int:
 
 
 def variant_params(n: int) -> P3atParams:
-    """Plant variant ``n``: 0 nominal; n >= 1 drawn (seeded by n) over wheel lag [0.05, 0.3] s,
-    slip noise [0, 0.05], wheel speed noise [0.005, 0.03] m/s and effective track +-15 %.
-    Uses ``P3atParams.variant`` when it exists."""
-    if hasattr(P3atParams, "variant"):
-        return P3atParams.variant(n)
-    base = P3atParams()
-    if n == 0:
-        return base
-    rng = np.random.default_rng(1000 + n)
-    return dataclasses.replace(
-        base,
-        wheel_time_constant=float(rng.uniform(0.05, 0.3)),
-        slip_noise_std=float(rng.uniform(0.0, 0.05)),
-        wheel_speed_noise_std=float(rng.uniform(0.005, 0.03)),
-        effective_track=float(base.effective_track * rng.uniform(0.85, 1.15)),
-    )
+    """``P3atParams.variant(n)``: 0 is the nominal robot (docs/plants.md)."""
+    return P3atParams.variant(n)
 
 
 def box_poses(n: int = 20, seed: int = 12345) -> list[list[float]]:
