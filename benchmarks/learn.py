@@ -40,6 +40,7 @@ CHECK_CYCLES = 10_000
 REUSE = False  # --reuse
 P3AT_POSES = 20
 P3AT_CAP = 3000
+ORIGIN_RUNS = 4  # more runs from (0, 0, 0) per policy, for the medians
 
 
 def _env() -> dict[str, str]:
@@ -223,8 +224,16 @@ def p3at_variant(variant: int, work: Path, *, extra: list[str], poses: int) -> d
             steps[name] = [_p3at_steps(node.channel, pol, starts[0], rec)]
             paths[name] = _path_of(rec)
             steps[name] += [_p3at_steps(node.channel, pol, s) for s in starts[1:]]
+        # The plant is noisy: (27, 117) alone varies by about 100 cycles from run to run. The
+        # origin is therefore driven ORIGIN_RUNS times more by every policy, and the medians
+        # are compared too.
+        repeats = {
+            name: [_p3at_steps(node.channel, pol, starts[0]) for _ in range(ORIGIN_RUNS)]
+            for name, pol in policies.items()
+        }
     out["steps"] = steps
     out["paths"] = paths
+    out["origin_runs"] = repeats
     big = 10**9
 
     def val(v: int | None) -> int:
@@ -237,6 +246,12 @@ def p3at_variant(variant: int, work: Path, *, extra: list[str], poses: int) -> d
         "learned": steps["learned"][0],
         **{k: steps[k][0] for k in fixed},
         "beats_every_fixed": learned_steps[0] < best_fixed[0],
+    }
+    med = {k: float(np.median([val(v) for v in [steps[k][0], *repeats[k]]])) for k in steps}
+    out["origin_median"] = {
+        **med,
+        "beats_every_fixed": med["learned"] < min(med[k] for k in fixed),
+        "runs": 1 + ORIGIN_RUNS,
     }
     wins = [learned_steps[i] < best_fixed[i] for i in range(1, len(starts))]
     ties = [learned_steps[i] == best_fixed[i] for i in range(1, len(starts))]
@@ -305,6 +320,15 @@ def figures(result: dict[str, Any], suffix: str = "") -> list[Path]:
     return made
 
 
+def _median_cell(r: dict[str, Any]) -> str:
+    m = r.get("origin_median")
+    if not m:
+        return "-"
+    best = min(v for k, v in m.items() if k.startswith("fixed"))
+    mark = "yes" if m["beats_every_fixed"] else "no"
+    return f"{m['learned']:.0f} / {best:.0f} ({mark})"
+
+
 def tables(result: dict[str, Any]) -> str:
     """The Markdown tables of docs/RESULTS.md, "Learning on the rig", from the JSON."""
     out: list[str] = []
@@ -343,8 +367,9 @@ def tables(result: dict[str, Any]) -> str:
     if rows:
         out += [
             "| variant | resets | rig time (s) | from (0, 0, 0): learned | (27, 117) | "
-            "(10.8, 126) | (9, 135) | beats every fixed set | box poses won / tied |",
-            "|---:|---:|---:|---:|---:|---:|---:|---|---|",
+            "(10.8, 126) | (9, 135) | beats every fixed set | medians of 5 runs: learned / "
+            "(27, 117) | box poses won / tied |",
+            "|---:|---:|---:|---:|---:|---:|---:|---|---|---|",
         ]
         for r in rows:
             o, lr = r["origin"], r["learn"]
@@ -353,7 +378,8 @@ def tables(result: dict[str, Any]) -> str:
                 f"| {r['variant']} | {lr['resets']} | {lr['rig_seconds']:.0f} | {o['learned']} | "
                 + " | ".join(str(v) for v in fixed)
                 + f" | {'yes' if o['beats_every_fixed'] else 'no'} | "
-                f"{r['poses_won']} / {r['poses_tied']} of {r['poses']} |"
+                + _median_cell(r)
+                + f" | {r['poses_won']} / {r['poses_tied']} of {r['poses']} |"
             )
         out.append("")
     return "\n".join(out)
