@@ -66,11 +66,9 @@ def _learn(
             "reused": True,
         }
         return line, float("nan")
-    cmd = [
-        sys.executable, "-m", "hil.cli", "learn", "--task", task, "--interface", "slcan",
-        "--channel", channel, "--mode", "lockstep", "--seed", str(seed), "--record",
-        str(folder), "--out", str(out), "--quiet", *extra,
-    ]  # fmt: skip
+    from hil.learn import emulator_command
+
+    cmd = emulator_command(task, channel, folder, out, seed=seed, extra=extra)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=3600)
     wall = time.perf_counter() - t0

@@ -65,6 +65,7 @@ def demo_policy(
     import tempfile
 
     from firmware_sim.process import ServeProcess
+    from hil.learn import emulator_command
 
     root = Path(folder) if folder is not None else Path(tempfile.mkdtemp()) / f"{task_name}-learn"
     out = root.with_name(f"{root.name}.npz")
@@ -72,11 +73,7 @@ def demo_policy(
     t0 = time.perf_counter()
     with ServeProcess.slcan(task_name, mode="lockstep", seed=seed) as node:
         proc = subprocess.run(
-            [
-                sys.executable, "-m", "hil.cli", "learn", "--task", task_name,
-                "--interface", "slcan", "--channel", node.channel, "--mode", "lockstep",
-                "--seed", str(seed), "--record", str(root), "--out", str(out), "--quiet",
-            ],
+            emulator_command(task_name, node.channel, root, out, seed=seed),
             capture_output=True, text=True, env={**os.environ}, timeout=3600,
         )  # fmt: skip
     if proc.returncode not in (0, 1) or not out.is_file():

@@ -32,7 +32,7 @@ import json
 import signal
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TextIO
@@ -272,6 +272,18 @@ def episode_samples(task: Task, folder: Path) -> dict[str, np.ndarray]:
 
 
 # --------------------------------------------------------------------------- the run folder
+def emulator_command(
+    task: str, channel: str, record: Path, out: Path, *, seed: int, extra: Sequence[str] = ()
+) -> list[str]:
+    """The ``hil learn`` command line against an emulator's SLCAN pty in lockstep, quiet:
+    what ``hil demo --train``, ``hil.policies.build`` and ``benchmarks.learn`` run."""
+    return [
+        sys.executable, "-m", "hil.cli", "learn", "--task", task, "--interface", "slcan",
+        "--channel", channel, "--mode", "lockstep", "--seed", str(seed), "--record",
+        str(record), "--out", str(out), "--quiet", *extra,
+    ]  # fmt: skip
+
+
 def _episode_row(index: int, rec: RecordedEpisode, folder: Path, root: Path) -> dict[str, Any]:
     r = rec.result
     return {

@@ -117,7 +117,7 @@ def build(task_name: str, out: Path, examples: Path, *, seed: int = SEED) -> dic
 
     import crpi
     from firmware_sim.process import ServeProcess
-    from hil.learn import rebuild
+    from hil.learn import emulator_command, rebuild
     from hil.tasks import get_task
 
     task = get_task(task_name)
@@ -127,12 +127,7 @@ def build(task_name: str, out: Path, examples: Path, *, seed: int = SEED) -> dic
         run, learned = Path(tmp) / "run", Path(tmp) / "learned.npz"
         with ServeProcess.slcan(task.name, mode="lockstep", seed=seed, env=env) as node:
             proc = subprocess.run(
-                [
-                    sys.executable, "-m", "hil.cli", "learn", "--task", task.name,
-                    "--interface", "slcan", "--channel", node.channel, "--mode", "lockstep",
-                    "--seed", str(seed), "--record", str(run), "--out", str(learned),
-                    "--quiet",
-                ],
+                emulator_command(task.name, node.channel, run, learned, seed=seed),
                 capture_output=True, text=True, env=env, timeout=3600,
             )  # fmt: skip
         if proc.returncode != 0:
