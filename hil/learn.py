@@ -154,7 +154,6 @@ class CanRig:
         self.index = first_index
         self.stdin = stdin if stdin is not None else sys.stdin
         self.signals = signals
-        self.last_summary: dict[str, Any] = {}
 
     def episode_folder(self, index: int, kind: str) -> Path:
         return self.folder / "episodes" / f"{index:04d}-{kind}"
@@ -185,7 +184,6 @@ class CanRig:
                 self.signals.controller = None
         if self.signals is not None:
             self.signals.check()  # one that came while the run was closing
-        self.last_summary = summary
         code = int(summary.get("exit_code", 0) or 0)
         if "error" in summary:
             raise Stopped(code, str(summary["error"]))

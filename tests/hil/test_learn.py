@@ -118,7 +118,6 @@ def test_manual_reset_prompts_after_the_stop_command_and_waits_for_enter(tmp_pat
     root, out = tmp_path / "run", tmp_path / "policy.npz"
     master, slave = pty.openpty()  # the operator's terminal
     answered: list[float] = []
-    prompts: list[str] = []
     with ServeProcess.slcan("p3at", seed=1, env=env) as node:
         proc = subprocess.Popen(
             hil_learn("p3at", node.channel, "--manual-reset", "--max-resets", "6",
@@ -126,19 +125,9 @@ def test_manual_reset_prompts_after_the_stop_command_and_waits_for_enter(tmp_pat
             stdin=slave, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True,
         )  # fmt: skip
         os.close(slave)
-        assert proc.stderr is not None
-        deadline = time.monotonic() + 180
         try:
-            while proc.poll() is None and time.monotonic() < deadline:
-                ready, _, _ = select.select([proc.stderr], [], [], 1.0)
-                if not ready:
-                    continue
-                text = proc.stderr.readline()
-                if "press Enter" in text:
-                    prompts.append(text)
-                    time.sleep(0.3)  # the operator takes a moment; nothing may move meanwhile
-                    answered.append(time.time())
-                    os.write(master, b"\n")
+            # The operator takes a moment at each prompt; nothing may move meanwhile.
+            prompts = _operator(proc, master, lambda n: "enter", pause=0.3, answered=answered)
             stdout, _ = proc.communicate(timeout=60)
         finally:
             if proc.poll() is None:
@@ -214,9 +203,17 @@ def test_sigterm_stops_consistently_and_resume_continues(tmp_path, env):
     assert out.is_file()
 
 
-def _operator(proc: subprocess.Popen[str], master: int, answer: Any) -> list[str]:
+def _operator(
+    proc: subprocess.Popen[str],
+    master: int,
+    answer: Any,
+    *,
+    pause: float = 0.0,
+    answered: list[float] | None = None,
+) -> list[str]:
     """Answer the prompts on the pty: ``answer(n)`` says what to do at prompt n (1-based):
-    "enter" or a signal number to send instead."""
+    "enter" (after ``pause`` s; the time of each Enter goes to ``answered``) or a signal
+    number to send instead."""
     assert proc.stderr is not None
     prompts: list[str] = []
     deadline = time.monotonic() + 180
@@ -229,6 +226,9 @@ def _operator(proc: subprocess.Popen[str], master: int, answer: Any) -> list[str
             prompts.append(text)
             what = answer(len(prompts))
             if what == "enter":
+                time.sleep(pause)
+                if answered is not None:
+                    answered.append(time.time())
                 os.write(master, b"\n")
             else:
                 time.sleep(0.2)
