@@ -80,6 +80,7 @@ class FaultSettings:
     hold_timeout: float = 0.2  # a held frame goes out after this long without a next frame
     flip: float = 0.0  # flip `flip_bits` random data bits of a frame
     flip_bits: int = 1
+    flip_every: int = 0  # also flip every Nth faulty frame (0: never), deterministic
     ids: frozenset[int] | None = None
     skip: int = 0
 
@@ -93,6 +94,8 @@ class FaultSettings:
                 raise ValueError(f"{name} must be >= 0 s, got {getattr(self, name)}")
         if self.burst_length < 0 or self.skip < 0:
             raise ValueError("burst_length and skip must be >= 0")
+        if self.flip_every < 0:
+            raise ValueError(f"flip_every must be >= 0, got {self.flip_every}")
         if not 1 <= self.flip_bits <= 64:
             raise ValueError(f"flip_bits must be 1..64, got {self.flip_bits}")
         if self.ids is not None:
@@ -171,7 +174,8 @@ class _Direction:
             self._release_held(now)  # a dropped frame still counts as "the next frame"
             return
         fwd = _copy(msg)
-        if faulty and s.flip > 0 and len(data) > 0 and self.rng.random() < s.flip:
+        every = s.flip_every > 0 and (self._matched - s.skip) % s.flip_every == 0
+        if faulty and len(data) > 0 and (every or (s.flip > 0 and self.rng.random() < s.flip)):
             flipped = bytearray(data)
             n_bits = min(s.flip_bits, 8 * len(data))
             for bit in self.rng.sample(range(8 * len(data)), n_bits):
@@ -394,7 +398,7 @@ def parse_settings(text: str) -> FaultSettings:
         try:
             if name == "ids":
                 values[name] = frozenset(int(v, 0) for v in value.split("+") if v)
-            elif name in ("burst_length", "flip_bits", "skip"):
+            elif name in ("burst_length", "flip_bits", "flip_every", "skip"):
                 values[name] = int(value)
             else:
                 values[name] = float(value)
@@ -405,16 +409,16 @@ def parse_settings(text: str) -> FaultSettings:
 
 # ---------------------------------------------------------------------- firmware-sim proxy
 PROXY_DESCRIPTION = """\
-Forward CAN frames between two python-can buses, a and b, injecting faults on the way: \
-dropped frames (at a rate or in bursts), added latency, duplicated and reordered frames, \
-flipped data bits. Each direction has its own settings, given as comma-separated name=value \
-pairs: drop, burst_rate, burst_length, latency (s), latency_rate, duplicate, reorder, \
-hold_timeout (s), flip, flip_bits, ids (0x180+0x700: only these ids get faults), skip (the \
-first N matching frames pass untouched). Rates are probabilities per frame. Decisions are \
-repeatable from --seed. A JSON ready line goes to stdout (with the b side's pty for \
+Forward CAN frames between two python-can buses, a and b, injecting faults on the way: dropped \
+frames (at a rate or in bursts), added latency, duplicated and reordered frames, flipped data \
+bits. Each direction has its own settings, given as comma-separated name=value pairs: drop, \
+burst_rate, burst_length, latency (s), latency_rate, duplicate, reorder, hold_timeout (s), flip, \
+flip_bits, flip_every (also flip every Nth frame), ids (0x180+0x700: only these ids get faults), \
+skip (the first N matching frames pass untouched). Rates are probabilities per frame. Decisions \
+are repeatable from --seed. A JSON ready line goes to stdout (with the b side's pty for \
 --b-slcan-pty); the counters go to stderr as one JSON line at exit (SIGINT, SIGTERM or \
---max-seconds). Example, a node behind `firmware-sim serve --slcan-pty` on /dev/pts/3 and \
-the controller on a new pty:  firmware-sim proxy --a-interface slcan --a-channel /dev/pts/3 \
+--max-seconds). Example, a node behind `firmware-sim serve --slcan-pty` on /dev/pts/3 and the \
+controller on a new pty:  firmware-sim proxy --a-interface slcan --a-channel /dev/pts/3 \
 --b-slcan-pty --a-to-b drop=0.05,ids=0x182"""
 
 

@@ -252,6 +252,7 @@ class Controller:
         self.sender = E2ESender(self.codec, task.command_message)
         self.rx = E2EReceiver(self.codec, task.measurement_message)
         self.meas_id = self.codec.frame_id(task.measurement_message)
+        self.cmd_id = self.codec.frame_id(task.command_message)
         self.hb_id = self.codec.frame_id("Heartbeat")
         self.state = LoopState.INACTIVE
         self.stats = LoopStats()
@@ -264,7 +265,9 @@ class Controller:
         self._queue: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
         self._errors: collections.deque[int] = collections.deque(maxlen=self.config.e2e_window)
         self._missing_run = 0
-        self._send_fail_run = 0
+        self._send_fail_run = 0  # failed sends of any frame in a row
+        self._command_fail_run = 0  # failed command sends in a row (Syncs between them)
+        self._stopping = False  # sending the final stop command
         self.filter = CycleFilter(estimator)
         self._last_warn = -math.inf
         self._balanced_run = 0
@@ -294,17 +297,34 @@ class Controller:
         FAULT. One failure alone is not: pyserial (under python-can's ``slcan``) raises
         "Write timeout" when a write took longer than its timeout even though every byte
         went out, which a scheduling stall of the process causes."""
+        command = msg.arbitration_id == self.cmd_id
         try:
             self.bus.send(msg, timeout=self.config.period)
         except can.CanError as exc:
             self.stats.send_errors += 1
             self._send_fail_run += 1
+            if command:
+                self._command_fail_run += 1
             if self._send_fail_run > self.config.max_missing:
                 self._fault(f"cannot send on the bus ({self._send_fail_run} times in a row): {exc}")
+            elif self._command_fail_run > self.config.max_missing:
+                # Syncs go out and answers come back, but the node gets no command: its own
+                # watchdog would stop the actuator; the loop stops first.
+                self._fault(
+                    f"cannot send the command ({self._command_fail_run} cycles in a row): {exc}"
+                )
             return False
         self._send_fail_run = 0
+        if command:
+            self._command_fail_run = 0
         if self.recorder is not None:
-            self.recorder.can_frame(msg, rx=False)
+            if self._stopping:
+                try:
+                    self.recorder.can_frame(msg, rx=False)
+                except Exception as exc:  # the stop went out; a broken recorder cannot undo it
+                    self.log(f"the stop command went out but could not be recorded: {exc}")
+            else:
+                self.recorder.can_frame(msg, rx=False)
         return True
 
     def _send_command(self, signals: Mapping[str, float], enable: bool, sync: int) -> bool:
@@ -617,12 +637,20 @@ class Controller:
                                 f"overrun: cycle {k} late by {late / 1e6:.2f} ms "
                                 f"({self.stats.overruns} so far)"
                             )
+        except Exception as exc:
+            # An error no rule foresaw (a policy raising TypeError, a full disk under the
+            # recorder, a bug): FAULT, the stop command below, then the error goes on to the
+            # caller with the summary telling how the run ended.
+            self._fault(f"unexpected error: {type(exc).__name__}: {exc}")
+            raise
         finally:
             if self.state is not LoopState.FAULT:
                 self.state = LoopState.STOPPED
+            self._stopping = True
             self.stop_sent = self.send_stop()
             if not self.stop_sent and self.state is LoopState.FAULT:
-                # The bus itself is gone: only the node's own watchdog can stop the actuator.
+                # The bus is gone (or refuses our command): only the node's own watchdog can
+                # stop the actuator now.
                 self.exit_code = ExitCode.LINK_LOST
                 self.log("the stop command could not be sent: the bus is gone")
             if notifier is not None:

@@ -109,10 +109,17 @@ def execute(
     episodes: Any = None,
     recorder_options: dict[str, Any] | None = None,
     start: Any = None,
+    raise_errors: bool = True,
 ) -> dict[str, Any]:
     """One recorded controller run: open the recording and the bus, warm up, run the loop,
     close everything. Returns the summary (with ``record``, the run folder, when recorded);
-    a bus that cannot be opened gives a summary with ``error`` and exit code 4."""
+    a bus that cannot be opened gives a summary with ``error`` and exit code 4.
+
+    An unexpected error during the run (a policy that raises, a recorder on a full disk) is
+    a FAULT: the controller sends the stop command, and the summary (``state`` "fault",
+    ``stop_sent``, ``error``) is written to ``summary.json`` all the same. The error is then
+    raised again, or, with ``raise_errors=False`` (the ``hil run`` command), returned as that
+    summary with exit code 3 (5 when the stop command could not be sent)."""
     from hil.estimation import make_estimator
 
     estimator = make_estimator(task.name, config.period)
@@ -136,6 +143,7 @@ def execute(
         if recorder is not None:
             summary["record"] = str(recorder.close(summary))
         return summary
+    controller: Controller | None = None
     try:
         policy.act(estimator.policy_state())  # warm up the policy's code paths
         controller = Controller(
@@ -154,9 +162,18 @@ def execute(
             stage_start(controller, start)
         summary = controller.run()
     except BaseException as exc:
-        if recorder is not None:  # what was recorded stays; say how the run ended
-            recorder.close({"error": f"{type(exc).__name__}: {exc}", "exit_code": None})
-        raise
+        # What was recorded stays; the summary says how the run ended.
+        summary = {"error": f"{type(exc).__name__}: {exc}", "exit_code": None}
+        if controller is not None:
+            summary = {**controller.summary(), **summary, "exit_code": int(controller.exit_code)}
+        if recorder is not None:
+            try:
+                summary["record"] = str(recorder.close(summary))
+            except Exception as close_exc:  # e.g. the same full disk: the first error counts
+                exc.add_note(f"the recording could not be closed: {close_exc}")
+        if raise_errors or not isinstance(exc, Exception) or controller is None:
+            raise
+        return summary
     finally:
         close_bus(bus, log)
     if recorder is not None:
@@ -217,10 +234,18 @@ def run(args: argparse.Namespace) -> int:
         record=record,
         metadata={"policy": str(args.policy), "start": start},
         start=start,
+        raise_errors=bool(getattr(args, "debug", False)),
     )
-    if "error" in summary:
+    if "error" in summary and "state" not in summary:  # the bus could not be opened
         print(f"error: {summary['error']}", file=sys.stderr)
         return int(summary["exit_code"])
+    if "error" in summary:  # the run stopped on an unexpected error
+        stop = "was sent" if summary["stop_sent"] else "could NOT be sent"
+        print(
+            f"error: the run stopped on an unexpected error, {summary['error']}; the stop "
+            f"command {stop} (give --debug for the traceback)",
+            file=sys.stderr,
+        )
     print(json.dumps(summary), flush=True)
     return int(summary["exit_code"])
 
@@ -231,7 +256,8 @@ def add_parser(sub: Any) -> None:
         help="run the controller against a node",
         description="Run the 20 Hz controller: Sync, read the node's frame, Kalman filter, "
         "policy, command. Records the CAN traffic, a rerun recording and summary.json. "
-        "Exit codes: 0 done, 2 bad input, 3 fault (stop command sent), 4 no bus, "
+        "Exit codes: 0 done, 2 bad input, 3 fault (stop command sent; also an unexpected "
+        "error during the run, reported in one error line), 4 no bus, "
         "5 fault with the bus lost (stop command not sent), 130 SIGINT, 143 SIGTERM.",
     )
     p.add_argument("--task", required=True, choices=("cartpole", "p3at"))

@@ -155,6 +155,18 @@ def test_flips_change_exactly_that_many_bits(ends, bits):
         assert diff.bit_count() == bits
 
 
+def test_flip_every_flips_every_nth_frame_after_skip(ends):
+    e = ends(a_to_b=FaultSettings(flip_every=3, skip=4), seed=1)
+    send_all(e.left, frames(20))
+    got = collect(e.right, 20)
+    changed = [i for i, (o, m) in enumerate(zip(frames(20), got, strict=True)) if o.data != m.data]
+    assert changed == [6, 9, 12, 15, 18]  # frames 7, 10, ... : every 3rd after the 4 skipped
+    assert e.proxy.counters["a_to_b"]["flipped"] == 5
+    assert parse_settings("flip_every=3").flip_every == 3
+    with pytest.raises(ValueError, match="flip_every"):
+        FaultSettings(flip_every=-1)
+
+
 def test_the_crc_catches_every_1_and_2_bit_error_and_most_3_bit_ones():
     """CRC-8/SAE-J1850 over the 8-byte frame: Hamming distance 3, so all 1- and 2-bit
     errors are caught; by linearity the missed 3-bit patterns are the same for every frame."""

@@ -142,6 +142,40 @@ def test_watchdog_zeroes_the_actuator_and_reports_a_fault(cartpole: Harness):
     assert cartpole.node.state is NodeState.READY
 
 
+def test_realtime_watchdog_trips_three_periods_after_the_last_command():
+    """The wall-clock watchdog (the one docs/safety.md relies on when the controller or its
+    adapter disappears): enabled commands every period, then silence. FAULT and a zero
+    actuator 3 periods (150 ms) after the last command, not before, within a stated tolerance
+    of one period (the node checks every 10 ms; a loaded host delays its thread); then a
+    FAULT heartbeat with the watchdog bit."""
+    h = Harness("cartpole", mode="realtime", seed=0, noise=False)
+    try:
+        h.sim_control(command=3, state_2=0.0, state_3=0.0)  # upright, at rest
+        for _ in range(10):
+            h.sync(timeout=0.2)
+            h.command({"force": 2.0})
+            last = time.monotonic()
+            time.sleep(0.05)
+        assert h.node.state is NodeState.ACTIVE and h.node.adapter.command == (2.0,)
+        tripped = None
+        while time.monotonic() - last < 1.0:
+            if h.node.state is NodeState.FAULT:
+                tripped = time.monotonic() - last
+                break
+            time.sleep(0.001)
+        period = h.node.period
+        assert tripped is not None, "no FAULT within 1 s of silence"
+        assert 3 * period - 0.005 <= tripped <= 4 * period, f"tripped after {tripped:.3f} s"
+        assert h.node.adapter.command == (0.0,)
+        assert h.node.stats.watchdog_trips == 1
+        for _ in h.frames(0.3):  # read what queued, then 3 heartbeat periods more
+            pass
+        hb = h.heartbeats[-1]
+        assert hb["state"] == NodeState.FAULT and hb["faults"] & FaultBits.WATCHDOG
+    finally:
+        h.close()
+
+
 def test_bad_crc_and_stale_sync_commands_are_ignored_and_counted(cartpole: Harness):
     cartpole.sync()
     cartpole.command({"force": 2.0})

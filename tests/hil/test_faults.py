@@ -210,6 +210,7 @@ class Rig:
         n = next(_channels)
         node_ch = f"faults-node-{n}"
         ctl_ch = f"faults-ctl-{n}" if proxy else node_ch
+        self.channel = ctl_ch  # the controller's channel, for more clients on its side
         self.node = (
             NodeFirmware(
                 can.Bus(interface="virtual", channel=node_ch),

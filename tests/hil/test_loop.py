@@ -266,6 +266,9 @@ class FlakyBus(can.BusABC):
     [
         (lambda n: n in (41, 100, 101), False),  # isolated failures: counted, run goes on
         (lambda n: n > 60, True),  # the bus is gone: FAULT on the 3rd failure in a row
+        # Syncs go out (odd calls) and answers come back, but every command (even calls)
+        # fails: no cycle is missing, so only the command-send limit stops the loop.
+        (lambda n: n > 60 and n % 2 == 0, "cannot send the command (3 cycles in a row)"),
     ],
 )
 def test_send_failures_are_counted_and_only_a_run_of_them_faults(fails, faulted):
@@ -281,7 +284,13 @@ def test_send_failures_are_counted_and_only_a_run_of_them_faults(fails, faulted)
         t.join(5)
         bus.shutdown()
         node.bus.shutdown()
-    if faulted:
+    if isinstance(faulted, str):
+        assert s["state"] == "fault" and s["fault_reason"].startswith(faulted), s
+        assert s["stale_cycles"] == 0 and s["cycles"] == 33  # the 31st, 32nd, 33rd commands
+        # The stop command is a command too, and fails: exit 5, as with a lost bus.
+        assert s["stop_sent"] is False and s["exit_code"] == ExitCode.LINK_LOST
+        assert s["send_errors"] == 4
+    elif faulted:
         assert s["state"] == "fault" and "3 times in a row" in s["fault_reason"]
         assert s["send_errors"] >= 3 and s["cycles"] < 40
     else:

@@ -119,7 +119,7 @@ def test_every_one_and_two_bit_error_is_caught_and_three_bit_errors_mostly() -> 
 @FAST
 @given(
     st.one_of(st.sampled_from(CONTRACT_IDS), st.integers(0, 0x7FF)),
-    st.binary(min_size=0, max_size=8),
+    st.binary(min_size=0, max_size=64),  # up to CAN FD's 64 bytes
     st.booleans(),
 )
 def test_decode_of_any_frame_gives_values_or_protocol_error(
@@ -149,13 +149,29 @@ def test_decode_of_any_8_byte_payload_of_a_contract_id_never_raises_else(
         assert CODEC.name_of(frame_id) == "SimControl", "only a multiplexed message may fail"
 
 
+# Payload lengths up to CAN FD's 64 bytes, and frames whose first 8 bytes carry a good crc
+# followed by more bytes (a receiver that checks only the first 8 would take them).
+def _with_good_crc(data: bytes) -> bytes:
+    head = bytearray(data[:8])
+    head[7] = crc8_sae_j1850(bytes(head[:7]))
+    return bytes(head) + data[8:]
+
+
+payloads = st.one_of(
+    st.binary(min_size=0, max_size=64),
+    st.binary(min_size=8, max_size=64).map(_with_good_crc),
+)
+
+
 @FAST
-@given(st.sampled_from(E2E_MESSAGES), st.binary(min_size=0, max_size=8), st.integers(0, 255))
-def test_the_receiver_classifies_any_payload(name: str, data: bytes, sync: int) -> None:
-    """Arbitrary bytes under an E2E id: a status, never an exception; OK only with a good
-    crc and the expected sync counter."""
+@given(st.sampled_from(E2E_MESSAGES), payloads, st.integers(0, 255), st.booleans())
+def test_the_receiver_classifies_any_payload(name: str, data: bytes, sync: int, fd: bool) -> None:
+    """Arbitrary bytes under an E2E id, classic or CAN FD: a status, never an exception; OK
+    only for 8 bytes with a good crc and the expected sync counter."""
     rx = E2EReceiver(CODEC, name)
-    msg = can.Message(arbitration_id=CODEC.frame_id(name), data=data, is_extended_id=False)
+    msg = can.Message(
+        arbitration_id=CODEC.frame_id(name), data=data, is_extended_id=False, is_fd=fd
+    )
     status, values = rx.check(msg, expected_sync=sync)
     if status is E2EStatus.OK:
         assert len(data) == 8 and crc8_sae_j1850(data[:7]) == data[7]
