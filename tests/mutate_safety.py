@@ -1,0 +1,120 @@
+"""Break each safety rule of docs/safety.md in turn and show which tests then fail.
+
+    python tests/mutate_safety.py            # the suites that hold the safety tests
+    python tests/mutate_safety.py --all      # tests/hil, tests/firmware_sim, test_bad_input
+    python tests/mutate_safety.py 3-crc-sync-rule-removed
+
+Each breakage is a text substitution in one source file, undone when its run ends (also on
+Ctrl-C). A breakage that no longer matches the source stops the script: the rule moved, and
+this list must follow it. Exit code 1 when some breakage made no test fail.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+_IN = " " * 12  # the indent of the finally block of Controller.run
+STOP_IN_FINALLY = f"{_IN}self._stopping = True\n{_IN}self.stop_sent = self.send_stop()\n"
+LOOP_EXCEPT = "        except Exception as exc:\n            # An error no rule foresaw"
+PYTEST = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "not slow"]
+
+# name: (file, [(text, replacement), ...])
+BREAKAGES: dict[str, tuple[str, list[tuple[str, str]]]] = {
+    "1-stop-out-of-finally": (
+        "hil/loop.py",
+        [
+            (STOP_IN_FINALLY, ""),
+            (
+                LOOP_EXCEPT,
+                STOP_IN_FINALLY + LOOP_EXCEPT,
+            ),
+        ],
+    ),
+    "2-realtime-watchdog-10x-slower": (
+        "firmware_sim/node.py",
+        [
+            (
+                "now - self._last_cmd_time > (\n            WATCHDOG_PERIODS * self.period",
+                "now - self._last_cmd_time > (\n            10 * WATCHDOG_PERIODS * self.period",
+            )
+        ],
+    ),
+    "3-crc-sync-rule-removed": (
+        "hil/loop.py",
+        [("if sum(self._errors) > self.config.max_e2e_errors:", "if False:")],
+    ),
+    "4-receiver-accepts-long-frames": (
+        "hil/protocol/codec.py",
+        [
+            (
+                "        if len(data) != 8:\n            return self._count(E2EStatus.WRONG_",
+                "        if len(data) < 8:\n            return self._count(E2EStatus.WRONG_",
+            )
+        ],
+    ),
+    "5-send-limit-removed": (
+        "hil/loop.py",
+        [("if self._send_fail_run > self.config.max_missing:", "if False:")],
+    ),
+    "6-command-send-limit-removed": (
+        "hil/loop.py",
+        [("elif self._command_fail_run > self.config.max_missing:", "elif False:")],
+    ),
+}
+
+SAFETY_TESTS = [
+    "tests/hil/test_safety_rules.py",
+    "tests/firmware_sim/test_node.py",
+    "tests/hil/test_loop.py",
+    "tests/hil/test_properties.py",
+    "tests/hil/test_faults.py",
+]
+ALL_TESTS = ["tests/hil", "tests/firmware_sim", "tests/test_bad_input.py"]
+
+
+def main(argv: list[str]) -> int:
+    tests = ALL_TESTS if "--all" in argv else SAFETY_TESTS
+    chosen = [a for a in argv if not a.startswith("--")] or list(BREAKAGES)
+    unknown = [c for c in chosen if c not in BREAKAGES]
+    if unknown:
+        print(f"error: no breakage {unknown}; there are {', '.join(BREAKAGES)}", file=sys.stderr)
+        return 2
+    uncaught = []
+    for name in chosen:
+        path, subs = BREAKAGES[name]
+        file = ROOT / path
+        original = file.read_text()
+        text = original
+        for old, new in subs:
+            if text.count(old) != 1:
+                print(f"error: {name}: the text to break is not (once) in {path}", file=sys.stderr)
+                return 2
+            text = text.replace(old, new)
+        file.write_text(text)
+        try:
+            run = subprocess.run(
+                [*PYTEST, *tests],
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+            )
+        finally:
+            file.write_text(original)
+        lines = run.stdout.strip().splitlines()
+        failed = sorted({ln.split(" - ")[0] for ln in lines if ln.startswith(("FAILED", "ERROR"))})
+        print(f"== {name} ({path}): {lines[-1] if lines else run.returncode}")
+        for ln in failed:
+            print(f"   {ln}")
+        if not failed:
+            uncaught.append(name)
+    if uncaught:
+        print(f"no test failed for: {', '.join(uncaught)}")
+    return 1 if uncaught else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
