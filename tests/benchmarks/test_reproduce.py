@@ -149,17 +149,19 @@ def test_sections_option_runs_one_section_and_keeps_the_others(
 
     import benchmarks._report as report
     import benchmarks.reproduce as rep
+    import benchmarks.reproduce.cli as cli
+    import benchmarks.reproduce.rig as rig_module
 
     results, docs = tmp_path / "results", tmp_path / "docs"
     results.mkdir()
     monkeypatch.setattr(report, "RESULTS_DIR", results)
     monkeypatch.setattr(report, "RESULTS_MD", docs / "RESULTS.md")
-    monkeypatch.setattr(rep, "ROOT", tmp_path)
+    monkeypatch.setattr(cli, "ROOT", tmp_path)
     # Small sizes for speed; the code path is the full one.
-    monkeypatch.setattr(rep, "RIG_EPISODES", 40)  # about 260 samples
-    monkeypatch.setattr(rep, "RIG_CAP", 100)
+    monkeypatch.setattr(rig_module, "RIG_EPISODES", 40)  # about 260 samples
+    monkeypatch.setattr(rig_module, "RIG_CAP", 100)
     small = {"n_subset": 60, "n_neighbors": 10, "n_features": 10}
-    monkeypatch.setattr(rep, "RIG_SETTINGS", (("small (K=60)", small),))
+    monkeypatch.setattr(rig_module, "RIG_SETTINGS", (("small (K=60)", small),))
     earlier = {"summary": {"crpi-kmeans K=50": {"median": [1, 2]}}, "p3at": {"summary": {}}}
     (results / "reproduce.json").write_text(json.dumps(earlier))
     assert rep.main(["--sections", "rig", "--rig-runs", "1", "--jobs", "1"]) == 0
@@ -169,7 +171,7 @@ def test_sections_option_runs_one_section_and_keeps_the_others(
     assert saved["summary"] == earlier["summary"] and saved["p3at"] == earlier["p3at"]
     rig = saved["rig"]
     assert set(rig["summary"]) == {
-        f"{m}, {s}" for m in rep.RIG_METHODS for s, _ in rep.RIG_SETTINGS
+        f"{m}, {s}" for m in rig_module.RIG_METHODS for s, _ in rig_module.RIG_SETTINGS
     }
     for s in rig["summary"].values():
         assert s["runs"] == 1 and 0 <= s["median_steps"] <= 100
