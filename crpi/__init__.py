@@ -25,9 +25,10 @@ from crpi.policy import Policy, load_policy
 from crpi.samples import Samples
 from crpi.scaling import StateScaler
 from crpi.subsampling import SUBSAMPLERS, make_subsampler
-from crpi.train import DEFAULTS, METHODS, train
+from crpi.train import CRPI, DEFAULTS, METHODS, TrainInfo, train
 
 __all__ = [
+    "CRPI",
     "DEFAULTS",
     "METHODS",
     "SUBSAMPLERS",
@@ -45,6 +46,7 @@ __all__ = [
     "Samples",
     "SingularExtensionWarning",
     "StateScaler",
+    "TrainInfo",
     "__version__",
     "fuzzy_cmeans",
     "laplacian",
