@@ -21,10 +21,15 @@ from dataclasses import asdict
 from types import FrameType
 from typing import Any
 
+from crpi.command import add_debug, run_command
+from firmware_sim.plants import PLANTS as _PLANT_SPECS
+from hil.protocol.transport import add_bus_options
+from hil.tasks import get_task
+
+#: Plant name -> one line of description (``firmware-sim plants``).
 PLANTS = {
-    "cartpole": "the paper's cart-pole rig: a cart on a track carrying a pole (CAN node 1)",
-    "p3at": "the Pioneer 3-AT skid-steer robot with wheel odometry (CAN node 2)",
-    "lspi-pendulum": "the inverted pendulum of LSPI (Lagoudakis & Parr 2003), pure simulation",
+    name: f"{spec.description} (CAN node {get_task(name).node_id})"
+    for name, spec in _PLANT_SPECS.items()
 }
 
 
@@ -34,7 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Emulator of the device firmware and its plants, speaking the crpi-hil "
         "CAN contract.",
     )
-    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    add_debug(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     plants = sub.add_parser(
@@ -47,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
         'every parameter: {"plant", "variant", "plant_params"}.',
     )
     plants.add_argument(
-        "--plant", choices=("cartpole", "p3at"), help="the plant whose parameters to list"
+        "--plant", choices=tuple(_PLANT_SPECS), help="the plant whose parameters to list"
     )
     plants_what = plants.add_mutually_exclusive_group()
     plants_what.add_argument(
@@ -70,20 +75,12 @@ def build_parser() -> argparse.ArgumentParser:
         "to the channel printed in the ready line. With --interface/--channel it joins any "
         "python-can bus (virtual, socketcan, udp_multicast, ...).",
     )
-    serve.add_argument("--plant", required=True, choices=("cartpole", "p3at"))
+    serve.add_argument("--plant", required=True, choices=tuple(_PLANT_SPECS))
     how = serve.add_mutually_exclusive_group()
     how.add_argument(
         "--slcan-pty", action="store_true", help="emulate an SLCAN adapter on a new pty (default)"
     )
-    how.add_argument("--interface", help="a python-can interface name, e.g. virtual, socketcan")
-    serve.add_argument("--channel", help="the python-can channel, with --interface")
-    serve.add_argument(
-        "--allow-network",
-        action="store_true",
-        help="allow an --interface that carries CAN frames over IP (udp_multicast, "
-        "socketcand) although this machine has a network besides loopback; CAN has no "
-        "authentication, so any host there could then talk to the node (docs/safety.md)",
-    )
+    add_bus_options(serve, interface_group=how)
     serve.add_argument(
         "--mode",
         choices=("lockstep", "realtime"),
@@ -264,25 +261,18 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        if args.command == "plants":
-            return _plants(args)
-        if args.command == "proxy":
-            from firmware_sim.faults import run_proxy
+def _dispatch(args: argparse.Namespace) -> int:
+    if args.command == "plants":
+        return _plants(args)
+    if args.command == "proxy":
+        from firmware_sim.faults import run_proxy
 
-            return run_proxy(args)
-        return _serve(args)
-    except Exception as exc:
-        if args.debug:
-            raise
-        text = " ".join(str(exc).split()) or type(exc).__name__
-        if not isinstance(exc, ValueError | OSError):
-            text = f"{type(exc).__name__}: {text} (give --debug for the traceback)"
-        print(f"error: {text}", file=sys.stderr)
-        return 2
+        return run_proxy(args)
+    return _serve(args)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_command(build_parser(), argv, _dispatch)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -103,7 +103,7 @@ class CartPoleEnv(_TaskEnv):
         variant: int | None = None,
     ) -> None:
         self._noise, self._friction = noise, friction
-        self.params = _resolve_params("cartpole", params, variant)
+        self.params = _resolve_params(CARTPOLE.name, params, variant)
         # Bounds the states can reach before the episode ends: the track, and rates well
         # beyond anything the force limit allows within pi/15 of upright.
         super().__init__(CARTPOLE, np.array([0.5, 20.0, np.pi, 100.0]))
@@ -130,7 +130,7 @@ class P3atEnv(_TaskEnv):
         self, *, noise: bool = True, params: Any = None, variant: int | None = None
     ) -> None:
         self._noise = noise
-        self.params = _resolve_params("p3at", params, variant)
+        self.params = _resolve_params(P3AT.name, params, variant)
         super().__init__(P3AT, np.array([1e3, np.pi]))  # y (m), theta in [-pi, pi]
 
     def _make_plant(self, rng: np.random.Generator) -> Any:

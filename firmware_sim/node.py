@@ -31,13 +31,13 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import can
 import numpy as np
 
+from firmware_sim.plants import get_plant
 from hil.protocol import (
-    NODE_IDS,
     Codec,
     E2EReceiver,
     E2ESender,
@@ -48,25 +48,11 @@ from hil.protocol import (
 )
 from hil.tasks import get_task
 
-if TYPE_CHECKING:
-    from firmware_sim.plants.cartpole import CartPoleParams
-    from firmware_sim.plants.p3at import P3atParams
-
 Mode = Literal["lockstep", "realtime"]
 
 WATCHDOG_PERIODS = 3
 MAX_FRAMES_PER_TICK = 64  # frames taken off the queue before each tick (serve)
 HEARTBEAT_PERIOD = 0.1
-
-
-_X_RES = 0.01  # P3atOdometry.x: 14 bits of 1 cm
-_TH_RES = 2 * math.pi / 4096  # P3atOdometry.theta: 12 bits over one turn
-
-
-def _wrap_counts(value: float, resolution: float, bits: int) -> int:
-    """``value`` in counts of ``resolution``, wrapped into a signed field of ``bits``."""
-    half = 1 << (bits - 1)
-    return (round(value / resolution) + half) % (2 * half) - half
 
 
 @dataclass
@@ -81,79 +67,6 @@ class Injection:
     @property
     def active(self) -> bool:
         return self.drop > 0 or self.corrupt > 0 or self.delay > 0 or self.silent
-
-
-class _PlantAdapter:
-    """What the firmware needs of a plant: apply a command, advance, sample, reset.
-
-    ``params`` (the plant's parameter dataclass, or None for its defaults) is used for every
-    plant the adapter makes, including the rebuild after a reseed."""
-
-    def __init__(
-        self,
-        kind: str,
-        rng: np.random.Generator,
-        *,
-        noise: bool = True,
-        params: CartPoleParams | P3atParams | None = None,
-    ) -> None:
-        self.kind = kind
-        self.rng = rng
-        self.noise = noise
-        self.params = params
-        self.plant: Any = None
-        self.command: tuple[float, ...] = (0.0,) if kind == "cartpole" else (0.0, 0.0)
-        self.make()
-
-    def make(self) -> None:
-        params: Any = self.params  # the plant checks its type
-        if self.kind == "cartpole":
-            from firmware_sim.plants.cartpole import CartPole
-
-            self.plant = CartPole(params, rng=self.rng, noise=self.noise)
-        else:
-            from firmware_sim.plants.p3at import P3at
-
-            self.plant = P3at(params, rng=self.rng, noise=self.noise)
-
-    def zero(self) -> None:
-        self.command = (0.0,) if self.kind == "cartpole" else (0.0, 0.0)
-
-    def apply(self, signals: dict[str, Any]) -> None:
-        if not signals.get("enable"):
-            self.zero()
-        elif self.kind == "cartpole":
-            self.command = (float(signals["force"]),)
-        else:
-            self.command = (float(signals["v"]), float(signals["omega"]))
-
-    def advance(self, dt: float) -> None:
-        if dt <= 0:
-            return
-        self.plant.step(*self.command, dt)
-
-    def sample(self) -> dict[str, float]:
-        if self.kind == "cartpole":
-            x, theta = self.plant.measure()
-            return {"pole_angle": float(theta), "cart_position": float(x)}
-        ox, oy, oth = (float(v) for v in self.plant.odometry)
-        # Quantise to the frame's resolution and wrap x and theta into their fields, so that
-        # every pose is representable; y, which cannot wrap meaningfully, is clipped.
-        return {
-            "x": _wrap_counts(ox, _X_RES, 14) * _X_RES,
-            "y": min(max(oy, -8.192), 8.191),
-            "theta": _wrap_counts(oth, _TH_RES, 12) * _TH_RES,
-        }
-
-    def reset(self, state: np.ndarray) -> None:
-        self.zero()
-        self.plant.reset(state)
-
-    @property
-    def fault_bits(self) -> int:
-        if self.kind == "cartpole" and getattr(self.plant, "at_track_end", False):
-            return int(FaultBits.TRACK_END)
-        return 0
 
 
 @dataclass
@@ -185,13 +98,13 @@ class NodeFirmware:
     ----------
     bus : can.BusABC
         Any python-can bus: the SLCAN pty bus, ``virtual``, ``socketcan``, ...
-    plant : "cartpole" or "p3at"
+    plant : the name of a plant of ``firmware_sim.plants.PLANTS`` (the task it serves)
     mode : "lockstep" or "realtime"
     seed : int, optional
         Seeds the plant noise and the exploration starts.
     noise : bool
         Plant noise on (default) or off.
-    params : CartPoleParams or P3atParams, optional
+    params : the plant's parameter dataclass, optional
         The plant's constants (for instance ``CartPoleParams.variant(3)``); its defaults when
         omitted. Every plant the node builds uses them, also after a SimControl reseed.
         ``self.params`` is the constants in use.
@@ -205,23 +118,22 @@ class NodeFirmware:
         mode: Mode = "lockstep",
         seed: int | None = None,
         noise: bool = True,
-        period: float = 0.05,
-        params: CartPoleParams | P3atParams | None = None,
+        period: float | None = None,
+        params: Any = None,
     ) -> None:
-        if plant not in NODE_IDS:
-            raise ValueError(f"unknown plant {plant!r}; choose one of {', '.join(NODE_IDS)}")
+        spec = get_plant(plant)
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
         self.bus = bus
         self.kind = plant
         self.mode: Mode = mode
-        self.period = float(period)
-        self.node_id = NODE_IDS[plant]
         self.task = get_task(plant)
+        self.period = float(self.task.period if period is None else period)
+        self.node_id = self.task.node_id
         self.codec = Codec()
         self.rng = np.random.default_rng(seed)
-        self.adapter = _PlantAdapter(plant, self.rng, noise=noise, params=params)
-        self.params: CartPoleParams | P3atParams = self.adapter.plant.params
+        self.adapter = spec.node_plant(self.rng, noise=noise, params=params)
+        self.params: Any = self.adapter.plant.params
         self.sender = E2ESender(self.codec, self.task.measurement_message)
         self.cmd_rx = E2EReceiver(self.codec, self.task.command_message)
         self.state = NodeState.BOOT
@@ -423,7 +335,7 @@ class NodeFirmware:
                 v["state_2"],
                 v["state_3"],
             ]
-            n = 4 if self.kind == "cartpole" else 3
+            n = len(self.task.plant_state_names)
             self._reset(np.asarray(st[:n], dtype=np.float64))
         elif cmd == 4:
             self.rng = np.random.default_rng(int(v["seed"]))

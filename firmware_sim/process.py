@@ -85,12 +85,16 @@ class ServeProcess:
         bus_load: float | None = None,
         variant: int | None = None,
         plant_params: Mapping[str, object] | None = None,
+        noise: bool = True,
         **kw: Any,
     ) -> ServeProcess:
         """The usual case: one node behind an emulated SLCAN adapter on a pty; ``bus_load``
         adds that many frames/s of unrelated traffic (``--bus-load``); ``variant`` and
-        ``plant_params`` choose the plant (``--variant``, ``--plant-param``)."""
+        ``plant_params`` choose the plant (``--variant``, ``--plant-param``); ``noise=False``
+        is ``--no-noise``."""
         args = ["--plant", plant, "--slcan-pty", "--mode", mode, "--seed", str(seed)]
+        if not noise:
+            args.append("--no-noise")
         if bus_load is not None:
             args += ["--bus-load", f"{bus_load:g}"]
         return cls(args, variant=variant, plant_params=plant_params, **kw)

@@ -1,6 +1,6 @@
 """The ``hil`` command: ``demo`` (the main job), ``run`` (one controller run), ``collect``
-(exploration episodes), ``learn`` (learning on the rig) and ``replay`` (a CAN log as a rerun
-recording)."""
+(exploration episodes), ``learn`` (learning on the rig), ``train`` / ``extract`` (learning from
+recorded CAN logs) and ``replay`` (a CAN log as a rerun recording)."""
 
 from __future__ import annotations
 
@@ -10,16 +10,13 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from crpi.command import add_debug, run_command
+from crpi.command import error_line as _error_line
+
 #: The largest magnitude of a number on the command line (seconds, periods): far beyond any
 #: run, and small enough that nanosecond deadlines stay exact integers.
 MAX_NUMBER = 1e9
 MAX_PERIOD = 10.0
-
-_ALLOW_NETWORK_HELP = (
-    "allow an interface that carries CAN frames over IP (udp_multicast, socketcand) although "
-    "this machine has a network besides loopback; CAN has no authentication, so any host "
-    "there could then command the rig (docs/safety.md)"
-)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="hil",
         description="Hardware-in-the-loop controller with policies learned by CRPI.",
     )
-    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    add_debug(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     demo = sub.add_parser(
@@ -42,8 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="exit codes: 0 both runs met their goal, 1 a run did not (the summary says "
         "which), 2 bad arguments, 130/143 stopped by SIGINT/SIGTERM (the stop command was "
         "sent)\n\n"
-        "--pendulum (or the older --episodes/--runs) instead compares CRPI with RPI on the "
-        "LSPI inverted pendulum in pure simulation.",
+        "--pendulum instead runs the LSPI inverted pendulum over CAN from scratch: explore "
+        "on a fresh emulator, train CRPI from the CAN log, run 3000 cycles. --runs (or "
+        "--episodes alone) compares CRPI with RPI on that pendulum in pure simulation.",
     )
     demo.add_argument(
         "--lockstep",
@@ -57,27 +55,42 @@ def build_parser() -> argparse.ArgumentParser:
         "recorded beside the runs) instead of loading the shipped ones",
     )
     demo.add_argument("--out", type=Path, help="the folder for both recordings [logs/<time>-demo]")
-    demo.add_argument(
-        "--cartpole-seconds", type=float, default=20.0, help="cart-pole run length [20]"
-    )
-    demo.add_argument(
-        "--p3at-seconds",
-        type=float,
-        default=60.0,
-        help="P3-AT run limit; it ends 3 s after reaching the path [60]",
-    )
+    from hil.tasks import TASKS
+
+    for t in TASKS.values():  # --cartpole-seconds, --p3at-seconds: one per demo task
+        if t.demo_seconds is not None:
+            until = f"; it ends {t.demo_after_goal:g} s after its goal" if t.demo_after_goal else ""
+            demo.add_argument(
+                f"--{t.name}-seconds",
+                type=float,
+                default=t.demo_seconds,
+                help=f"{t.name} run length{until} [{t.demo_seconds:g}]",
+            )
     demo.add_argument("--seed", type=int, default=0, help="emulator (and training) seed [0]")
     demo.add_argument("--json", action="store_true", help="print the result as one JSON line")
     demo.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    for t in TASKS.values():  # --pendulum: collect, train from the CAN logs, run
+        if t.demo_from_logs_episodes is not None:
+            demo.add_argument(
+                f"--{t.name}",
+                dest=f"demo_{t.name}",
+                action="store_true",
+                help=f"instead: the {t.name} over CAN from scratch: hil collect "
+                f"{t.demo_from_logs_episodes} random episodes (--episodes) from a fresh emulator, "
+                f"hil train --from-logs, then a {t.demo_cycles}-cycle hil run, all recorded",
+            )
     demo.add_argument(
-        "--pendulum",
-        action="store_true",
-        help="instead: CRPI against RPI on the simulated LSPI inverted pendulum",
+        "--episodes",
+        type=int,
+        help="with --pendulum: the episodes to collect [100]; with --runs (or alone): random "
+        "training episodes per run of the pure-simulation comparison [100]",
     )
     demo.add_argument(
-        "--episodes", type=int, help="--pendulum: random training episodes per run [100]"
+        "--runs",
+        type=int,
+        help="instead: CRPI against RPI on the LSPI inverted pendulum in pure simulation, "
+        "this many independent learning runs [5]",
     )
-    demo.add_argument("--runs", type=int, help="--pendulum: independent learning runs [5]")
     from hil.collect import add_parser as add_collect
     from hil.run import add_parser
 
@@ -89,10 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     from hil.learn import add_parser as add_learn
 
     add_learn(sub)
-    for name in ("run", "collect", "learn"):
-        sub.choices[name].add_argument(
-            "--allow-network", action="store_true", help=_ALLOW_NETWORK_HELP
-        )
+    from hil.train import add_parsers as add_train
+
+    add_train(sub)
     return parser
 
 
@@ -121,50 +133,50 @@ def check_arguments(args: argparse.Namespace) -> None:
 
 
 def error_line(exc: BaseException) -> str:
-    """The one line ``error: ...`` for an exception; its type too when it is not one of the
-    expected kinds (bad values, files, the bus)."""
+    """The one line ``error: ...`` for an exception (``crpi.command.error_line``; the bus's
+    errors are expected kinds too)."""
     import can
 
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    if isinstance(exc, MemoryError):
-        text = f"out of memory ({text}); the input asks for more than this machine has"
-    elif not isinstance(exc, ValueError | OSError | can.CanError):
-        text = f"{type(exc).__name__}: {text} (give --debug for the traceback)"
-    return f"error: {text}"
+    return _error_line(exc, (can.CanError,))
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    check_arguments(args)
+    if args.command == "run":
+        from hil.run import run
+
+        return run(args)
+    if args.command == "collect":
+        from hil.collect import collect
+
+        return collect(args)
+    if args.command == "learn":
+        from hil.learn import learn_command
+
+        return learn_command(args)
+    if args.command == "replay":
+        from hil.replay import main_replay
+
+        return main_replay(args)
+    if args.command == "train":
+        from hil.train import train_from_logs
+
+        return train_from_logs(args)
+    if args.command == "extract":
+        from hil.train import extract_command
+
+        return extract_command(args)
+    from hil.demo import main_demo
+
+    return main_demo(args)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        check_arguments(args)
-        if args.command == "run":
-            from hil.run import run
+    import can
 
-            return run(args)
-        if args.command == "collect":
-            from hil.collect import collect
+    from crpi.errors import CRPIError
 
-            return collect(args)
-        if args.command == "learn":
-            from hil.learn import learn_command
-
-            return learn_command(args)
-        if args.command == "replay":
-            from hil.replay import main_replay
-
-            return main_replay(args)
-        from hil.demo import main_demo
-
-        return main_demo(args)
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
-    except Exception as exc:
-        if args.debug:
-            raise
-        print(error_line(exc), file=sys.stderr)
-        return 2
+    return run_command(build_parser(), argv, _dispatch, known=(can.CanError, CRPIError))
 
 
 if __name__ == "__main__":  # pragma: no cover

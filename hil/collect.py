@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 
 from hil.loop import Controller, LoopConfig
-from hil.tasks import Task, get_task
+from hil.protocol.transport import add_bus_options
+from hil.tasks import TASKS, Task, get_task
 
 
 class RandomPolicy:
@@ -92,11 +93,9 @@ class Episodes:
                 "start position, then press Enter"
             )
         else:
-            from hil.protocol import NODE_IDS
-
             controller.send_frame(
                 controller.codec.encode(
-                    "SimControl", {"command": 0, "target_node": NODE_IDS[self.task.name]}
+                    "SimControl", {"command": 0, "target_node": self.task.node_id}
                 )
             )
         return True
@@ -153,10 +152,9 @@ def add_parser(sub: Any) -> None:
         "task's exploration distribution through SimControl; --manual-reset is for a real "
         "rig. Train from the recording with crpi train --from-logs FOLDER.",
     )
-    p.add_argument("--task", required=True, choices=("cartpole", "p3at"))
+    p.add_argument("--task", required=True, choices=tuple(TASKS))
     p.add_argument("--episodes", required=True, type=int, help="how many episodes")
-    p.add_argument("--interface", help="python-can interface (default: python-can's config)")
-    p.add_argument("--channel", help="python-can channel, e.g. the pty firmware-sim printed")
+    add_bus_options(p)
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--record", help="the run folder [logs/<time>-<task>-explore/]")
     p.add_argument("--seed", type=int, help="seed of the random actions")

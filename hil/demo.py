@@ -20,7 +20,6 @@ before the CAN loop existed.
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 import warnings
@@ -30,11 +29,14 @@ from typing import Any
 
 import numpy as np
 
-# What each demo run does: (task, seconds of control, what "done" means).
-CARTPOLE_SECONDS = 20.0
-P3AT_SECONDS = 60.0  # the upper bound; the run ends AFTER_GOAL s after reaching the path
-AFTER_GOAL = 3.0
 INTERRUPTED = (130, 143)  # hil.loop.ExitCode.INTERRUPTED, TERMINATED
+
+
+def demo_tasks() -> list[Any]:
+    """The tasks of the demo, in order: those with a ``demo_seconds`` (``hil.tasks``)."""
+    from hil.tasks import TASKS
+
+    return [t for t in TASKS.values() if t.demo_seconds is not None]
 
 
 def demo_folder(root: str | Path = "logs") -> Path:
@@ -111,7 +113,7 @@ def run_task(
         period=task.period,
         mode=mode,
         cycles=round(seconds / task.period),
-        after_goal=AFTER_GOAL if task_name == "p3at" else None,
+        after_goal=task.demo_after_goal,
     )
     with ServeProcess.slcan(task_name, mode=mode, seed=seed) as node:
         log(f"hil demo: {task_name}: firmware-sim serve on {node.channel} ({mode})")
@@ -136,30 +138,98 @@ def run_demo(
     train: bool = False,
     out: Path | None = None,
     seed: int = 0,
-    cartpole_seconds: float = CARTPOLE_SECONDS,
-    p3at_seconds: float = P3AT_SECONDS,
+    seconds: dict[str, float] | None = None,
     log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Both demo runs; returns ``{"folder", "runs": {task: summary}}``."""
+    """One run per demo task (:func:`demo_tasks`), ``seconds[task]`` long (default the
+    task's ``demo_seconds``); returns ``{"folder", "mode", "runs": {task: summary}}``."""
     say = log or (lambda text: print(text, file=sys.stderr, flush=True))
     folder = Path(out) if out is not None else demo_folder()
     runs: dict[str, Any] = {}
-    for task_name, seconds in (("cartpole", cartpole_seconds), ("p3at", p3at_seconds)):
-        policy = demo_policy(
-            task_name, train=train, seed=seed, log=say, folder=folder / f"{task_name}-learn"
-        )
-        runs[task_name] = run_task(
-            task_name,
+    for task in demo_tasks():
+        name = task.name
+        policy = demo_policy(name, train=train, seed=seed, log=say, folder=folder / f"{name}-learn")
+        runs[name] = run_task(
+            name,
             policy,
-            folder / task_name,
+            folder / name,
             lockstep=lockstep,
-            seconds=seconds,
+            seconds=(seconds or {}).get(name, task.demo_seconds),
             seed=seed,
             log=say,
         )
-        if runs[task_name].get("exit_code") in INTERRUPTED:
+        if runs[name].get("exit_code") in INTERRUPTED:
             break  # Ctrl-C or SIGTERM: the stop command went out; do not start the next run
     return {"folder": str(folder), "mode": "lockstep" if lockstep else "realtime", "runs": runs}
+
+
+def run_from_logs_demo(
+    task_name: str,
+    *,
+    episodes: int,
+    lockstep: bool = False,
+    out: Path | None = None,
+    seed: int = 0,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """The whole offline path over CAN, for one task: ``hil collect`` ``episodes``
+    random-policy episodes from a fresh emulator (lockstep), ``hil train --from-logs`` on
+    their CAN log, then one recorded ``hil run`` of the task's ``demo_cycles`` against
+    another fresh emulator. Every step is its own process over the SLCAN pty."""
+    import os
+    import subprocess
+
+    import crpi
+    from firmware_sim.process import ServeProcess
+    from hil.tasks import get_task
+
+    task = get_task(task_name)
+    say = log or (lambda text: print(text, file=sys.stderr, flush=True))
+    folder = Path(out) if out is not None else demo_folder()
+    folder.mkdir(parents=True, exist_ok=True)
+    explore, policy_file = folder / f"{task.name}-explore", folder / f"{task.name}.npz"
+    hil = [sys.executable, "-m", "hil.cli"]
+    env = {**os.environ}
+    t0 = time.perf_counter()
+    with ServeProcess.slcan(task.name, mode="lockstep", seed=seed) as node:
+        say(f"hil demo: {task.name}: collecting {episodes} episodes on {node.channel}")
+        proc = subprocess.run(
+            [*hil, "collect", "--task", task.name, "--episodes", str(episodes),
+             "--interface", "slcan", "--channel", node.channel, "--mode", "lockstep",
+             "--seed", str(seed), "--record", str(explore), "--quiet"],
+            capture_output=True, text=True, env=env, timeout=3600,
+        )  # fmt: skip
+    if proc.returncode != 0:
+        raise RuntimeError(f"hil collect failed ({proc.returncode}): {_last_line(proc.stderr)}")
+    proc = subprocess.run(
+        [*hil, "train", "--from-logs", str(explore), "--out", str(policy_file),
+         "--seed", str(seed)],
+        capture_output=True, text=True, env=env, timeout=3600,
+    )  # fmt: skip
+    if proc.returncode != 0:
+        raise RuntimeError(f"hil train failed ({proc.returncode}): {_last_line(proc.stderr)}")
+    trained = json.loads(proc.stdout.strip().splitlines()[-1])
+    say(
+        f"hil demo: {task.name}: trained {trained['method']} on {trained['samples']} samples "
+        f"from the CAN log ({time.perf_counter() - t0:.1f} s so far)"
+    )
+    summary = run_task(
+        task.name,
+        crpi.load_policy(policy_file),
+        folder / task.name,
+        lockstep=lockstep,
+        seconds=task.demo_cycles * task.period,
+        seed=seed + 1,
+        log=say,
+    )
+    summary["trained"] = trained
+    return {"folder": str(folder), "mode": "lockstep" if lockstep else "realtime",
+            "runs": {task.name: summary}}  # fmt: skip
+
+
+def _last_line(text: str) -> str:
+    lines = text.strip().splitlines()
+    return lines[-1] if lines else "no output"
 
 
 def _ms(block: dict[str, Any], key: str) -> str:
@@ -169,30 +239,14 @@ def _ms(block: dict[str, Any], key: str) -> str:
 
 def format_summary(res: dict[str, Any]) -> str:
     """A few lines a person reads: what happened and where the recordings are."""
-    from hil.tasks import CARTPOLE
+    from hil.tasks import get_task
 
     lines = [f"hil demo ({res['mode']}), recordings in {res['folder']}/"]
     for task_name, s in res["runs"].items():
-        if "error" in s:
+        if "error" in s and "state" not in s:
             lines.append(f"  {task_name}: could not run: {s['error']}")
             continue
-        o = s.get("outcome", {})
-        period = s["period"]
-        if task_name == "cartpole":
-            limit = math.degrees(CARTPOLE.angle_limit)
-            what = (
-                f"balanced {o.get('cycles_balanced', 0)} of {s['active_cycles']} cycles "
-                f"({o.get('cycles_balanced', 0) * period:.1f} s inside |theta| <= {limit:.0f} deg, "
-                f"|x| <= {CARTPOLE.position_limit} m)"
-            )
-        elif "cycles_to_path" in o:
-            what = (
-                f"reached the path y = 1 m from (0, 0, 0) after {o['time_to_path_s']:.2f} s "
-                f"({o['cycles_to_path']} cycles)"
-            )
-        else:
-            what = f"did not reach the path in {s['active_cycles'] * period:.1f} s"
-        lines.append(f"  {task_name:8s} {what}")
+        lines.append(f"  {task_name:8s} {get_task(task_name).summary_line(s)}")
         state = s["state"] if s.get("fault_reason") is None else f"FAULT: {s['fault_reason']}"
         lines.append(
             f"           {s['cycles']} cycles, ended {state}; overruns {s['overruns']}, "
@@ -208,14 +262,12 @@ def format_summary(res: dict[str, Any]) -> str:
 
 
 def demo_ok(res: dict[str, Any]) -> bool:
-    """Both runs ended as asked: the cart-pole stayed up, the P3-AT reached the path."""
-    cp, p3 = res["runs"].get("cartpole", {}), res["runs"].get("p3at", {})
-    return (
-        cp.get("exit_code") == 0
-        and cp.get("outcome", {}).get("cycles_balanced") == cp.get("active_cycles")
-        and p3.get("exit_code") == 0
-        and "cycles_to_path" in p3.get("outcome", {})
-    )
+    """Every run did its task's job (``Task.goal_met``): the cart-pole stayed up, the P3-AT
+    reached the path, ..."""
+    from hil.tasks import get_task
+
+    runs = res["runs"]
+    return bool(runs) and all(get_task(name).goal_met(s) for name, s in runs.items())
 
 
 # ---------------------------------------------------------------------- the pendulum mode
@@ -282,7 +334,11 @@ def format_pendulum_summary(res: dict[str, Any]) -> str:
 
 
 def main_demo(args: Any) -> int:
-    if args.pendulum or args.episodes is not None or args.runs is not None:
+    from hil.tasks import TASKS
+
+    from_logs = [t for t in TASKS.values() if getattr(args, f"demo_{t.name}", False)]
+    if args.runs is not None or (args.episodes is not None and not from_logs):
+        # The older form: CRPI against RPI on the LSPI pendulum in pure simulation.
         episodes = 100 if args.episodes is None else args.episodes
         runs = 5 if args.runs is None else args.runs
         if episodes < 1 or runs < 1:
@@ -292,18 +348,25 @@ def main_demo(args: Any) -> int:
         )
         print(json.dumps(res) if args.json else format_pendulum_summary(res), flush=True)
         return 0
-    if args.cartpole_seconds <= 0 or args.p3at_seconds <= 0:
-        raise ValueError("--cartpole-seconds and --p3at-seconds must be > 0")
     log = (lambda text: None) if args.quiet else None
-    res = run_demo(
-        lockstep=args.lockstep,
-        train=args.train,
-        out=args.out,
-        seed=args.seed,
-        cartpole_seconds=args.cartpole_seconds,
-        p3at_seconds=args.p3at_seconds,
-        log=log,
-    )
+    if from_logs:
+        task = from_logs[0]
+        episodes = task.demo_from_logs_episodes if args.episodes is None else args.episodes
+        if episodes < 1:
+            raise ValueError("--episodes must be at least 1")
+        res = run_from_logs_demo(
+            task.name, episodes=episodes, lockstep=args.lockstep, out=args.out,
+            seed=args.seed, log=log,
+        )  # fmt: skip
+    else:
+        seconds = {t.name: getattr(args, f"{t.name}_seconds") for t in demo_tasks()}
+        bad = [f"--{n}-seconds" for n, v in seconds.items() if not v > 0]
+        if bad:
+            raise ValueError(f"{' and '.join(bad)} must be > 0")
+        res = run_demo(
+            lockstep=args.lockstep, train=args.train, out=args.out, seed=args.seed,
+            seconds=seconds, log=log,
+        )  # fmt: skip
     res["ok"] = demo_ok(res)
     print(json.dumps(res) if args.json else format_summary(res), flush=True)
     for summary in res["runs"].values():

@@ -44,6 +44,9 @@ from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 from scipy.linalg import expm
 
+from hil.protocol import counts_per_turn, signal_scale
+from hil.tasks import CARTPOLE, P3AT, PENDULUM
+
 __all__ = [
     "CartPoleEstimator",
     "CartPoleModel",
@@ -51,6 +54,7 @@ __all__ = [
     "EstimatorStale",
     "P3atEstimator",
     "P3atModel",
+    "PendulumEstimator",
     "make_estimator",
     "wrap_angle",
 ]
@@ -140,9 +144,10 @@ class Estimator:
         self.period = period
         self.max_predict_only = max_predict_only
         self.predict_only_count = 0
-        self.kf = KalmanFilter(dim_x=len(self.filter_state_names), dim_z=2)
+        dim_z = len(self.measurement_names)
+        self.kf = KalmanFilter(dim_x=len(self.filter_state_names), dim_z=dim_z)
         self._command = self._rest_command()
-        self._z = np.zeros((2, 1))  # measurement buffer, reused every cycle
+        self._z = np.zeros((dim_z, 1))  # measurement buffer, reused every cycle
 
     # -- the public interface -------------------------------------------------------------
 
@@ -265,13 +270,13 @@ class Estimator:
             out.append(v)
         return out
 
-    def _read_measurement(self, measurement: Mapping[str, float]) -> tuple[float, float]:
-        a, b = self._read("measurement", measurement, self.measurement_names)
+    def _read_measurement(self, measurement: Mapping[str, float]) -> tuple[float, ...]:
+        z = tuple(self._read("measurement", measurement, self.measurement_names))
         # Signals the filter does not use are still checked: a NaN anywhere in the frame
         # means the frame is corrupt.
         extra = tuple(n for n in self.other_measurement_names if n in measurement)
         self._read("measurement", measurement, extra)
-        return a, b
+        return z
 
     def _read_command(self, command: Mapping[str, float]) -> tuple[float, ...]:
         values = self._read("command", command, self.command_names)
@@ -294,13 +299,13 @@ class Estimator:
     def _saturate(self, command: tuple[float, ...]) -> tuple[float, ...]:
         return command
 
-    def _initialise(self, z: tuple[float, float] | None) -> None:
+    def _initialise(self, z: tuple[float, ...] | None) -> None:
         raise NotImplementedError
 
     def _predict(self, command: tuple[float, ...]) -> None:
         raise NotImplementedError
 
-    def _update(self, z: tuple[float, float]) -> None:
+    def _update(self, z: tuple[float, ...]) -> None:
         raise NotImplementedError
 
     def _output(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -315,7 +320,7 @@ class Estimator:
         kf.x_post = kf.x.copy()
         kf.P_post = kf.P.copy()
 
-    def _update_angle(self, z: tuple[float, float], angle_row: int) -> None:
+    def _update_angle(self, z: tuple[float, ...], angle_row: int) -> None:
         """The Kalman update with the angle measurement z[1] unwrapped relative to the
         prediction, so that an encoder's wrap at +-pi is not an innovation of 2 pi."""
         kf = self.kf
@@ -367,8 +372,10 @@ class CartPoleModel:
     cart_friction: float = 4.3  # N/(m/s)
     pivot_friction: float = 0.0024  # N m/(rad/s)
     max_force: float = 10.0  # N, the amplifier's saturation
-    cart_m_per_count: float = 56 * (0.01 / 6.01) / 4096  # m/count, the frame's cart quantum
-    pole_counts_per_rev: int = 4096  # the frame's pole quantum is 2 pi / 4096 rad
+    # The encoders' quanta are the CartPoleEncoders frame's, read from the DBC (56-tooth
+    # pinion on a 6.01 teeth/cm rack, 4096 counts a turn: 22.75 um; 4096 counts a turn).
+    cart_m_per_count: float = signal_scale("CartPoleEncoders", "cart_position")  # m/count
+    pole_counts_per_rev: int = counts_per_turn("CartPoleEncoders", "pole_angle")
     force_noise_std: float = 0.1  # N, actuation noise, held over each period
     model_accel_std: tuple[float, float] = (0.05, 0.3)  # m/s^2, rad/s^2: linearisation margin
     quantum_margin: float = 2.0  # R = quantum_margin * q^2 / 12
@@ -476,7 +483,7 @@ class CartPoleEstimator(Estimator):
         The most consecutive cycles without a measurement before :class:`EstimatorStale`.
     """
 
-    task_name = "cartpole"
+    task_name = CARTPOLE.name
     state_names = ("x", "x_dot", "theta", "theta_dot")
     filter_state_names = state_names
     policy_state_names = state_names
@@ -520,7 +527,7 @@ class CartPoleEstimator(Estimator):
         limit = self.model.max_force
         return (min(max(command[0], -limit), limit),)
 
-    def _initialise(self, z: tuple[float, float] | None) -> None:
+    def _initialise(self, z: tuple[float, ...] | None) -> None:
         sv = self.model.start_velocity_std
         if z is None:
             # Nothing known: zeros, with the position spread of the track (+-0.5 m) and of
@@ -535,7 +542,7 @@ class CartPoleEstimator(Estimator):
         # x = F x + G u, P = F P F' + Q: filterpy's predict with the commanded force.
         self.kf.predict(u=self._u)
 
-    def _update(self, z: tuple[float, float]) -> None:
+    def _update(self, z: tuple[float, ...]) -> None:
         self._update_angle(z, angle_row=2)
 
     def policy_state(self) -> NDArray[np.float64]:
@@ -564,8 +571,8 @@ class P3atModel:
     wheel_max_speed: float = 1.2  # m/s, each wheel's set-point saturation
     wheel_time_constant: float = 0.1  # s, tau of each wheel's speed loop
     wheel_speed_noise_std: float = 0.01  # m/s, actuation noise per wheel, held per period
-    y_quantum: float = 0.001  # m, P3atOdometry.y
-    theta_quantum: float = TWO_PI / 4096  # rad, P3atOdometry.theta
+    y_quantum: float = signal_scale("P3atOdometry", "y")  # m, from the DBC
+    theta_quantum: float = TWO_PI / counts_per_turn("P3atOdometry", "theta")  # rad, the DBC's
     quantum_margin: float = 2.0  # R = quantum_margin * q^2 / 12
     noise_margin: float = 1.0  # Q = noise_margin * G Sigma_u G^T
     start_y_std: float = 10.0  # m, P0 after a reset without a measurement
@@ -628,7 +635,7 @@ class P3atEstimator(Estimator):
         The most consecutive cycles without a measurement before :class:`EstimatorStale`.
     """
 
-    task_name = "p3at"
+    task_name = P3AT.name
     state_names = ("y", "y_dot", "theta", "theta_dot")
     filter_state_names = ("y", "speed", "theta", "theta_dot")
     policy_state_names = ("y", "theta")
@@ -696,7 +703,7 @@ class P3atEstimator(Estimator):
         right = min(max(v + half, -lim), lim)
         return 0.5 * (left + right), (right - left) / md.effective_track
 
-    def _initialise(self, z: tuple[float, float] | None) -> None:
+    def _initialise(self, z: tuple[float, ...] | None) -> None:
         md = self.model
         if z is None:
             self._set_filter_start(
@@ -772,7 +779,7 @@ class P3atEstimator(Estimator):
         self.kf.x[2, 0] = th
         also[2, 0] = th
 
-    def _update(self, z: tuple[float, float]) -> None:
+    def _update(self, z: tuple[float, ...]) -> None:
         self._update_angle(z, angle_row=2)
         self._wrap_theta(self.kf.x_post)
 
@@ -794,23 +801,116 @@ class P3atEstimator(Estimator):
 
 # ---------------------------------------------------------------------------------------------
 
-_ESTIMATORS: dict[str, type[Estimator]] = {
-    CartPoleEstimator.task_name: CartPoleEstimator,
-    P3atEstimator.task_name: P3atEstimator,
-}
+
+# ---------------------------------------------------------------------------------------------
+# Pendulum: extended Kalman filter on the LSPI pendulum's own equations.
+# ---------------------------------------------------------------------------------------------
 
 
-def make_estimator(task_name: str, period: float = 0.05) -> Estimator:
-    """The estimator of the task called ``task_name`` (``cartpole`` or ``p3at``) with its
-    defaults; the P3-AT's assumed forward speed is the task's ``v``."""
-    if task_name == P3atEstimator.task_name:
-        from hil.tasks import P3AT
+class PendulumEstimator(Estimator):
+    """(theta, theta_dot) of the LSPI pendulum from its angle encoder and the force command.
 
-        return P3atEstimator(period, v=P3AT.v)
-    cls = _ESTIMATORS.get(task_name)
-    if cls is None:
-        raise ValueError(f"unknown task {task_name!r}; choose one of {', '.join(_ESTIMATORS)}")
-    return cls(period)
+    An extended Kalman filter: the prediction integrates the pendulum's equation with the
+    commanded force over one period (RK4, the plant's constants: Lagoudakis & Parr's), its
+    Jacobians F = d x'/d x and G = d x'/d u come from central differences. The force noise,
+    uniform in +-``force_noise`` N and held over a period, gives Q = (force_noise^2 / 3) G G^T
+    plus a small margin; R is the encoder's quantum (from the DBC) as for the other tasks."""
+
+    task_name = PENDULUM.name
+    state_names = ("theta", "theta_dot")
+    filter_state_names = state_names
+    policy_state_names = state_names
+    measurement_names = ("pole_angle",)
+    command_names = ("force",)
+
+    def __init__(
+        self,
+        period: float = 0.1,
+        *,
+        force_noise: float = 10.0,
+        accel_margin: float = 0.2,
+        quantum_margin: float = 2.0,
+        max_predict_only: int = 3,
+    ) -> None:
+        super().__init__(period, max_predict_only=max_predict_only)
+        # The plant's constants (Lagoudakis & Parr): g, pole and cart mass, half length.
+        self.g, self.m, self.M, self.l = 9.8, 2.0, 8.0, 0.5
+        self.force_noise = float(force_noise)
+        self.accel_margin = float(accel_margin)
+        q = TWO_PI / counts_per_turn(PENDULUM.measurement_message, "pole_angle")
+        self.kf.H = np.array([[1.0, 0.0]])
+        self.kf.R = np.array([[quantum_margin * q * q / 12.0]])
+        self._q_model = Q_discrete_white_noise(2, dt=self.period, var=self.accel_margin**2)
+        self.reset()
+
+    def _accel(self, th: float, om: float, u: float) -> float:
+        a = 1.0 / (self.m + self.M)
+        num = self.g * math.sin(th) - a * self.m * self.l * om * om * math.sin(2 * th) / 2
+        num -= a * math.cos(th) * u
+        return num / (4 * self.l / 3 - a * self.m * self.l * math.cos(th) ** 2)
+
+    def _flow(self, th: float, om: float, u: float) -> tuple[float, float]:
+        n = max(1, math.ceil(self.period / 0.01 - 1e-9))
+        h = self.period / n
+        f = self._accel
+        for _ in range(n):
+            k1t, k1o = om, f(th, om, u)
+            k2t, k2o = om + h / 2 * k1o, f(th + h / 2 * k1t, om + h / 2 * k1o, u)
+            k3t, k3o = om + h / 2 * k2o, f(th + h / 2 * k2t, om + h / 2 * k2o, u)
+            k4t, k4o = om + h * k3o, f(th + h * k3t, om + h * k3o, u)
+            th += h / 6 * (k1t + 2 * k2t + 2 * k3t + k4t)
+            om += h / 6 * (k1o + 2 * k2o + 2 * k3o + k4o)
+        return th, om
+
+    def _rest_command(self) -> tuple[float, ...]:
+        return (0.0,)
+
+    def _initialise(self, z: tuple[float, ...] | None) -> None:
+        if z is None:
+            self._set_filter_start([0.0, 0.0], [math.pi, 2.0])
+        else:
+            r = math.sqrt(float(self.kf.R[0, 0]))
+            self._set_filter_start([z[0], 0.0], [r, 2.0])
+
+    def _predict(self, command: tuple[float, ...]) -> None:
+        kf = self.kf
+        th, om, u = float(kf.x[0, 0]), float(kf.x[1, 0]), float(command[0])
+        x1 = np.array(self._flow(th, om, u))
+        eps = 1e-6
+        F = np.empty((2, 2))
+        for j, (dth, dom) in enumerate(((eps, 0.0), (0.0, eps))):
+            plus = np.array(self._flow(th + dth, om + dom, u))
+            minus = np.array(self._flow(th - dth, om - dom, u))
+            F[:, j] = (plus - minus) / (2 * eps)
+        du = 1e-3
+        G = (np.array(self._flow(th, om, u + du)) - np.array(self._flow(th, om, u - du))) / (2 * du)
+        Q = (self.force_noise**2 / 3.0) * np.outer(G, G) + self._q_model
+        kf.x = x1.reshape(2, 1)
+        kf.P = F @ kf.P @ F.T + Q
+        kf.x_prior = kf.x.copy()
+        kf.P_prior = kf.P.copy()
+
+    def _update(self, z: tuple[float, ...]) -> None:
+        kf = self.kf
+        predicted = float(kf.x[0, 0])
+        self._z[0, 0] = predicted + wrap_angle(z[0] - predicted)
+        kf.update(self._z)
+
+    def policy_state(self) -> NDArray[np.float64]:
+        """(theta, theta_dot): the task sees the whole state."""
+        return self.state
+
+
+def make_estimator(task: Any, period: float = 0.05) -> Estimator:
+    """The estimator of ``task`` (a ``hil.tasks`` task or its name) with its defaults:
+    ``Task.make_estimator``."""
+    from hil.tasks import get_task
+
+    return (
+        get_task(task).make_estimator(period)
+        if isinstance(task, str)
+        else task.make_estimator(period)
+    )
 
 
 E2E_SIGNALS = frozenset({"sync_counter", "alive_counter", "crc", "enable"})

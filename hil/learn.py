@@ -40,14 +40,12 @@ from typing import Any, TextIO
 import numpy as np
 
 from hil.learning import Budget, EpisodeRequest, EpisodeResult, RecordedEpisode
+from hil.protocol.transport import add_bus_options
 from hil.tasks import TASKS, Task, get_task
 
 LEARN_JSON = "learn.json"
 BEST = "best.npz"
 FORMAT = 1
-
-DEFAULT_RESETS = {"cartpole": 50, "p3at": 100}
-DEFAULT_MINUTES = {"cartpole": 10.0, "p3at": 30.0}
 
 
 class LearnError(ValueError):
@@ -398,14 +396,10 @@ def make_learner_from(settings: dict[str, Any]) -> Any:
         from hil.learning import make_learner
 
         try:
-            if task.name == "cartpole":
-                return make_learner(
-                    task, common["method"], seed=common["seed"],
-                    eval_steps=common["goal_cycles"], **options,
-                )  # fmt: skip
-            from hil.learning.p3at import make_p3at_learner
-
-            return make_p3at_learner(common["method"], seed=common["seed"], **options)
+            return make_learner(
+                task, common["method"], seed=common["seed"],
+                goal_cycles=common["goal_cycles"], **options,
+            )  # fmt: skip
         except ValueError as exc:
             raise LearnError(str(exc)) from None
     raise LearnError(f"unknown learning strategy {strategy!r}")
@@ -608,8 +602,8 @@ def learn_command(args: argparse.Namespace) -> int:
             "method": args.method or "crpi-kmeans",
             "seed": 0 if args.seed is None else int(args.seed),
             "goal_cycles": int(args.goal_cycles or 2000),
-            "max_resets": args.max_resets or DEFAULT_RESETS[task.name],
-            "max_minutes": args.max_minutes or DEFAULT_MINUTES[task.name],
+            "max_resets": args.max_resets or task.learn_max_resets,
+            "max_minutes": args.max_minutes or task.learn_max_minutes,
             "mode": args.mode,
             "manual_reset": bool(args.manual_reset),
             "interface": args.interface,
@@ -744,8 +738,7 @@ def add_parser(sub: Any) -> None:
         description=__doc__.split("\n\n", 1)[1] if __doc__ else None,
     )
     p.add_argument("--task", required=True, choices=tuple(TASKS))
-    p.add_argument("--interface", help="python-can interface (default: python-can's config)")
-    p.add_argument("--channel", help="python-can channel, e.g. the pty firmware-sim printed")
+    add_bus_options(p)
     p.add_argument(
         "--mode",
         choices=("realtime", "lockstep"),
@@ -761,12 +754,16 @@ def add_parser(sub: Any) -> None:
     p.add_argument(
         "--max-resets",
         type=int,
-        help="budget: episodes (each one reset), evaluations included [cartpole 50, p3at 100]",
+        help="budget: episodes (each one reset), evaluations included ["
+        + ", ".join(f"{t.name} {t.learn_max_resets}" for t in TASKS.values())
+        + "]",
     )
     p.add_argument(
         "--max-minutes",
         type=float,
-        help="budget: rig time in minutes (cycles x period) [cartpole 10, p3at 30]",
+        help="budget: rig time in minutes (cycles x period) ["
+        + ", ".join(f"{t.name} {t.learn_max_minutes:g}" for t in TASKS.values())
+        + "]",
     )
     p.add_argument(
         "--goal-cycles",

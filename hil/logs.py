@@ -43,9 +43,9 @@ from typing import Any
 import can
 import numpy as np
 
-from hil.estimation import CycleFilter, make_estimator, signals_of
-from hil.protocol import NODE_IDS, Codec, E2EReceiver, E2EStatus, NodeState, ProtocolError
-from hil.tasks import Task, get_task
+from hil.estimation import CycleFilter, signals_of
+from hil.protocol import Codec, E2EReceiver, E2EStatus, NodeState, ProtocolError
+from hil.tasks import TASKS, Task, get_task
 
 __all__ = [
     "LOG_SUFFIXES",
@@ -128,8 +128,8 @@ class _Counts:
 
 def _task_of_frames(frames: Sequence[can.Message], codec: Codec) -> str | None:
     votes = {
-        name: sum(1 for m in frames if m.arbitration_id == codec.frame_id(msg))
-        for name, msg in (("cartpole", "CartPoleEncoders"), ("p3at", "P3atOdometry"))
+        name: sum(1 for m in frames if m.arbitration_id == codec.frame_id(t.measurement_message))
+        for name, t in TASKS.items()
     }
     best = max(votes, key=lambda k: votes[k])
     return best if votes[best] > 0 else None
@@ -154,8 +154,8 @@ def _task_of_folder(path: Path) -> str | None:
     if data.get("format") != "crpi-hil-run":
         return None
     task = data.get("task")
-    if task not in NODE_IDS:
-        raise LogError(f"{meta}: unknown task {task!r}; expected one of {', '.join(NODE_IDS)}")
+    if task not in TASKS:
+        raise LogError(f"{meta}: unknown task {task!r}; expected one of {', '.join(TASKS)}")
     return str(task)
 
 
@@ -214,8 +214,11 @@ def replay_frames(
     meas_id = codec.frame_id(task.measurement_message)
     cmd_id = codec.frame_id(task.command_message)
     other_ids = {
-        codec.frame_id(get_task(t).measurement_message) for t in NODE_IDS if t != task.name
-    } | {codec.frame_id(get_task(t).command_message) for t in NODE_IDS if t != task.name}
+        codec.frame_id(name)
+        for t in TASKS.values()
+        if t.name != task.name
+        for name in (t.measurement_message, t.command_message)
+    }
     rx = E2EReceiver(codec, task.measurement_message)
     cycles: list[ReplayCycle] = []
     episode = 0
@@ -287,7 +290,7 @@ def replay_frames(
                 c.undecodable += 1
                 continue
             target = int(values.get("target_node", 0))
-            if int(values["command"]) in (0, 3) and target in (0, NODE_IDS[task.name]):
+            if int(values["command"]) in (0, 3) and target in (0, task.node_id):
                 # The same reset again before any measurement since: an echo, not a
                 # second reset.
                 if bytes(msg.data) == last_reset and not measured_since_reset:
@@ -303,7 +306,7 @@ def replay_frames(
             except ProtocolError:
                 c.undecodable += 1
                 continue
-            if int(hb["node_id"]) == NODE_IDS[task.name] and int(hb["state"]) == NodeState.FAULT:
+            if int(hb["node_id"]) == task.node_id and int(hb["state"]) == NodeState.FAULT:
                 if not new_episode:
                     c.node_faults += 1
                 new_episode = True
@@ -313,7 +316,7 @@ def replay_frames(
             c.unknown_ids += 1
     c.cycles += len(cycles)
     # The filter, exactly as the loop runs it.
-    filt = CycleFilter(make_estimator(task.name, task.period))
+    filt = CycleFilter(task.make_estimator(task.period))
     zero = task.zero_command()
     last_command: dict[str, float] = dict(zero)
     for cyc in cycles:
@@ -335,33 +338,23 @@ def replay_frames(
     return cycles
 
 
-def _actions(task: Task, cyc: ReplayCycle, omega_lsb: float) -> list[int]:
+def _actions(task: Task, cyc: ReplayCycle, resolution: dict[str, float]) -> list[int]:
     """The actions that give ``cyc``'s command at its state (see the module doc)."""
     assert cyc.command is not None and cyc.policy_state is not None and cyc.state is not None
-    if task.name == "cartpole":
-        force = cyc.command["force"]
-        forces = np.asarray(task.forces)  # type: ignore[attr-defined]
-        best = int(np.argmin(np.abs(forces - force)))
-        return [best] if abs(forces[best] - force) <= 1e-3 else []
-    y, y_rate = float(cyc.policy_state[0]), float(cyc.state[1])
-    omega = cyc.command["omega"]
-    return [
-        a
-        for a in range(task.n_actions)
-        if abs(task.omega(a, y, y_rate) - omega) <= omega_lsb  # type: ignore[attr-defined]
-    ]
+    return task.actions_for(cyc.command, cyc.policy_state, cyc.state, resolution)
 
 
-def _omega_lsb(codec: Codec) -> float:
-    sig = codec.db.get_message_by_name("P3atCommand").get_signal_by_name("omega")
-    return float(sig.scale) * 1.0001
+def command_resolution(task: Task, codec: Codec | None = None) -> dict[str, float]:
+    """The quantum of each actuator signal of ``task``'s command frame, from the DBC."""
+    msg = (codec or Codec()).message(task.command_message)
+    return {s.name: float(s.scale) for s in msg.signals}
 
 
 def action_of(task: Task, cyc: ReplayCycle) -> int | None:
     """The (lowest) action that gives the cycle's enabled command, or None."""
     if not cyc.enabled or cyc.command is None or cyc.policy_state is None:
         return None
-    acts = _actions(task, cyc, _omega_lsb(Codec()) if task.name == "p3at" else 0.0)
+    acts = _actions(task, cyc, command_resolution(task))
     return acts[0] if acts else None
 
 
@@ -421,7 +414,7 @@ def extract(
     if name is None:
         raise LogError(f"no frame of any task in {', '.join(map(str, files))}")
     task = get_task(name)
-    omega_lsb = _omega_lsb(codec) if name == "p3at" else 0.0
+    resolution = command_resolution(task, codec)
     counts = _Counts()
     rows: list[tuple[Any, ...]] = []
     ambiguous = unmatched = 0
@@ -435,7 +428,7 @@ def extract(
                 continue
             if a.policy_state is None or b.policy_state is None:
                 continue
-            acts = _actions(task, a, omega_lsb)
+            acts = _actions(task, a, resolution)
             if not acts:
                 unmatched += 1
                 continue

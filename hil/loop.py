@@ -44,7 +44,6 @@ import numpy as np
 
 from hil.estimation import CycleFilter, signals_of
 from hil.protocol import (
-    NODE_IDS,
     Codec,
     E2EReceiver,
     E2ESender,
@@ -72,13 +71,6 @@ class ExitCode(enum.IntEnum):
     LINK_LOST = 5  # FAULT with the bus gone (e.g. the adapter's pty): the stop command failed
     INTERRUPTED = 130  # SIGINT; the stop command was sent
     TERMINATED = 143  # SIGTERM; the stop command was sent
-
-
-# Safe ranges (wider than the tasks' reward regions): outside them the loop stops.
-SAFE_LIMITS: dict[str, dict[str, float]] = {
-    "cartpole": {"x": 0.45, "theta": math.pi / 4},
-    "p3at": {"y": 8.0},
-}
 
 
 class EstimatorLike(Protocol):
@@ -254,13 +246,15 @@ class Controller:
         self.meas_id = self.codec.frame_id(task.measurement_message)
         self.cmd_id = self.codec.frame_id(task.command_message)
         self.hb_id = self.codec.frame_id("Heartbeat")
+        self.node_id = task.node_id
         self.state = LoopState.INACTIVE
         self.stats = LoopStats()
         self.exit_code = ExitCode.OK
         self.stop_sent = False  # whether the final stop command went out
         self.counter = 0
         self.last_command: dict[str, float] = self._zero_command()
-        self.outcome: dict[str, Any] = {}
+        self._outcome_tracker = task.outcome(self.config.period)
+        self.outcome: dict[str, Any] = self._outcome_tracker.result
         self._stop_request: ExitCode | None = None
         self._queue: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
         self._errors: collections.deque[int] = collections.deque(maxlen=self.config.e2e_window)
@@ -270,7 +264,6 @@ class Controller:
         self._stopping = False  # sending the final stop command
         self.filter = CycleFilter(estimator)
         self._last_warn = -math.inf
-        self._balanced_run = 0
         self._t0 = 0.0
         self._last_status = 0
         self._last_pstate: np.ndarray | None = None
@@ -362,7 +355,7 @@ class Controller:
         except ProtocolError:
             self.stats.foreign_frames += 1
             return
-        if int(hb["node_id"]) != NODE_IDS[self.task.name]:
+        if int(hb["node_id"]) != self.node_id:
             self.stats.foreign_frames += 1
             return  # another node's heartbeat: not ours to act on
         self.stats.heartbeats += 1
@@ -433,8 +426,9 @@ class Controller:
                     )
                     return None
                 return values
-            if status is E2EStatus.WRONG_SYNC and last_alive is not None and len(msg.data) == 8:
-                if 0 < (last_alive - msg.data[6]) & 0xFF < 128:
+            alive = self.rx.alive_of(msg)
+            if status is E2EStatus.WRONG_SYNC and last_alive is not None and alive is not None:
+                if 0 < (last_alive - alive) & 0xFF < 128:
                     self.stats.out_of_order += 1  # older than the frame already accepted
             if status is E2EStatus.BAD_CRC:
                 self.stats.crc_errors += 1
@@ -452,23 +446,12 @@ class Controller:
     def _safe(self, state: np.ndarray) -> str | None:
         if not np.all(np.isfinite(state)):
             return f"non-finite state {state}"
-        limits = SAFE_LIMITS.get(self.task.name, {})
+        limits = self.task.safe_limits  # wider than the task's reward region
         names = getattr(self.estimator, "state_names", self.task.state_names)
         for name, limit in limits.items():
             if name in names and abs(state[list(names).index(name)]) > limit:
                 return f"{name} = {state[list(names).index(name)]:.3f} outside +-{limit}"
         return None
-
-    def _outcome(self, pstate: np.ndarray, cycle: int) -> None:
-        if self.task.name == "cartpole":
-            inside = not self.task.absorbing(pstate)
-            self._balanced_run = self._balanced_run + 1 if inside else 0
-            o = self.outcome
-            o["cycles_balanced"] = o.get("cycles_balanced", 0) + int(inside)
-            o["longest_balanced_run"] = max(o.get("longest_balanced_run", 0), self._balanced_run)
-        elif self.task.absorbing(pstate) and "time_to_path_s" not in self.outcome:
-            self.outcome["time_to_path_s"] = cycle * self.config.period
-            self.outcome["cycles_to_path"] = cycle
 
     def cycle(self, k: int, sync_ns: int, deadline_ns: int) -> None:
         sync = self.counter
@@ -507,19 +490,14 @@ class Controller:
             try:
                 pstate = np.asarray(self.estimator.policy_state(), dtype=np.float64)
                 action = int(self.policy.act(pstate))
-                cmd_state = (
-                    pstate
-                    if self.task.name == "cartpole"
-                    else np.array([pstate[0], pstate[1], float(est[1])])
-                )  # p3at: (y, theta, y_rate)
-                command = self.task.command(action, cmd_state)
+                command = self.task.command(action, self.task.command_input(pstate, est))
             except (ValueError, RuntimeError, IndexError) as exc:
                 self._fault(f"policy: {exc}")
             else:
                 self._send_command(command, True, sync)
                 self.stats.latencies_ms.append((time.monotonic_ns() - sync_ns) / 1e6)
                 self.stats.active_cycles += 1
-                self._outcome(pstate, self.stats.active_cycles)
+                self._outcome_tracker.update(pstate, self.stats.active_cycles)
                 self._last_pstate = pstate
                 self._episode_steps += 1
         if self.state is not LoopState.ACTIVE:

@@ -84,11 +84,14 @@ _CANUTILS_LINE = re.compile(
     re.IGNORECASE,
 )
 
+
 # Which measured signal shows the same quantity as a state component, for the blueprint's
 # "state vs measured" views. Names that agree pair up by themselves (P3-AT: y, theta).
-_DEFAULT_PAIRS: Final[dict[str, dict[str, str]]] = {
-    "cartpole": {"x": "cart_position", "theta": "pole_angle"},
-}
+def _task_layout(task_name: str) -> Any:
+    """The task called ``task_name`` (its ``rerun_*`` layout), None for a name no task has."""
+    from hil.tasks import TASKS
+
+    return TASKS.get(task_name)
 
 
 def _crpi_hil_version() -> str:
@@ -322,10 +325,9 @@ class RunRecorder:
         self.can_format = fmt
         self.pairs = self._resolve_pairs(pairs)
         self.path_xy = self._resolve_path_xy(path_xy)
-        if goal_y is None and self.path_xy is not None and self.task_name == "p3at":
-            from hil.tasks.p3at import P3AT
-
-            goal_y = P3AT.y_goal
+        task = _task_layout(self.task_name)
+        if goal_y is None and self.path_xy is not None and task is not None:
+            goal_y = task.rerun_goal_y
         self.goal_y = goal_y
         if fsync_interval is not None and not fsync_interval >= 0:
             raise ValueError(f"fsync_interval must be >= 0 seconds or None, got {fsync_interval}")
@@ -410,7 +412,8 @@ class RunRecorder:
 
     def _resolve_pairs(self, pairs: Mapping[str, str] | None) -> dict[str, str]:
         if pairs is None:
-            default = _DEFAULT_PAIRS.get(self.task_name, {})
+            task = _task_layout(self.task_name)
+            default = task.rerun_pairs if task is not None else {}
             out = {s: m for s, m in default.items() if m in self.measured_names}
             for s in self.state_names:
                 if s not in out and s in self.measured_names:
@@ -427,8 +430,10 @@ class RunRecorder:
 
     def _resolve_path_xy(self, path_xy: tuple[str, str] | None) -> tuple[str, str] | None:
         if path_xy is None:
-            if self.task_name == "p3at" and {"x", "y"} <= set(self.measured_names):
-                return ("x", "y")
+            task = _task_layout(self.task_name)
+            xy = None if task is None else task.rerun_path_xy
+            if xy is not None and set(xy) <= set(self.measured_names):
+                return (xy[0], xy[1])
             return None
         if len(path_xy) != 2 or not all(n in self.measured_names for n in path_xy):
             raise ValueError(
@@ -824,11 +829,13 @@ def _bench(
 
     root = Path(tempfile.mkdtemp(prefix="crpi-hil-bench-"))
     try:
+        from hil.tasks import CARTPOLE
+
         rec = RunRecorder(
             root / "run",
-            "cartpole",
-            ("x", "x_dot", "theta", "theta_dot"),
-            ("cart_position", "pole_angle"),
+            CARTPOLE.name,
+            CARTPOLE.state_names,
+            CARTPOLE.measured_signals,
             rrd_batch=rrd_batch,
             fsync_interval=fsync_interval,
         )

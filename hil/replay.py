@@ -21,12 +21,12 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from hil.tasks import TASKS
+
 
 def replay_log(path: Path, out: Path, task_name: str | None = None) -> dict[str, Any]:
-    from hil.estimation import make_estimator
     from hil.logs import action_of, load_cycles
     from hil.recording import RunRecorder
-    from hil.run import MEASURED_SIGNALS
 
     task, cycles, report = load_cycles(path, task_name)
     if out.exists():
@@ -38,8 +38,8 @@ def replay_log(path: Path, out: Path, task_name: str | None = None) -> dict[str,
         rec = RunRecorder(
             Path(tmp) / "run",
             task.name,
-            list(make_estimator(task.name).state_names),
-            MEASURED_SIGNALS[task.name],
+            list(task.make_estimator().state_names),
+            list(task.measured_signals),
             metadata={"replay_of": str(report["path"])},
             start_unix=t0,
         )
@@ -116,5 +116,5 @@ def add_parser(sub: Any) -> None:
     p.add_argument(
         "--out", help="the .rrd to write [<folder>/replay.rrd or <log>.replay.rrd beside it]"
     )
-    p.add_argument("--task", choices=("cartpole", "p3at"), help="[read from the log]")
+    p.add_argument("--task", choices=tuple(TASKS), help="[read from the log]")
     p.add_argument("--spawn", action="store_true", help="open the result in the rerun viewer")

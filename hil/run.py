@@ -17,7 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from hil.loop import Controller, ExitCode, LoopConfig, install_signal_handlers
-from hil.tasks import Task, get_task
+from hil.protocol.transport import add_bus_options
+from hil.tasks import TASKS, Task, get_task
 
 
 class RunError(ValueError):
@@ -68,7 +69,7 @@ def parse_start(text: str, task: Task) -> list[float]:
     """``--start`` values: comma-separated, one per plant state of the task, finite."""
     import math
 
-    n = 4 if task.name == "cartpole" else 3
+    n = len(task.plant_state_names)
     try:
         values = [float(v) for v in text.split(",")]
     except ValueError:
@@ -89,10 +90,14 @@ def request_realtime() -> str:
     return "running with SCHED_FIFO priority 50"
 
 
-MEASURED_SIGNALS = {
-    "cartpole": ["cart_position", "pole_angle"],
-    "p3at": ["x", "y", "theta"],
-}
+class _MeasuredSignals(dict[str, list[str]]):
+    """Task name -> its measured signals (kept for older callers; ``Task.measured_signals``)."""
+
+    def __missing__(self, name: str) -> list[str]:
+        return list(get_task(name).measured_signals)
+
+
+MEASURED_SIGNALS: dict[str, list[str]] = _MeasuredSignals()
 
 
 def execute(
@@ -120,9 +125,7 @@ def execute(
     ``stop_sent``, ``error``) is written to ``summary.json`` all the same. The error is then
     raised again, or, with ``raise_errors=False`` (the ``hil run`` command), returned as that
     summary with exit code 3 (5 when the stop command could not be sent)."""
-    from hil.estimation import make_estimator
-
-    estimator = make_estimator(task.name, config.period)
+    estimator = task.make_estimator(config.period)
     recorder = None
     if record is not None:
         from hil.recording import RunRecorder
@@ -131,7 +134,7 @@ def execute(
             record,
             task.name,
             list(estimator.state_names),
-            MEASURED_SIGNALS[task.name],
+            list(task.measured_signals),
             metadata={"mode": config.mode, "period": config.period, **(metadata or {})},
             **(recorder_options or {}),  # e.g. rrd_batch (benchmarks.soak)
         )
@@ -207,6 +210,8 @@ def run(args: argparse.Namespace) -> int:
     except CRPIError as exc:
         raise RunError(str(exc)) from None
     check_policy(policy, task)
+    if args.period is None:
+        args.period = task.period
     if args.period <= 0:
         raise RunError(f"--period must be > 0, got {args.period}")
     if args.cycles is not None and args.cycles < 1:
@@ -260,15 +265,20 @@ def add_parser(sub: Any) -> None:
         "error during the run, reported in one error line), 4 no bus, "
         "5 fault with the bus lost (stop command not sent), 130 SIGINT, 143 SIGTERM.",
     )
-    p.add_argument("--task", required=True, choices=("cartpole", "p3at"))
+    p.add_argument("--task", required=True, choices=tuple(TASKS))
     p.add_argument("--policy", required=True, type=Path, metavar="POLICY.npz")
-    p.add_argument("--interface", help="python-can interface (default: python-can's config)")
-    p.add_argument("--channel", help="python-can channel, e.g. the pty firmware-sim printed")
+    add_bus_options(p)
     p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
     limit = p.add_mutually_exclusive_group()
     limit.add_argument("--cycles", type=int, help="stop after this many cycles")
     limit.add_argument("--duration", type=float, help="stop after this many seconds")
-    p.add_argument("--period", type=float, default=0.05, help="control period in s [0.05]")
+    p.add_argument(
+        "--period",
+        type=float,
+        help="control period in s [the task's: "
+        + ", ".join(f"{t.name} {t.period:g}" for t in TASKS.values())
+        + "]",
+    )
     p.add_argument("--record", help="the run folder [logs/<time>-<task>/]")
     p.add_argument("--no-record", action="store_true", help="do not record")
     p.add_argument("--rt", action="store_true", help="ask for SCHED_FIFO scheduling")

@@ -71,7 +71,10 @@ from typing import ClassVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from firmware_sim.plants.base import NodePlant, PlantSpec
 from firmware_sim.plants.params import check_variant, log_uniform, with_overrides
+from hil.protocol import counts_per_turn, signal_scale
+from hil.tasks import CARTPOLE
 
 __all__ = ["CARTPOLE_VARIANT_SEED", "CartPole", "CartPoleParams", "wrap_angle"]
 
@@ -130,8 +133,11 @@ class CartPoleParams:
     track_limit: float = 0.5  # m, half-length of the travel: hard stops at +-track_limit
     max_force: float = 10.0  # N, saturation (motor stall force at its 6 V nominal: 10.3 N)
     substep: float = 1e-3  # s, largest RK4 substep (50 per 0.05 s control period)
-    pole_counts_per_rev: int = 4096  # pole encoder, 1024 lines in quadrature
-    cart_m_per_count: float = 56 * (0.01 / 6.01) / 4096  # m/count, = 2.2749e-5
+    # The encoders' resolutions are the CartPoleEncoders frame's, read from the DBC: the pole
+    # encoder has 1024 lines in quadrature (4096 counts a turn); the cart's 56-tooth pinion
+    # on a 6.01 teeth/cm rack turns a 4096-count encoder (2.2749e-5 m a count).
+    pole_counts_per_rev: int = counts_per_turn("CartPoleEncoders", "pole_angle")
+    cart_m_per_count: float = signal_scale("CartPoleEncoders", "cart_position")  # m/count
     force_noise_std: float = 0.1  # N, Gaussian actuation noise (1 % of max_force)
     noise_period: float = 0.05  # s, the noise is redrawn every noise_period of plant time
 
@@ -447,3 +453,30 @@ class CartPole:
             + 0.5 * self._I * thd * thd
         )
         return kinetic + self._mgl * math.cos(th)
+
+
+class CartPoleNode(NodePlant):
+    """The cart-pole behind its CAN node: the force command, the two encoders."""
+
+    command_signals = ("force",)
+
+    def build(self) -> CartPole:
+        return CartPole(self.params, rng=self.rng, noise=self.noise)
+
+    def sample(self) -> dict[str, float]:
+        x, theta = self.plant.measure()
+        return {"pole_angle": float(theta), "cart_position": float(x)}
+
+    @property
+    def fault_bits(self) -> int:
+        from hil.protocol import FaultBits
+
+        return int(FaultBits.TRACK_END) if self.plant.at_track_end else 0
+
+
+SPEC = PlantSpec(
+    name=CARTPOLE.name,
+    description="the paper's cart-pole rig: a cart on a track carrying a pole",
+    node_plant=CartPoleNode,
+    params_class=CartPoleParams,
+)

@@ -51,7 +51,10 @@ from typing import ClassVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from firmware_sim.plants.base import NodePlant, PlantSpec
 from firmware_sim.plants.params import check_variant, with_overrides
+from hil.protocol import counts_per_turn, load_database, signal_bits, signal_scale
+from hil.tasks import P3AT
 
 __all__ = ["P3AT_VARIANT_SEED", "P3at", "P3atParams"]
 
@@ -328,3 +331,48 @@ class P3at:
                 self._ticks[w] = ticks
             _arc(self._odom, d_ticks[0] * res, d_ticks[1] * res, p.effective_track)
         self._time = t_start + dt
+
+
+# The odometry frame's fields, read from the DBC: x wraps in its field, theta wraps over one
+# turn, y (which cannot wrap meaningfully) is clipped to its range.
+_ODOM = P3AT.measurement_message
+_X_RES = signal_scale(_ODOM, "x")
+_X_BITS = signal_bits(_ODOM, "x")
+_TH_COUNTS = counts_per_turn(_ODOM, "theta")
+_TH_RES = 2 * math.pi / _TH_COUNTS
+_TH_BITS = signal_bits(_ODOM, "theta")
+_Y_SIG = load_database().get_message_by_name(_ODOM).get_signal_by_name("y")
+_Y_RANGE = (float(_Y_SIG.minimum or 0.0), float(_Y_SIG.maximum or 0.0))
+
+
+def _wrap_counts(value: float, resolution: float, bits: int) -> int:
+    """``value`` in counts of ``resolution``, wrapped into a signed field of ``bits``."""
+    half = 1 << (bits - 1)
+    return (round(value / resolution) + half) % (2 * half) - half
+
+
+class P3atNode(NodePlant):
+    """The P3-AT behind its CAN node: the (v, omega) command, the firmware's odometry."""
+
+    command_signals = ("v", "omega")
+
+    def build(self) -> P3at:
+        return P3at(self.params, rng=self.rng, noise=self.noise)
+
+    def sample(self) -> dict[str, float]:
+        ox, oy, oth = (float(v) for v in self.plant.odometry)
+        # Quantise to the frame's resolution and wrap x and theta into their fields, so that
+        # every pose is representable; y is clipped.
+        return {
+            "x": _wrap_counts(ox, _X_RES, _X_BITS) * _X_RES,
+            "y": min(max(oy, _Y_RANGE[0]), _Y_RANGE[1]),
+            "theta": _wrap_counts(oth, _TH_RES, _TH_BITS) * _TH_RES,
+        }
+
+
+SPEC = PlantSpec(
+    name=P3AT.name,
+    description="the Pioneer 3-AT skid-steer robot with wheel odometry",
+    node_plant=P3atNode,
+    params_class=P3atParams,
+)

@@ -21,14 +21,9 @@ import dataclasses
 import math
 import operator
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any, SupportsIndex, TypeVar
-
-if TYPE_CHECKING:
-    from firmware_sim.plants.cartpole import CartPoleParams
-    from firmware_sim.plants.p3at import P3atParams
+from typing import Any, SupportsIndex, TypeVar
 
 __all__ = [
-    "VARIANT_PLANTS",
     "check_variant",
     "params_class",
     "params_dict",
@@ -39,23 +34,24 @@ __all__ = [
 
 P = TypeVar("P")
 
-#: The plants with a parameter dataclass and a variant family.
-VARIANT_PLANTS = ("cartpole", "p3at")
+
+def __getattr__(name: str) -> Any:
+    if name == "VARIANT_PLANTS":  # read from the registry (imported late: it imports us)
+        from firmware_sim.plants import PLANTS
+
+        return tuple(n for n, spec in PLANTS.items() if spec.params_class is not None)
+    raise AttributeError(name)
 
 
-def params_class(plant: str) -> type[CartPoleParams] | type[P3atParams]:
-    """The parameter dataclass of ``plant`` ("cartpole" or "p3at")."""
-    if plant == "cartpole":
-        from firmware_sim.plants.cartpole import CartPoleParams
+def params_class(plant: str) -> Any:
+    """The parameter dataclass of ``plant`` (a name of ``firmware_sim.plants.PLANTS``)."""
+    from firmware_sim.plants import PLANTS, get_plant
 
-        return CartPoleParams
-    if plant == "p3at":
-        from firmware_sim.plants.p3at import P3atParams
-
-        return P3atParams
-    raise ValueError(
-        f"plant {plant!r} has no parameters; choose one of {', '.join(VARIANT_PLANTS)}"
-    )
+    cls = get_plant(plant).params_class
+    if cls is None:
+        names = [n for n, spec in PLANTS.items() if spec.params_class is not None]
+        raise ValueError(f"plant {plant!r} has no parameters; choose one of {', '.join(names)}")
+    return cls
 
 
 def check_variant(n: object) -> int:
@@ -141,7 +137,7 @@ def params_dict(params: object) -> dict[str, int | float]:
 
 def plant_params(
     plant: str, variant: int = 0, overrides: Mapping[str, object] | None = None
-) -> CartPoleParams | P3atParams:
+) -> Any:
     """``plant``'s ``Params.variant(variant)`` with ``overrides`` applied (validated)."""
     base = params_class(plant).variant(variant)
     return with_overrides(base, overrides or {})

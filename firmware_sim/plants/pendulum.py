@@ -19,12 +19,24 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TypedDict
+from typing import ClassVar, TypedDict
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["EpisodeArrays", "LSPIPendulum", "balance_steps", "collect_random_episodes"]
+from firmware_sim.plants.base import NodePlant, PlantSpec
+from firmware_sim.plants.params import check_variant
+from hil.tasks import PENDULUM
+
+__all__ = [
+    "SPEC",
+    "EpisodeArrays",
+    "LSPIPendulum",
+    "Pendulum",
+    "PendulumNode",
+    "balance_steps",
+    "collect_random_episodes",
+]
 
 
 class EpisodeArrays(TypedDict):
@@ -52,6 +64,16 @@ class LSPIPendulum:
     substeps: int = 10
     fall_angle: float = np.pi / 2
     gamma: float = 0.95
+
+    #: How the variants change each field: this plant has no variant family (only 0).
+    VARIATION: ClassVar[dict[str, str]] = {}
+
+    @classmethod
+    def variant(cls, n: int) -> LSPIPendulum:
+        """Variant 0, the LSPI pendulum; there are no others."""
+        if check_variant(n) != 0:
+            raise ValueError(f"the LSPI pendulum has only variant 0, got {n}")
+        return cls()
 
     @property
     def n_actions(self) -> int:
@@ -171,3 +193,81 @@ def balance_steps(
         steps[alive[~fallen]] += 1
         s, alive = s[~fallen], alive[~fallen]
     return steps
+
+
+class Pendulum:
+    """One LSPI pendulum in continuous time, for the CAN node: ``step(force, dt)`` over any
+    ``dt`` (lockstep: one control period; realtime: the wall-clock time since the last step),
+    RK4 with sub-steps of at most ``constants.dt / constants.substeps``. The force noise
+    (uniform in +-``constants.noise``) is drawn once per call and held over it, so one
+    control period in lockstep is exactly one step of :class:`LSPIPendulum`."""
+
+    def __init__(
+        self,
+        constants: LSPIPendulum | None = None,
+        *,
+        rng: np.random.Generator | None = None,
+        noise: bool = True,
+    ) -> None:
+        self.params = constants or LSPIPendulum()
+        self.noise = bool(noise)
+        self._rng = rng if rng is not None else np.random.default_rng()
+        self._s = np.zeros(2)
+
+    @property
+    def state(self) -> NDArray[np.float64]:
+        """A copy of the true state (theta, theta_dot)."""
+        return self._s.copy()
+
+    def reset(self, state: Sequence[float] | NDArray[np.float64]) -> None:
+        s = np.asarray(state, dtype=np.float64).reshape(-1)
+        if s.shape != (2,) or not np.all(np.isfinite(s)):
+            raise ValueError(f"a pendulum state is (theta, theta_dot), finite; got {state!r}")
+        self._s = s.copy()
+
+    def step(self, force: float, dt: float) -> None:
+        p = self.params
+        u = float(force) + (self._rng.uniform(-p.noise, p.noise) if self.noise else 0.0)
+        n = max(1, int(np.ceil(dt / (p.dt / p.substeps) - 1e-9)))
+        h = dt / n
+        th, om = np.array([self._s[0]]), np.array([self._s[1]])
+        uu = np.array([u])
+        for _ in range(n):
+            k1t, k1o = om, p._accel(th, om, uu)
+            k2t, k2o = om + h / 2 * k1o, p._accel(th + h / 2 * k1t, om + h / 2 * k1o, uu)
+            k3t, k3o = om + h / 2 * k2o, p._accel(th + h / 2 * k2t, om + h / 2 * k2o, uu)
+            k4t, k4o = om + h * k3o, p._accel(th + h * k3t, om + h * k3o, uu)
+            th = th + h / 6 * (k1t + 2 * k2t + 2 * k3t + k4t)
+            om = om + h / 6 * (k1o + 2 * k2o + 2 * k3o + k4o)
+        self._s = np.array([th[0], om[0]])
+
+
+def _encoder() -> tuple[float, int]:
+    from hil.protocol import counts_per_turn
+
+    counts = counts_per_turn(PENDULUM.measurement_message, "pole_angle")
+    return 2 * np.pi / counts, counts
+
+
+class PendulumNode(NodePlant):
+    """The LSPI pendulum behind a CAN node: the force command, an angle encoder whose
+    resolution is the DBC's (the angle wrapped to [-pi, pi))."""
+
+    command_signals = ("force",)
+
+    def build(self) -> Pendulum:
+        return Pendulum(self.params, rng=self.rng, noise=self.noise)
+
+    def sample(self) -> dict[str, float]:
+        res, counts = _encoder()
+        c = round(float(self.plant.state[0]) / res)
+        c = (c + counts // 2) % counts - counts // 2
+        return {"pole_angle": c * res}
+
+
+SPEC = PlantSpec(
+    name=PENDULUM.name,
+    description="the LSPI inverted pendulum (Lagoudakis & Parr 2003): a pole on a cart",
+    node_plant=PendulumNode,
+    params_class=LSPIPendulum,
+)

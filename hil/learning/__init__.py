@@ -32,12 +32,4 @@ def make_learner(task: Any, method: str = "crpi-kmeans", *, seed: int = 0, **opt
         from hil.tasks import get_task
 
         task = get_task(task)
-    if task.name == "cartpole":
-        from hil.learning.cartpole import CartPoleLearner
-
-        return CartPoleLearner(task, seed=seed, method=method, **options)
-    if task.name == "p3at":
-        from hil.learning.p3at import make_p3at_learner
-
-        return make_p3at_learner(method, seed=seed, **options)
-    raise ValueError(f"no learner for task {task.name!r}")
+    return task.make_learner(method, seed=seed, **options)

@@ -382,7 +382,7 @@ class P3atLearner:
                 self.method,
                 seed=self.seed,
                 subsampler=self._subsampler if o.warm_start else None,
-                task="p3at",
+                task=P3AT.name,
                 gamma=o.gamma,
                 n_subset=n_subset,
                 n_neighbors=o.n_neighbors,

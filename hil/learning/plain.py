@@ -114,21 +114,11 @@ class PlainLearner:
         }
 
     def evaluate_request(self, iteration: int, policy: Any) -> EpisodeRequest:
-        if self.task.name == "cartpole":
-            return EpisodeRequest(
-                "evaluate", policy, self.goal_cycles, None, f"evaluate {iteration}"
-            )
-        return EpisodeRequest(
-            "evaluate", policy, self.eval_cap, np.zeros(3), f"evaluate {iteration}"
-        )
+        steps, start = self.task.evaluation_episode(self.goal_cycles, self.eval_cap)
+        return EpisodeRequest("evaluate", policy, steps, start, f"evaluate {iteration}")
 
     def goal_reached(self, result: EpisodeResult) -> bool:
-        if self.task.name == "cartpole":
-            return result.steps >= self.goal_cycles and not result.outcome.get("fell", False)
-        return bool(result.outcome.get("reached_path"))
+        return bool(self.task.learn_goal_reached(result.steps, result.outcome, self.goal_cycles))
 
     def score(self, result: EpisodeResult) -> float:
-        if self.task.name == "cartpole":
-            return float(result.steps)
-        s = result.outcome.get("steps_to_path")
-        return -float(s) if s is not None else -1e9
+        return float(self.task.learn_score(result.steps, result.outcome))

@@ -16,7 +16,17 @@ from pathlib import Path
 
 __all__ = ["SHIPPED", "shipped_policy_path"]
 
-SHIPPED = {"cartpole": "cartpole.npz", "p3at": "p3at.npz"}
+
+def _shipped() -> dict[str, str]:
+    """Task name -> its policy file, for every task with ``<task>.npz`` in this package."""
+    from hil.tasks import TASKS
+
+    here = resources.files(__package__)
+    return {name: f"{name}.npz" for name in TASKS if here.joinpath(f"{name}.npz").is_file()}
+
+
+#: The tasks with a shipped policy, and its file name.
+SHIPPED: dict[str, str] = _shipped()
 
 
 def shipped_policy_path(task: str) -> Path:

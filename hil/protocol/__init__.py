@@ -15,7 +15,10 @@ from hil.protocol.codec import (
     FaultBits,
     NodeState,
     ProtocolError,
+    counts_per_turn,
     load_database,
+    signal_bits,
+    signal_scale,
 )
 from hil.protocol.crc import CHECK_VALUE, crc8_sae_j1850
 
@@ -31,6 +34,9 @@ __all__ = [
     "FaultBits",
     "NodeState",
     "ProtocolError",
+    "counts_per_turn",
     "crc8_sae_j1850",
     "load_database",
+    "signal_bits",
+    "signal_scale",
 ]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import enum
 import functools
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,14 +34,13 @@ __all__ = [
     "FaultBits",
     "NodeState",
     "ProtocolError",
+    "counts_per_turn",
     "load_database",
+    "signal_bits",
+    "signal_scale",
 ]
 
 DBC_PATH = Path(__file__).with_name("crpi_hil.dbc")
-
-E2E_MESSAGES = ("CartPoleEncoders", "CartPoleCommand", "P3atOdometry", "P3atCommand")
-
-NODE_IDS = {"cartpole": 1, "p3at": 2}
 
 
 class NodeState(enum.IntEnum):
@@ -66,19 +66,18 @@ class ProtocolError(ValueError):
     """A frame or a set of signal values that does not fit the contract."""
 
 
-#: What a DBC must define to be this contract: the fixed messages and their signals
-#: (DESIGN.md section 3). ``SimControl``'s signals are the emulator's own and not fixed.
+#: What a DBC must define to be this contract: the messages every task shares and their
+#: signals (DESIGN.md section 3). ``SimControl``'s signals are the emulator's own and not
+#: fixed. A task's own measurement and command messages are the task's (``hil.tasks``): any
+#: message with the :data:`E2E_SIGNALS` is E2E-protected.
 CONTRACT: dict[str, frozenset[str]] = {
     "Sync": frozenset({"counter"}),
-    "CartPoleEncoders": frozenset(
-        {"pole_angle", "cart_position", "sync_counter", "alive_counter", "crc"}
-    ),
-    "CartPoleCommand": frozenset({"force", "enable", "sync_counter", "alive_counter", "crc"}),
-    "P3atOdometry": frozenset({"x", "y", "theta", "sync_counter", "alive_counter", "crc"}),
-    "P3atCommand": frozenset({"v", "omega", "enable", "sync_counter", "alive_counter", "crc"}),
     "Heartbeat": frozenset({"node_id", "state", "faults"}),
     "SimControl": frozenset({"command"}),
 }
+
+#: The signals of an E2E-protected message: ``crc`` is byte 7 (bits 56-63).
+E2E_SIGNALS = frozenset({"sync_counter", "alive_counter", "crc"})
 
 
 @functools.cache
@@ -117,12 +116,53 @@ def _check_contract(db: Database, where: str) -> None:
         if not signals <= have:
             lacking = ", ".join(sorted(signals - have))
             raise ProtocolError(f"{where}: message {name} lacks the signal(s) {lacking}")
+    for msg in db.messages:
+        name = msg.name
         if msg.length != 8 or msg.is_extended_frame:
             raise ProtocolError(f"{where}: message {name} must be an 8-byte standard frame")
-        if name in E2E_MESSAGES:
+        if E2E_SIGNALS <= {s.name for s in msg.signals}:
             crc = msg.get_signal_by_name("crc")
             if crc.start != 56 or crc.length != 8:
                 raise ProtocolError(f"{where}: {name}.crc must be byte 7 (bits 56-63)")
+    node_id = by_name["Heartbeat"].get_signal_by_name("node_id")
+    if not node_id.choices:
+        raise ProtocolError(
+            f"{where}: Heartbeat.node_id needs a value table (VAL_) naming each task's node"
+        )
+
+
+def e2e_messages(db: Database) -> tuple[str, ...]:
+    """The E2E-protected messages of ``db``: those with every signal of :data:`E2E_SIGNALS`."""
+    return tuple(m.name for m in db.messages if E2E_SIGNALS <= {s.name for s in m.signals})
+
+
+def node_ids(db: Database) -> dict[str, int]:
+    """Task name -> node id, from the value table of ``Heartbeat.node_id`` in ``db``."""
+    sig = db.get_message_by_name("Heartbeat").get_signal_by_name("node_id")
+    return {str(name): int(value) for value, name in (sig.choices or {}).items()}
+
+
+def signal_scale(message: str, signal: str) -> float:
+    """The quantum of ``message.signal`` in the contract's DBC (its scale: one count, in
+    physical units). The plants' encoders and the filters' measurement noise come from it."""
+    return float(load_database().get_message_by_name(message).get_signal_by_name(signal).scale)
+
+
+def counts_per_turn(message: str, signal: str) -> int:
+    """For an angle signal: its counts per revolution (2 pi over its scale, a whole number)."""
+    return round(2 * math.pi / signal_scale(message, signal))
+
+
+def signal_bits(message: str, signal: str) -> int:
+    """The length in bits of ``message.signal`` in the contract's DBC."""
+    return int(load_database().get_message_by_name(message).get_signal_by_name(signal).length)
+
+
+#: The E2E-protected messages of the contract's DBC, read from it.
+E2E_MESSAGES: tuple[str, ...] = e2e_messages(load_database())
+
+#: Task name -> node id (``Heartbeat.node_id``), read from the DBC's value table.
+NODE_IDS: dict[str, int] = node_ids(load_database())
 
 
 class Codec:
@@ -241,6 +281,15 @@ class E2EReceiver:
             raise ProtocolError(f"{self.name} carries no E2E protection")
         self.frame_id = self.codec.frame_id(self.name)
         self.counts = {s.value: 0 for s in E2EStatus}
+        alive = self.codec.message(self.name).get_signal_by_name("alive_counter")
+        if alive.start % 8 or alive.length != 8:
+            raise ProtocolError(f"{self.name}.alive_counter must be one whole byte")
+        self.alive_byte = alive.start // 8  # where the DBC puts it (Intel byte order)
+
+    def alive_of(self, frame: can.Message) -> int | None:
+        """The alive counter of an 8-byte frame of this message, without any check (None for
+        another length)."""
+        return frame.data[self.alive_byte] if len(frame.data) == 8 else None
 
     def check(
         self, frame: can.Message, expected_sync: int | None = None

@@ -22,10 +22,12 @@ import fcntl
 import socket
 import struct
 from collections.abc import Callable
+from typing import Any
 
 __all__ = [
     "NETWORK_INTERFACES",
     "TransportError",
+    "add_bus_options",
     "check_transport",
     "configured_interface",
     "non_loopback_interfaces",
@@ -104,3 +106,23 @@ def configured_interface(interface: str | None, channel: str | None) -> str | No
         return None  # opening the bus fails the same way and says so
     found = config.get("interface")
     return str(found) if found is not None else None
+
+
+ALLOW_NETWORK_HELP = (
+    "allow an interface that carries CAN frames over IP (udp_multicast, socketcand) although "
+    "this machine has a network besides loopback; CAN has no authentication, so any host "
+    "there could then put frames on this bus (docs/safety.md)"
+)
+
+
+def add_bus_options(parser: Any, *, interface_group: Any = None) -> None:
+    """The bus options every command that opens a bus takes (``hil run``, ``collect``,
+    ``learn``, ``firmware-sim serve``): ``--interface``, ``--channel`` and
+    ``--allow-network``, checked by :func:`check_transport`. ``interface_group`` puts
+    ``--interface`` into a mutually exclusive group (``serve``'s ``--slcan-pty``)."""
+    (interface_group or parser).add_argument(
+        "--interface", help="python-can interface, e.g. slcan, virtual, socketcan "
+        "[python-can's configuration]",
+    )  # fmt: skip
+    parser.add_argument("--channel", help="python-can channel, e.g. the pty firmware-sim printed")
+    parser.add_argument("--allow-network", action="store_true", help=ALLOW_NETWORK_HELP)

@@ -11,16 +11,28 @@ from __future__ import annotations
 from hil.tasks.base import Task
 from hil.tasks.cartpole import CARTPOLE, CartPoleTask
 from hil.tasks.p3at import P3AT, P3atTask
+from hil.tasks.pendulum import PENDULUM, PendulumTask
 
-TASKS: dict[str, Task] = {CARTPOLE.name: CARTPOLE, P3AT.name: P3AT}
+#: Every task, by name: the registry each ``--task`` choice and each dispatch reads.
+TASKS: dict[str, Task] = {t.name: t for t in (CARTPOLE, P3AT, PENDULUM)}
 
 
 def get_task(name: str) -> Task:
-    """The task called ``name`` (``cartpole`` or ``p3at``)."""
+    """The task called ``name`` (one of :data:`TASKS`)."""
     try:
         return TASKS[name]
     except KeyError:
         raise ValueError(f"unknown task {name!r}; choose one of {', '.join(TASKS)}") from None
 
 
-__all__ = ["CARTPOLE", "P3AT", "TASKS", "CartPoleTask", "P3atTask", "Task", "get_task"]
+__all__ = [
+    "CARTPOLE",
+    "P3AT",
+    "PENDULUM",
+    "TASKS",
+    "CartPoleTask",
+    "P3atTask",
+    "PendulumTask",
+    "Task",
+    "get_task",
+]

@@ -43,6 +43,32 @@ class Task:
     measurement_message: str
     train_settings: dict[str, Any]
     explore_episodes: int
+    # What the controller, the recorder, the log reader and the emulator used to branch on
+    # by task name (issue 13): the task is the one place that says it.
+    measured_signals: tuple[str, ...]  # the measurement message's physical signals, in order
+    plant_state_names: tuple[str, ...]  # the plant state SimControl stages (``--start``)
+    safe_limits: dict[str, float]  # |state component| beyond this is a FAULT
+    learn_max_resets: int = 50  # ``hil learn`` defaults
+    learn_max_minutes: float = 10.0
+    demo_after_goal: float | None = None  # ``hil demo``: stop this long after the goal
+    # The recorder's rerun layout: which measured signal shows which state component
+    # ("state vs measured" views; names that agree pair up by themselves), and the two
+    # measured signals that draw a path in the plane, with the goal line y = goal_y.
+    rerun_pairs: dict[str, str] = {}  # noqa: RUF012
+    rerun_path_xy: tuple[str, str] | None = None
+    rerun_goal_y: float | None = None
+
+    @property
+    def node_id(self) -> int:
+        """The task's node (``Heartbeat.node_id``), from the DBC's value table."""
+        from hil.protocol import NODE_IDS
+
+        try:
+            return NODE_IDS[self.name]
+        except KeyError:
+            raise ValueError(
+                f"the DBC names no node for task {self.name!r} (VAL_ of Heartbeat.node_id)"
+            ) from None
 
     @property
     def n_actions(self) -> int:
@@ -61,7 +87,63 @@ class Task:
         return a
 
     def command(self, action: int, state: NDArray[np.float64]) -> dict[str, float]:
-        """The command message's actuator signals (without enable and E2E fields)."""
+        """The command message's actuator signals (without enable and E2E fields) for
+        ``action`` at ``state`` (:meth:`command_input`)."""
+        raise NotImplementedError
+
+    def command_input(
+        self, policy_state: NDArray[np.float64], estimate: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """What :meth:`command` takes in the loop: the policy's state by default; a task
+        whose command needs more of the filter's estimate says so here."""
+        return policy_state
+
+    def actions_for(
+        self,
+        command: dict[str, float],
+        policy_state: NDArray[np.float64],
+        estimate: NDArray[np.float64],
+        resolution: dict[str, float],
+    ) -> list[int]:
+        """The actions whose command at this state is ``command`` (as decoded from a frame,
+        so within ``resolution``, each signal's quantum): how a CAN log is read back into
+        (state, action) samples."""
+        inp = self.command_input(policy_state, estimate)
+        out = []
+        for a in range(self.n_actions):
+            want = self.command(a, inp)
+            if all(abs(v - command[k]) <= resolution[k] * 1.0001 for k, v in want.items()):
+                out.append(a)
+        return out
+
+    def make_estimator(self, period: float | None = None) -> Any:
+        """The state estimator (``hil.estimation``) the loop filters this task's frames with."""
+        raise NotImplementedError
+
+    outcome_kind: type[Outcome]  # CyclesInside or TimeToGoal (below)
+
+    def outcome(self, period: float | None = None) -> Outcome:
+        """A fresh tracker of the run's outcome (``summary.json``'s ``outcome``)."""
+        return self.outcome_kind(self, self.period if period is None else period)
+
+    def make_learner(
+        self, method: str, *, seed: int = 0, goal_cycles: int | None = None, **options: Any
+    ) -> Any:
+        """``hil learn``'s learning strategy for this task (``hil.learning``); ``goal_cycles``
+        is ``--goal-cycles`` (a task whose goal is not a number of cycles ignores it)."""
+        raise NotImplementedError
+
+    # ``hil learn``'s episodes, the same for every learning strategy of the task.
+    def evaluation_episode(self, goal_cycles: int, cap: int) -> tuple[int, Any]:
+        """(steps, start) of an evaluation episode: ``start`` None is a person-like start."""
+        raise NotImplementedError
+
+    def learn_goal_reached(self, steps: int, outcome: dict[str, Any], goal_cycles: int) -> bool:
+        """Whether an evaluation episode reached ``hil learn``'s goal."""
+        raise NotImplementedError
+
+    def learn_score(self, steps: int, outcome: dict[str, Any]) -> float:
+        """An evaluation episode's score: the best one is kept (``best.npz``)."""
         raise NotImplementedError
 
     def zero_command(self) -> dict[str, float]:
@@ -96,6 +178,22 @@ class Task:
         in an absorbing state (``hil learn``)."""
         raise NotImplementedError
 
+    # ``hil demo``: how long the task runs in the demo (None: not in it), what its summary
+    # says in words, and whether the run did its job.
+    demo_seconds: float | None = None
+    # ``hil demo --<name>``: collect this many exploration episodes on a fresh emulator, train
+    # from their CAN logs, then run (None: no such demo).
+    demo_from_logs_episodes: int | None = None
+    demo_cycles: int = 0  # the length of that run
+
+    def summary_line(self, summary: dict[str, Any]) -> str:
+        """The run's outcome in words, from its summary."""
+        raise NotImplementedError
+
+    def goal_met(self, summary: dict[str, Any]) -> bool:
+        """Whether a run (its summary) did the task's job."""
+        raise NotImplementedError
+
     def describe(self) -> dict[str, Any]:
         return {
             "name": self.name,
@@ -104,3 +202,43 @@ class Task:
             "gamma": self.gamma,
             "period": self.period,
         }
+
+
+class Outcome:
+    """The outcome of a run, one acting cycle at a time, as ``summary.json``'s ``outcome``
+    reports it (``result``)."""
+
+    def __init__(self, task: Task, period: float) -> None:
+        self.task = task
+        self.period = period
+        self.result: dict[str, Any] = {}
+
+    def update(self, policy_state: NDArray[np.float64], cycle: int) -> None:
+        """``cycle``: the number of acting cycles so far, this one included."""
+        raise NotImplementedError
+
+
+class CyclesInside(Outcome):
+    """For a task that must stay out of its absorbing states (balancing): the acting cycles
+    outside them, ``cycles_balanced``, and the longest run of them, ``longest_balanced_run``."""
+
+    def __init__(self, task: Task, period: float) -> None:
+        super().__init__(task, period)
+        self._run = 0
+
+    def update(self, policy_state: NDArray[np.float64], cycle: int) -> None:
+        inside = not self.task.absorbing(policy_state)
+        self._run = self._run + 1 if inside else 0
+        r = self.result
+        r["cycles_balanced"] = r.get("cycles_balanced", 0) + int(inside)
+        r["longest_balanced_run"] = max(r.get("longest_balanced_run", 0), self._run)
+
+
+class TimeToGoal(Outcome):
+    """For a task whose absorbing states are its goal (reaching a path): the first acting
+    cycle in one, ``cycles_to_path``, and its time, ``time_to_path_s``."""
+
+    def update(self, policy_state: NDArray[np.float64], cycle: int) -> None:
+        if "cycles_to_path" not in self.result and self.task.absorbing(policy_state):
+            self.result["time_to_path_s"] = cycle * self.period
+            self.result["cycles_to_path"] = cycle

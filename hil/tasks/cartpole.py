@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hil.tasks.base import Task
+from hil.tasks.base import CyclesInside, Task
 
 
 class CartPoleTask(Task):
@@ -37,6 +37,13 @@ class CartPoleTask(Task):
     max_episode_steps = None
     command_message = "CartPoleCommand"
     measurement_message = "CartPoleEncoders"
+    measured_signals = ("cart_position", "pole_angle")
+    plant_state_names = ("x", "x_dot", "theta", "theta_dot")
+    safe_limits = {"x": 0.45, "theta": math.pi / 4}  # noqa: RUF012
+    outcome_kind = CyclesInside
+    learn_max_resets = 50
+    learn_max_minutes = 10.0
+    rerun_pairs = {"x": "cart_position", "theta": "pole_angle"}  # noqa: RUF012
     angle_limit = math.pi / 15
     position_limit = 0.4
     start_spread = (0.3, 0.3, 0.15, 0.3)
@@ -93,6 +100,52 @@ class CartPoleTask(Task):
         ends at the first state outside)."""
         n = int(steps)
         return {"cycles_balanced": n, "longest_balanced_run": n, "fell": bool(absorbed)}
+
+    def make_estimator(self, period: float | None = None) -> Any:
+        from hil.estimation import CartPoleEstimator
+
+        return CartPoleEstimator(self.period if period is None else period)
+
+    def make_learner(
+        self, method: str, *, seed: int = 0, goal_cycles: int | None = None, **options: Any
+    ) -> Any:
+        from hil.learning.cartpole import CartPoleLearner
+
+        if goal_cycles is not None:
+            options["eval_steps"] = goal_cycles
+        return CartPoleLearner(self, seed=seed, method=method, **options)
+
+    def evaluation_episode(self, goal_cycles: int, cap: int) -> tuple[int, Any]:
+        return goal_cycles, None
+
+    def learn_goal_reached(self, steps: int, outcome: dict[str, Any], goal_cycles: int) -> bool:
+        return steps >= goal_cycles and not outcome.get("fell", False)
+
+    def learn_score(self, steps: int, outcome: dict[str, Any]) -> float:
+        return float(steps)
+
+    demo_seconds = 20.0
+
+    @property
+    def region_text(self) -> str:
+        return (
+            f"|theta| <= {math.degrees(self.angle_limit):.0f} deg, |x| <= {self.position_limit} m"
+        )
+
+    def summary_line(self, summary: dict[str, Any]) -> str:
+        o, n = summary.get("outcome", {}), summary.get("active_cycles", 0)
+        kept = o.get("cycles_balanced", 0)
+        return (
+            f"balanced {kept} of {n} cycles ({kept * summary['period']:.1f} s inside "
+            f"{self.region_text})"
+        )
+
+    def goal_met(self, summary: dict[str, Any]) -> bool:
+        o = summary.get("outcome", {})
+        return bool(
+            summary.get("exit_code") == 0
+            and o.get("cycles_balanced") == summary.get("active_cycles")
+        )
 
     def describe(self) -> dict[str, Any]:
         return {**super().describe(), "forces": list(self.forces)}

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hil.tasks.base import Task
+from hil.tasks.base import Task, TimeToGoal
 
 OMEGA_MAX = math.radians(140.0)
 
@@ -33,8 +33,17 @@ class P3atTask(Task):
     max_episode_steps = 10
     command_message = "P3atCommand"
     measurement_message = "P3atOdometry"
+    measured_signals = ("x", "y", "theta")
+    plant_state_names = ("x", "y", "theta")
+    safe_limits = {"y": 8.0}  # noqa: RUF012
+    outcome_kind = TimeToGoal
+    learn_max_resets = 100
+    learn_max_minutes = 30.0
+    demo_after_goal = 3.0
+    rerun_path_xy = ("x", "y")
     v = 0.2
     y_goal = 1.0
+    rerun_goal_y = y_goal  # the recorder draws the path y = 1 m
     y_band = 0.005
     theta_band = math.radians(2.0)
     gains: tuple[tuple[float, float], ...] = ((27.0, 117.0), (10.8, 126.0), (9.0, 135.0))
@@ -62,6 +71,34 @@ class P3atTask(Task):
 
     def zero_command(self) -> dict[str, float]:
         return {"v": 0.0, "omega": 0.0}
+
+    def command_input(
+        self, policy_state: NDArray[np.float64], estimate: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """(y, theta, y_rate): the PD law's rate is the filter's, not the kinematic one."""
+        return np.array([policy_state[0], policy_state[1], float(estimate[1])])
+
+    def make_estimator(self, period: float | None = None) -> Any:
+        from hil.estimation import P3atEstimator
+
+        return P3atEstimator(self.period if period is None else period, v=self.v)
+
+    def make_learner(
+        self, method: str, *, seed: int = 0, goal_cycles: int | None = None, **options: Any
+    ) -> Any:
+        from hil.learning.p3at import make_p3at_learner
+
+        return make_p3at_learner(method, seed=seed, **options)
+
+    def evaluation_episode(self, goal_cycles: int, cap: int) -> tuple[int, Any]:
+        return cap, np.zeros(3)  # from the pose (0, 0, 0)
+
+    def learn_goal_reached(self, steps: int, outcome: dict[str, Any], goal_cycles: int) -> bool:
+        return bool(outcome.get("reached_path"))
+
+    def learn_score(self, steps: int, outcome: dict[str, Any]) -> float:
+        s = outcome.get("steps_to_path")
+        return -float(s) if s is not None else -1e9
 
     def absorbing(self, state: NDArray[np.float64]) -> bool:
         return bool(abs(state[0] - self.y_goal) < self.y_band and abs(state[1]) < self.theta_band)
@@ -102,6 +139,22 @@ class P3atTask(Task):
             "steps_to_path": n if absorbed else None,
             "cycles_to_path": n + 1 if absorbed else None,
         }
+
+    demo_seconds = 60.0  # the upper bound; the run ends demo_after_goal s after the path
+
+    def summary_line(self, summary: dict[str, Any]) -> str:
+        o = summary.get("outcome", {})
+        if "cycles_to_path" in o:
+            return (
+                f"reached the path y = {self.y_goal:g} m from (0, 0, 0) after "
+                f"{o['time_to_path_s']:.2f} s ({o['cycles_to_path']} cycles)"
+            )
+        return (
+            f"did not reach the path in {summary.get('active_cycles', 0) * summary['period']:.1f} s"
+        )
+
+    def goal_met(self, summary: dict[str, Any]) -> bool:
+        return summary.get("exit_code") == 0 and "cycles_to_path" in summary.get("outcome", {})
 
     def describe(self) -> dict[str, Any]:
         return {

@@ -240,7 +240,9 @@ def test_plants_lists_a_plants_parameters(cli_env):
     assert re.search(r"rotor_mass\s+0\.133127\s+nominal\s+0\.133127$", rows["rotor_mass"])
     plain = _cli("plants", env=cli_env)
     assert plain.returncode == 0 and plain.stdout.split()[0] == "cartpole"
-    assert "lspi-pendulum" in plain.stdout and "CartPoleParams" not in plain.stdout
+    listed = [ln.split()[0] for ln in plain.stdout.splitlines()]
+    assert listed == ["cartpole", "p3at", "pendulum"] and "CartPoleParams" not in plain.stdout
+    assert "(CAN node 3)" in plain.stdout
 
 
 @pytest.mark.parametrize(

@@ -519,6 +519,6 @@ def test_make_estimator_and_policy_state():
     np.testing.assert_array_equal(p3.policy_state(), [0.25, -1.0])
     assert p3.policy_state_names == P3AT.state_names
     with pytest.raises(ValueError, match="unknown task"):
-        make_estimator("pendulum")
+        make_estimator("acrobot")
     with pytest.raises(ValueError, match="period"):
         CartPoleEstimator(0.0)

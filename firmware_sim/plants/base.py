@@ -1,0 +1,84 @@
+"""What the node firmware needs of a plant, and how a plant joins the registry.
+
+A plant module (``firmware_sim/plants/<name>.py``) defines its physics, and a
+:class:`NodePlant` subclass that puts it behind the CAN node: which command signals drive
+it, what its encoders report (quantised as the DBC's measurement frame says), how it is reset,
+and its fault bits. Its :data:`PlantSpec` ``SPEC`` is what :data:`firmware_sim.plants.PLANTS`
+lists. The node (``firmware_sim.node``) and the CLI know plants only through that registry.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+__all__ = ["NodePlant", "PlantSpec"]
+
+
+class NodePlant:
+    """A plant as the node firmware drives it: apply a command, advance, sample, reset.
+
+    ``params`` (the plant's parameter dataclass, or None for its defaults) is used for every
+    plant made, including the rebuild after a reseed (:meth:`make`). Subclasses set
+    ``command_signals`` (the command frame's actuator signals, in the order the plant's
+    ``step`` takes them) and implement :meth:`build` and :meth:`sample`."""
+
+    command_signals: ClassVar[tuple[str, ...]]
+
+    def __init__(self, rng: np.random.Generator, *, noise: bool = True, params: Any = None) -> None:
+        self.rng = rng
+        self.noise = noise
+        self.params = params
+        self.plant: Any = None
+        self.command: tuple[float, ...] = self._zero()
+        self.make()
+
+    def _zero(self) -> tuple[float, ...]:
+        return (0.0,) * len(self.command_signals)
+
+    def build(self) -> Any:
+        """A new plant from ``self.params``, ``self.rng`` and ``self.noise``."""
+        raise NotImplementedError
+
+    def make(self) -> None:
+        self.plant = self.build()
+
+    def zero(self) -> None:
+        self.command = self._zero()
+
+    def apply(self, signals: dict[str, Any]) -> None:
+        """A valid command: its actuator signals while enabled, zero otherwise."""
+        if not signals.get("enable"):
+            self.zero()
+        else:
+            self.command = tuple(float(signals[n]) for n in self.command_signals)
+
+    def advance(self, dt: float) -> None:
+        if dt > 0:
+            self.plant.step(*self.command, dt)
+
+    def sample(self) -> dict[str, float]:
+        """The measurement frame's physical signals, as its encoders report them."""
+        raise NotImplementedError
+
+    def reset(self, state: np.ndarray) -> None:
+        self.zero()
+        self.plant.reset(state)
+
+    @property
+    def fault_bits(self) -> int:
+        """``Heartbeat.faults`` bits the plant raises (e.g. the cart at its track end)."""
+        return 0
+
+
+@dataclass(frozen=True)
+class PlantSpec:
+    """One entry of :data:`firmware_sim.plants.PLANTS`: the plant behind the task of the same
+    name (``hil.tasks``)."""
+
+    name: str
+    description: str  # one line for ``firmware-sim plants``
+    node_plant: type[NodePlant]
+    params_class: type | None = None  # its constants, with ``variant(n)``; None: none

@@ -1,0 +1,130 @@
+"""The inverted pendulum of LSPI (Lagoudakis & Parr, JMLR 4, 2003) as a task over CAN.
+
+State (theta, theta_dot): the pole angle from upright (rad) and its rate. Three actions, a
+force of -50, 0 or +50 N on the pendulum's cart; the plant adds uniform noise in +-10 N. Reward
+0 while |theta| <= pi/2, else -1, and that transition is absorbing (the pole has fallen).
+gamma 0.95 and a control period of 0.1 s, LSPI's. Exploration episodes start uniformly in
++-0.1 around (0, 0), as in ``firmware_sim.plants.pendulum.collect_random_episodes``.
+
+This is the third task (issue 13): it needs this module, the plant module
+``firmware_sim/plants/pendulum.py``, its two messages in the DBC, a line in each registry
+(``hil.tasks.TASKS``, ``firmware_sim.plants.PLANTS``), and its filter
+(``hil.estimation.pendulum``). Nothing else names it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hil.tasks.base import CyclesInside, Task
+
+
+class PendulumTask(Task):
+    name = "pendulum"
+    state_names = ("theta", "theta_dot")
+    gamma = 0.95
+    period = 0.1
+    max_episode_steps = None
+    command_message = "PendulumCommand"
+    measurement_message = "PendulumEncoder"
+    measured_signals = ("pole_angle",)
+    plant_state_names = ("theta", "theta_dot")
+    # A fallen pole is harmless on this plant, but a run that lets it swing past 3 pi / 4 has
+    # lost it: FAULT, as the cart-pole's range does.
+    safe_limits = {"theta": 3 * math.pi / 4}  # noqa: RUF012
+    outcome_kind = CyclesInside
+    fall_angle = math.pi / 2
+    start_spread = 0.1
+    # crpi's defaults are the paper's pendulum settings.
+    train_settings: dict[str, Any] = {}  # noqa: RUF012
+    explore_episodes = 100
+    learn_max_resets = 50
+    learn_max_minutes = 10.0
+    rerun_pairs = {"theta": "pole_angle"}  # noqa: RUF012
+
+    def __init__(self, forces: tuple[float, ...] = (-50.0, 0.0, 50.0)) -> None:
+        self.forces = tuple(float(f) for f in forces)
+        self.action_names = tuple(f"force {f:+g} N" for f in self.forces)
+
+    def command(self, action: int, state: NDArray[np.float64]) -> dict[str, float]:
+        return {"force": self.forces[self.check_action(action)]}
+
+    def zero_command(self) -> dict[str, float]:
+        return {"force": 0.0}
+
+    def absorbing(self, state: NDArray[np.float64]) -> bool:
+        return bool(abs(state[0]) > self.fall_angle)
+
+    def reward(self, state: NDArray[np.float64]) -> float:
+        return -1.0 if self.absorbing(state) else 0.0
+
+    def initial_state(self, rng: np.random.Generator) -> NDArray[np.float64]:
+        return rng.uniform(-self.start_spread, self.start_spread, size=2)
+
+    def policy_state(self, plant_state: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.asarray(plant_state, dtype=np.float64)[:2].copy()
+
+    def person_start(self, rng: np.random.Generator) -> NDArray[np.float64]:
+        """The pole within +-0.1 rad of upright, at rest."""
+        return np.array([rng.uniform(-self.start_spread, self.start_spread), 0.0])
+
+    def reset_instructions(self, start: NDArray[np.float64] | None) -> str:
+        return f"hold the pole upright (within {self.start_spread:g} rad), at rest"
+
+    def episode_outcome(self, steps: int, absorbed: bool) -> dict[str, Any]:
+        n = int(steps)
+        return {"cycles_balanced": n, "longest_balanced_run": n, "fell": bool(absorbed)}
+
+    def make_estimator(self, period: float | None = None) -> Any:
+        from hil.estimation import PendulumEstimator
+
+        return PendulumEstimator(self.period if period is None else period)
+
+    def make_learner(
+        self, method: str, *, seed: int = 0, goal_cycles: int | None = None, **options: Any
+    ) -> Any:
+        """No model-based strategy for this task: ``hil learn`` explores and retrains on the
+        rig's samples alone (``hil.learning.plain``)."""
+        from hil.learning.plain import PlainLearner
+
+        return PlainLearner(
+            self, method=method, seed=seed, goal_cycles=goal_cycles or 3000, **options
+        )
+
+    def evaluation_episode(self, goal_cycles: int, cap: int) -> tuple[int, Any]:
+        return goal_cycles, None
+
+    def learn_goal_reached(self, steps: int, outcome: dict[str, Any], goal_cycles: int) -> bool:
+        return steps >= goal_cycles and not outcome.get("fell", False)
+
+    def learn_score(self, steps: int, outcome: dict[str, Any]) -> float:
+        return float(steps)
+
+    region_text = "|theta| <= 90 deg"
+    demo_from_logs_episodes = 100  # hil demo --pendulum: collect, train from logs, run
+    demo_cycles = 3000
+
+    def summary_line(self, summary: dict[str, Any]) -> str:
+        o, n = summary.get("outcome", {}), summary.get("active_cycles", 0)
+        kept = o.get("cycles_balanced", 0)
+        return (
+            f"balanced {kept} of {n} cycles ({kept * summary['period']:.1f} s inside "
+            f"{self.region_text})"
+        )
+
+    def goal_met(self, summary: dict[str, Any]) -> bool:
+        o = summary.get("outcome", {})
+        return bool(
+            summary.get("exit_code") == 0
+            and o.get("cycles_balanced") == summary.get("active_cycles")
+        )
+
+    def describe(self) -> dict[str, Any]:
+        return {**super().describe(), "forces": list(self.forces)}
+
+
+PENDULUM = PendulumTask()

@@ -1,0 +1,113 @@
+"""``hil train --from-logs`` and ``hil extract``: learning from what the controller recorded.
+
+The CAN logs are replayed through the controller's own filter and task code (``hil.logs``),
+so the states a policy is trained on are the states the loop computes online. The learning
+itself is ``crpi`` (``crpi train``'s settings and JSON line); the library never imports this
+module, and ``crpi train --from-logs`` / ``crpi extract`` are kept as the same commands,
+which import it only when they run.
+
+A ``hil learn`` folder (one holding ``learn.json``) given alone to ``--from-logs`` is rebuilt
+with the settings it recorded (``hil.learn.rebuild``): the learner's fits are replayed from its
+episodes' logs, which gives the run's final policy exactly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from crpi.cli import (
+    EXTRACT_DESCRIPTION,
+    add_extract_options,
+    add_train_options,
+    check_out,
+    train_and_print,
+)
+from hil.tasks import get_task
+
+__all__ = ["add_parsers", "extract_command", "samples_from_logs", "train_from_logs"]
+
+
+def samples_from_logs(paths: list[Path], task: str | None, n_actions: int | None) -> Any:
+    """``crpi.Samples`` and the report from CAN logs; warnings for what the report flags."""
+    from crpi.samples import Samples
+    from hil.logs import extract
+
+    if task is not None:
+        get_task(task)  # ValueError for an unknown task
+    arrays, report = extract(paths, task)
+    for key in ("cut_files", "bad_crc", "unknown_ids", "late_answers", "sync_gaps"):
+        if report[key]:
+            print(f"warning: logs: {key} = {report[key]}", file=sys.stderr)
+    n = n_actions if n_actions is not None else get_task(report["task"]).n_actions
+    return Samples(**arrays, n_actions=n), report
+
+
+def _rebuild_learn_run(args: argparse.Namespace) -> int:
+    from hil.learn import rebuild
+
+    given = [
+        "--" + k.replace("_", "-")
+        for k in ("n_subset", "n_neighbors", "n_features", "laplacian", "extension", "delta",
+                  "scale", "gamma", "ridge", "max_iter", "rbf", "sigma", "seed", "task")
+        if getattr(args, k, None) is not None
+    ] + (["--no-constant"] if args.no_constant else [])  # fmt: skip
+    if given:
+        raise ValueError(
+            f"{args.from_logs[0]} is a hil learn folder, rebuilt with the settings it recorded; "
+            f"only --method may be given, not {', '.join(given)}"
+        )
+    policy, info = rebuild(Path(args.from_logs[0]), method=args.method)
+    policy.save(args.out)
+    print(
+        json.dumps({"rebuilt": str(args.from_logs[0]), "out": str(args.out), **info}, default=str)
+    )
+    return 0
+
+
+def train_from_logs(args: argparse.Namespace) -> int:
+    """Train on the samples of ``args.from_logs`` (see the module doc)."""
+    check_out(args.out)
+    if len(args.from_logs) == 1 and (Path(args.from_logs[0]) / "learn.json").is_file():
+        return _rebuild_learn_run(args)
+    samples, report = samples_from_logs(args.from_logs, args.task, args.n_actions)
+    args.task = report["task"]
+    defaults = dict(get_task(args.task).train_settings)
+    return train_and_print(samples, args, defaults, report)
+
+
+def extract_command(args: argparse.Namespace) -> int:
+    """Write the samples of ``args.from_logs`` to ``args.out`` and print the report."""
+    check_out(args.out)
+    samples, report = samples_from_logs(args.from_logs, args.task, None)
+    samples.save(args.out)
+    print(json.dumps({"out": str(args.out), **{k: v for k, v in report.items() if k != "files"}}))
+    return 0
+
+
+def add_parsers(sub: Any) -> None:
+    """``hil train`` and ``hil extract``."""
+    from crpi.cli import _METHOD_HELP
+
+    tr = sub.add_parser(
+        "train",
+        help="learn a policy from CAN logs (or rebuild a hil learn run)",
+        description="Learn a policy from the CAN logs of hil run / collect / learn or "
+        "can_logger (files or run folders, any can.LogReader format) and write it as a policy "
+        ".npz. The states are rebuilt with the controller's own filter; the task's "
+        "train_settings are the defaults. A hil learn folder given alone is rebuilt with the "
+        "settings it recorded (only --method may be given). Prints one JSON line: method, "
+        "samples, subset_size, features, lspi_iterations, converged, seconds, task, logs.",
+        epilog=_METHOD_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    tr.add_argument("--from-logs", nargs="+", type=Path, required=True, metavar="PATH")
+    add_train_options(tr)
+    tr.set_defaults(samples=None)
+    ex = sub.add_parser(
+        "extract", help="turn CAN logs into a samples file", description=EXTRACT_DESCRIPTION
+    )
+    add_extract_options(ex)
