@@ -6,8 +6,9 @@ import math
 import os
 import tempfile
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,13 +37,49 @@ def _umask() -> int:
     return mask
 
 
-def atomic_savez(path: str | os.PathLike[str], arrays: dict[str, NDArray[Any]]) -> Path:
-    """Write ``arrays`` to ``path`` as a compressed npz, atomically.
+def atomic_write(
+    path: str | os.PathLike[str],
+    write: Callable[[BinaryIO], object],
+    *,
+    mode: int | None = None,
+    sync_folder: bool = False,
+) -> Path:
+    """Write a file so that readers see the old file or the new one, never half of one: the
+    project's one atomic writer (policies, samples, summary.json, run.json, learn.json).
 
-    The data goes to a temporary file in the same folder, is flushed and fsynced, and is then
-    renamed over ``path``; a crash leaves either the old file or the new one, never half a file.
-    ``path`` is used exactly as given (numpy's habit of appending ``.npz`` is not copied).
+    ``write(fh)`` writes the content to a temporary file in the same folder (named
+    ``.<name>.<random>.tmp``, hidden). It is flushed and fsynced, given ``mode`` (default:
+    what a plain ``open()`` would give under the umask), and renamed over ``path`` with
+    ``os.replace``. ``sync_folder`` also fsyncs the folder, which keeps the rename over a
+    power loss (a killed process does not need it). Whatever fails, the temporary file is
+    removed and the error raised unchanged. ``path`` is used exactly as given.
     """
+    target = Path(path)
+    folder = target.parent if str(target.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        # mkstemp makes the file owner-only; give it the mode a plain open() would.
+        os.chmod(tmp, (0o666 & ~_umask()) if mode is None else mode)
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    if sync_folder:
+        dfd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    return target
+
+
+def atomic_savez(path: str | os.PathLike[str], arrays: dict[str, NDArray[Any]]) -> Path:
+    """Write ``arrays`` to ``path`` as a compressed npz, atomically (:func:`atomic_write`).
+    ``path`` is used exactly as given (numpy's habit of appending ``.npz`` is not copied)."""
     target = Path(path)
     folder = target.parent if str(target.parent) else Path(".")
     if not folder.is_dir():
@@ -50,22 +87,11 @@ def atomic_savez(path: str | os.PathLike[str], arrays: dict[str, NDArray[Any]]) 
     if target.is_dir():
         raise PolicyFileError(f"cannot write {target}: it is a folder")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=folder)
-    except OSError as exc:
+        return atomic_write(
+            target, lambda fh: np.savez_compressed(fh, allow_pickle=False, **arrays)
+        )
+    except PermissionError as exc:
         raise PolicyFileError(f"cannot write {target}: {exc.strerror or exc}") from None
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(fh, allow_pickle=False, **arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        # mkstemp makes the file owner-only; give it the mode a plain open() would.
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, target)
-    except BaseException:
-        # Clean up the temporary file whatever went wrong, then re-raise unchanged.
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return target
 
 
 def load_npz(path: str | os.PathLike[str], what: str) -> dict[str, NDArray[Any]]:

@@ -351,7 +351,9 @@ def main_demo(args: Any) -> int:
     log = (lambda text: None) if args.quiet else None
     if from_logs:
         task = from_logs[0]
-        episodes = task.demo_from_logs_episodes if args.episodes is None else args.episodes
+        episodes = int(
+            args.episodes if args.episodes is not None else task.demo_from_logs_episodes or 0
+        )
         if episodes < 1:
             raise ValueError("--episodes must be at least 1")
         res = run_from_logs_demo(

@@ -45,6 +45,7 @@ from numpy.typing import NDArray
 from scipy.linalg import expm
 
 from hil.protocol import counts_per_turn, signal_scale
+from hil.protocol.units import wrap_angle
 from hil.tasks import CARTPOLE, P3AT, PENDULUM
 
 __all__ = [
@@ -68,13 +69,6 @@ class EstimatorStale(RuntimeError):
     The estimate is then a pure open-loop prediction; the caller goes to its safe state
     (FAULT) and calls :meth:`Estimator.reset` before using the estimator again.
     """
-
-
-def wrap_angle(angle: float) -> float:
-    """``angle`` wrapped to [-pi, pi); an angle already there is returned as it is."""
-    if -math.pi <= angle < math.pi:
-        return angle
-    return (angle + math.pi) % TWO_PI - math.pi
 
 
 def _check_params(obj: Any, name: str, may_be_zero: tuple[str, ...]) -> None:

@@ -564,18 +564,15 @@ def _set_aside_cut_episodes(root: Path, listed: int) -> list[str]:
 
 
 def _copy_atomic(src: Path, dest: Path) -> None:
-    import os
     import shutil
-    import tempfile
 
-    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
-    os.close(fd)
-    try:
-        shutil.copyfile(src, tmp)
-        os.replace(tmp, dest)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    from crpi._io import atomic_write
+
+    def copy(fh: Any) -> None:
+        with open(src, "rb") as s:
+            shutil.copyfileobj(s, fh)
+
+    atomic_write(dest, copy)
 
 
 def learn_command(args: argparse.Namespace) -> int:

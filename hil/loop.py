@@ -138,16 +138,12 @@ class LoopStats:
     overruns: int = 0
     skipped_cycles: int = 0
     missing: int = 0
-    crc_errors: int = 0
-    sync_errors: int = 0
-    repeated: int = 0
     e_stops: int = 0
     send_errors: int = 0
     heartbeats: int = 0
     node_faults: int = 0
     node_reboots: int = 0  # a BOOT heartbeat or an alive counter restart from our node
     garbage_lines: int = 0  # lines the interface could not parse (SLCAN line noise)
-    malformed_frames: int = 0  # measurement frames of the wrong length
     out_of_order: int = 0  # measurement frames older than the last accepted one
     read_errors: int = 0  # the bus raised on recv (the adapter gone)
     foreign_frames: int = 0  # frames the contract does not assign to our node: not acted on
@@ -430,16 +426,11 @@ class Controller:
             if status is E2EStatus.WRONG_SYNC and last_alive is not None and alive is not None:
                 if 0 < (last_alive - alive) & 0xFF < 128:
                     self.stats.out_of_order += 1  # older than the frame already accepted
-            if status is E2EStatus.BAD_CRC:
-                self.stats.crc_errors += 1
-                self._errors.append(1)
-            elif status is E2EStatus.WRONG_SYNC:
-                self.stats.sync_errors += 1  # a late answer to an earlier Sync: stale
-                self._errors.append(1)
-            elif status is E2EStatus.REPEATED:
-                self.stats.repeated += 1
-            elif status is E2EStatus.WRONG_LENGTH:
-                self.stats.malformed_frames += 1
+            # The receiver counts every status (self.rx.counts, the summary's crc_errors,
+            # sync_errors, repeated_frames, malformed_frames); a bad crc, a late answer to an
+            # earlier Sync (stale) and a wrong length are errors of the crc/sync rule. A
+            # repeated frame is not.
+            if status in (E2EStatus.BAD_CRC, E2EStatus.WRONG_SYNC, E2EStatus.WRONG_LENGTH):
                 self._errors.append(1)
 
     # ------------------------------------------------------------------ the loop
@@ -689,7 +680,7 @@ class Controller:
             )
         for key, value in sorted(self.outcome.items()):
             parts.append(f"{key} {value:g}" if isinstance(value, float) else f"{key} {value}")
-        parts.append(f"overruns {s.overruns} stale {s.missing} crc {s.crc_errors}")
+        parts.append(f"overruns {s.overruns} stale {s.missing} crc {self.rx.counts['bad_crc']}")
         return " | ".join(parts)
 
     def summary(self) -> dict[str, Any]:
@@ -707,9 +698,9 @@ class Controller:
             "skipped_cycles": s.skipped_cycles,
             "period_error_ms": _percentiles(s.period_errors_ms),
             "latency_ms": _percentiles(s.latencies_ms),
-            "crc_errors": s.crc_errors,
-            "sync_errors": s.sync_errors,
-            "repeated_frames": s.repeated,
+            "crc_errors": self.rx.counts[E2EStatus.BAD_CRC.value],
+            "sync_errors": self.rx.counts[E2EStatus.WRONG_SYNC.value],
+            "repeated_frames": self.rx.counts[E2EStatus.REPEATED.value],
             "lost_frames": self.rx.lost,
             "stale_cycles": s.missing,
             "e_stops": s.e_stops,
@@ -721,7 +712,7 @@ class Controller:
             "node_faults": s.node_faults,
             "node_reboots": s.node_reboots,
             "garbage_lines": s.garbage_lines,
-            "malformed_frames": s.malformed_frames,
+            "malformed_frames": self.rx.counts[E2EStatus.WRONG_LENGTH.value],
             "out_of_order_frames": s.out_of_order,
             "read_errors": s.read_errors,
             "outcome": dict(self.outcome),

@@ -147,23 +147,10 @@ def write_json_atomic(path: str | os.PathLike[str], obj: Any) -> None:
     numbers and lists. Raises TypeError (before touching the disk) for anything else that JSON
     cannot hold.
     """
-    path = Path(path)
-    text = json.dumps(obj, indent=2, default=_json_default) + "\n"
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_path(path.parent)
+    from crpi._io import atomic_write
+
+    data = (json.dumps(obj, indent=2, default=_json_default) + "\n").encode("utf-8")
+    atomic_write(path, lambda fh: fh.write(data), mode=0o644, sync_folder=True)
 
 
 def default_run_folder(task_name: str, root: str | os.PathLike[str] = "logs") -> Path:

@@ -54,16 +54,13 @@ from numpy.typing import ArrayLike, NDArray
 from firmware_sim.plants.base import NodePlant, PlantSpec
 from firmware_sim.plants.params import check_variant, with_overrides
 from hil.protocol import counts_per_turn, load_database, signal_bits, signal_scale
+from hil.protocol.units import wrap_angle
 from hil.tasks import P3AT
 
 __all__ = ["P3AT_VARIANT_SEED", "P3at", "P3atParams"]
 
 #: Variant n >= 1 is drawn from ``np.random.default_rng(P3AT_VARIANT_SEED + n)``.
 P3AT_VARIANT_SEED = 20_141_000
-
-
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _arc(pose: list[float], d_left: float, d_right: float, track: float) -> None:
@@ -77,7 +74,7 @@ def _arc(pose: list[float], d_left: float, d_right: float, track: float) -> None
     mid = pose[2] + half
     pose[0] += chord * math.cos(mid)
     pose[1] += chord * math.sin(mid)
-    pose[2] = _wrap(pose[2] + dth)
+    pose[2] = wrap_angle(pose[2] + dth)
 
 
 @dataclass(frozen=True)
@@ -246,7 +243,7 @@ class P3at:
             raise ValueError(f"pose must have shape (3,) (x, y, theta), got {p.shape}")
         if not np.all(np.isfinite(p)):
             raise ValueError(f"pose must be finite, got {p.tolist()}")
-        start = [float(p[0]), float(p[1]), _wrap(float(p[2]))]
+        start = [float(p[0]), float(p[1]), wrap_angle(float(p[2]))]
         self._pose = list(start)
         self._odom = list(start)
         self._speeds = [0.0, 0.0]

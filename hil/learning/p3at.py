@@ -62,6 +62,7 @@ from numpy.typing import NDArray
 from hil.learning.api import EpisodeRequest, EpisodeResult
 from hil.learning.loop import RecordedEpisode
 from hil.learning.policies import FixedAction
+from hil.protocol.units import wrap_angle
 from hil.tasks import P3AT
 
 __all__ = [
@@ -93,10 +94,6 @@ class PerturbedPolicy:
         if self.start <= t < self.start + self.length:
             return int(self.action)
         return int(self.base.act(state))
-
-
-def _wrap(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 class GainModel:
@@ -135,7 +132,7 @@ class GainModel:
     ) -> GainModel:
         x = self.features(states, actions)
         d = np.column_stack(
-            [next_states[:, 0] - states[:, 0], _wrap(next_states[:, 1] - states[:, 1])]
+            [next_states[:, 0] - states[:, 0], wrap_angle(next_states[:, 1] - states[:, 1])]
         )
         a = x.T @ x + self.ridge * np.eye(x.shape[1])
         coef = np.asarray(np.linalg.solve(a, x.T @ d), dtype=np.float64)
@@ -150,7 +147,7 @@ class GainModel:
             raise RuntimeError("GainModel.predict before fit")
         s = np.asarray(states, dtype=np.float64).reshape(-1, 2)
         d = self.features(s, actions) @ self.coef
-        return np.column_stack([s[:, 0] + d[:, 0], _wrap(s[:, 1] + d[:, 1])])
+        return np.column_stack([s[:, 0] + d[:, 0], wrap_angle(s[:, 1] + d[:, 1])])
 
 
 def _absorbing(states: NDArray[np.float64]) -> NDArray[np.bool_]:

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from hil.protocol.units import wrap_angle
 from hil.tasks.base import Task, TimeToGoal
 
 OMEGA_MAX = math.radians(140.0)
@@ -113,7 +114,7 @@ class P3atTask(Task):
     def policy_state(self, plant_state: NDArray[np.float64]) -> NDArray[np.float64]:
         """(y, theta) from a pose (x, y, theta), theta wrapped to [-pi, pi)."""
         s = np.asarray(plant_state, dtype=np.float64)
-        return np.array([s[1], (s[2] + math.pi) % (2 * math.pi) - math.pi])
+        return np.array([s[1], wrap_angle(float(s[2]))])
 
     def person_start(self, rng: np.random.Generator) -> NDArray[np.float64]:
         """A pose in the paper's start box: a person can place the robot anywhere there."""
