@@ -173,9 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="+",
         type=Path,
         metavar="PATH",
-        help="CAN logs or run folders recorded by hil run/collect or can_logger: the same "
-        "as `hil train --from-logs` (the controller package does the work; it is imported "
-        "only then, the crpi library never imports it). The states are rebuilt with the "
+        help="CAN logs or run folders recorded by hil run/collect or can_logger: runs `hil "
+        "train` with these arguments (the controller package does the log work, in its own "
+        "process; the crpi library never imports it). The states are rebuilt with the "
         "controller's own filter, and the task's train_settings are the defaults. A hil "
         "learn folder (one holding learn.json) is rebuilt with its recorded settings "
         "instead, which gives the run's final policy exactly; only --method may then be given",
@@ -185,8 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
     ex = sub.add_parser(
         "extract",
         help="turn CAN logs into a samples file",
-        description="The same as `hil extract` (the controller package does the work; it is "
-        "imported only then). " + EXTRACT_DESCRIPTION,
+        description="Runs `hil extract` with these arguments (the controller package does the "
+        "work, in its own process; the crpi library never imports it). " + EXTRACT_DESCRIPTION,
     )
     add_extract_options(ex)
 
@@ -212,9 +212,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from crpi.samples import Samples
 
     if args.from_logs is not None:
-        from hil.train import train_from_logs  # the controller's log replay, only here
-
-        return train_from_logs(args)
+        return _run_hil(args, "train")
     check_out(args.out)
     samples = Samples.load(args.samples, n_actions=args.n_actions)
     return train_and_print(samples, args)
@@ -275,9 +273,19 @@ def train_and_print(
 
 
 def _cmd_extract(args: argparse.Namespace) -> int:
-    from hil.train import extract_command  # the controller's log replay, only here
+    return _run_hil(args, "extract")
 
-    return extract_command(args)
+
+def _run_hil(args: argparse.Namespace, command: str) -> int:
+    """``crpi train --from-logs`` and ``crpi extract`` are ``hil train --from-logs`` and
+    ``hil extract``: the log replay belongs to the controller (its filter, its tasks), which
+    the library never imports. The same arguments go to the ``hil`` command, run as its own
+    process; its output and exit code are this command's."""
+    import subprocess
+
+    debug = ["--debug"] if args.debug else []
+    proc = subprocess.run([sys.executable, "-m", "hil.cli", *debug, command, *args.rest])
+    return proc.returncode
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
@@ -299,7 +307,13 @@ def _dispatch(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     from crpi.errors import CRPIError
 
-    return run_command(build_parser(), argv, _dispatch, known=(CRPIError,))
+    given = list(sys.argv[1:] if argv is None else argv)
+
+    def dispatch(args: argparse.Namespace) -> int:
+        args.rest = given[given.index(args.command) + 1 :]  # what hil gets, for --from-logs
+        return _dispatch(args)
+
+    return run_command(build_parser(), given, dispatch, known=(CRPIError,))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -433,3 +433,13 @@ class CartPoleLearner:
 
     def score(self, result: EpisodeResult) -> float:
         return float(result.outcome.get("longest_balanced_run", result.steps))
+
+
+def for_task(
+    task: Any, method: str, *, seed: int = 0, goal_cycles: int | None = None, **options: Any
+) -> CartPoleLearner:
+    """The cart-pole's ``hil learn`` strategy (``Task.learner_entry``): ``goal_cycles`` is the
+    length of an evaluation episode."""
+    if goal_cycles is not None:
+        options["eval_steps"] = goal_cycles
+    return CartPoleLearner(task, seed=seed, method=method, **options)

@@ -420,3 +420,11 @@ def make_p3at_learner(method: str = "crpi-kmeans", seed: int = 0, **options: Any
     if unknown:
         raise ValueError(f"unknown P3-AT learner option(s): {', '.join(sorted(unknown))}")
     return P3atLearner(method=method, seed=int(seed), options=P3atLearnerOptions(**options))
+
+
+def for_task(
+    task: Any, method: str, *, seed: int = 0, goal_cycles: int | None = None, **options: Any
+) -> P3atLearner:
+    """The P3-AT's ``hil learn`` strategy (``Task.learner_entry``); its goal is the path, so
+    ``goal_cycles`` is not used."""
+    return make_p3at_learner(method, seed=seed, **options)

@@ -122,3 +122,14 @@ class PlainLearner:
 
     def score(self, result: EpisodeResult) -> float:
         return float(self.task.learn_score(result.steps, result.outcome))
+
+
+def for_task(
+    task: Task, method: str, *, seed: int = 0, goal_cycles: int | None = None, **options: Any
+) -> PlainLearner:
+    """Explore and retrain on the rig's samples alone (``Task.learner_entry`` of a task with
+    no model-based strategy, and ``hil learn --strategy plain``)."""
+    return PlainLearner(
+        task, method=method, seed=seed, goal_cycles=2000 if goal_cycles is None else goal_cycles,
+        **options,
+    )  # fmt: skip

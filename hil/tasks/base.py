@@ -116,9 +116,20 @@ class Task:
                 out.append(a)
         return out
 
+    # The task's filter and ``hil learn`` strategy, named as "module:attribute" and imported
+    # only when asked for (as Gymnasium's entry points are): the task module stays below the
+    # code that implements it, and nothing else has to know which task uses which.
+    estimator_entry: str  # a class of ``hil.estimation``: cls(period, **estimator_options())
+    learner_entry: str  # a function of ``hil.learning``: f(task, method, seed=, goal_cycles=, ...)
+
+    def estimator_options(self) -> dict[str, Any]:
+        """Keyword arguments of the task's estimator besides the period."""
+        return {}
+
     def make_estimator(self, period: float | None = None) -> Any:
         """The state estimator (``hil.estimation``) the loop filters this task's frames with."""
-        raise NotImplementedError
+        cls = load_entry(self.estimator_entry)
+        return cls(self.period if period is None else period, **self.estimator_options())
 
     outcome_kind: type[Outcome]  # CyclesInside or TimeToGoal (below)
 
@@ -131,7 +142,8 @@ class Task:
     ) -> Any:
         """``hil learn``'s learning strategy for this task (``hil.learning``); ``goal_cycles``
         is ``--goal-cycles`` (a task whose goal is not a number of cycles ignores it)."""
-        raise NotImplementedError
+        make = load_entry(self.learner_entry)
+        return make(self, method, seed=seed, goal_cycles=goal_cycles, **options)
 
     # ``hil learn``'s episodes, the same for every learning strategy of the task.
     def evaluation_episode(self, goal_cycles: int, cap: int) -> tuple[int, Any]:
@@ -202,6 +214,17 @@ class Task:
             "gamma": self.gamma,
             "period": self.period,
         }
+
+
+def load_entry(entry: str) -> Any:
+    """The object an entry point "package.module:attribute" names, imported now."""
+    import importlib
+
+    module, _, attr = entry.partition(":")
+    try:
+        return getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(f"the entry point {entry!r} names nothing importable: {exc}") from None
 
 
 class Outcome:

@@ -101,19 +101,8 @@ class CartPoleTask(Task):
         n = int(steps)
         return {"cycles_balanced": n, "longest_balanced_run": n, "fell": bool(absorbed)}
 
-    def make_estimator(self, period: float | None = None) -> Any:
-        from hil.estimation import CartPoleEstimator
-
-        return CartPoleEstimator(self.period if period is None else period)
-
-    def make_learner(
-        self, method: str, *, seed: int = 0, goal_cycles: int | None = None, **options: Any
-    ) -> Any:
-        from hil.learning.cartpole import CartPoleLearner
-
-        if goal_cycles is not None:
-            options["eval_steps"] = goal_cycles
-        return CartPoleLearner(self, seed=seed, method=method, **options)
+    estimator_entry = "hil.estimation:CartPoleEstimator"
+    learner_entry = "hil.learning.cartpole:for_task"
 
     def evaluation_episode(self, goal_cycles: int, cap: int) -> tuple[int, Any]:
         return goal_cycles, None

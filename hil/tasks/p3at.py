@@ -79,17 +79,11 @@ class P3atTask(Task):
         """(y, theta, y_rate): the PD law's rate is the filter's, not the kinematic one."""
         return np.array([policy_state[0], policy_state[1], float(estimate[1])])
 
-    def make_estimator(self, period: float | None = None) -> Any:
-        from hil.estimation import P3atEstimator
+    estimator_entry = "hil.estimation:P3atEstimator"
+    learner_entry = "hil.learning.p3at:for_task"
 
-        return P3atEstimator(self.period if period is None else period, v=self.v)
-
-    def make_learner(
-        self, method: str, *, seed: int = 0, goal_cycles: int | None = None, **options: Any
-    ) -> Any:
-        from hil.learning.p3at import make_p3at_learner
-
-        return make_p3at_learner(method, seed=seed, **options)
+    def estimator_options(self) -> dict[str, Any]:
+        return {"v": self.v}  # the filter assumes the task's forward speed
 
     def evaluation_episode(self, goal_cycles: int, cap: int) -> tuple[int, Any]:
         return cap, np.zeros(3)  # from the pose (0, 0, 0)

@@ -79,21 +79,8 @@ class PendulumTask(Task):
         n = int(steps)
         return {"cycles_balanced": n, "longest_balanced_run": n, "fell": bool(absorbed)}
 
-    def make_estimator(self, period: float | None = None) -> Any:
-        from hil.estimation import PendulumEstimator
-
-        return PendulumEstimator(self.period if period is None else period)
-
-    def make_learner(
-        self, method: str, *, seed: int = 0, goal_cycles: int | None = None, **options: Any
-    ) -> Any:
-        """No model-based strategy for this task: ``hil learn`` explores and retrains on the
-        rig's samples alone (``hil.learning.plain``)."""
-        from hil.learning.plain import PlainLearner
-
-        return PlainLearner(
-            self, method=method, seed=seed, goal_cycles=goal_cycles or 3000, **options
-        )
+    estimator_entry = "hil.estimation:PendulumEstimator"
+    learner_entry = "hil.learning.plain:for_task"
 
     def evaluation_episode(self, goal_cycles: int, cap: int) -> tuple[int, Any]:
         return goal_cycles, None

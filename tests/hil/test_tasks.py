@@ -12,10 +12,10 @@ from hil.tasks.p3at import OMEGA_MAX
 
 
 def test_registry_and_unknown_task():
-    assert set(TASKS) == {"cartpole", "p3at"}
+    assert list(TASKS) == ["cartpole", "p3at", "pendulum"]
     assert get_task("p3at") is P3AT
     with pytest.raises(ValueError, match="unknown task"):
-        get_task("pendulum")
+        get_task("acrobot")
 
 
 @pytest.mark.parametrize(
