@@ -25,7 +25,7 @@ PYTEST = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", 
 # name: (file, [(text, replacement), ...])
 BREAKAGES: dict[str, tuple[str, list[tuple[str, str]]]] = {
     "1-stop-out-of-finally": (
-        "hil/loop.py",
+        "hil/loop/controller.py",
         [
             (STOP_IN_FINALLY, ""),
             (
@@ -44,8 +44,8 @@ BREAKAGES: dict[str, tuple[str, list[tuple[str, str]]]] = {
         ],
     ),
     "3-crc-sync-rule-removed": (
-        "hil/loop.py",
-        [("if sum(self._errors) > self.config.max_e2e_errors:", "if False:")],
+        "hil/loop/safety.py",
+        [("if n > self.config.max_e2e_errors:", "if False:")],
     ),
     "4-receiver-accepts-long-frames": (
         "hil/protocol/codec.py",
@@ -57,12 +57,12 @@ BREAKAGES: dict[str, tuple[str, list[tuple[str, str]]]] = {
         ],
     ),
     "5-send-limit-removed": (
-        "hil/loop.py",
-        [("if self._send_fail_run > self.config.max_missing:", "if False:")],
+        "hil/loop/safety.py",
+        [("if self.send_fail_run > self.config.max_missing:", "if False:")],
     ),
     "6-command-send-limit-removed": (
-        "hil/loop.py",
-        [("elif self._command_fail_run > self.config.max_missing:", "elif False:")],
+        "hil/loop/safety.py",
+        [("if self.command_fail_run > self.config.max_missing:", "if False:")],
     ),
 }
 

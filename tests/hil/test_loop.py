@@ -230,11 +230,11 @@ def test_safety_check_names_what_is_wrong(state, reason):
         log=lambda s: None,
     )
     try:
-        got = c._safe(state)
+        got = c.rules.unsafe(state, c.estimator.state_names)
     finally:
         c.bus.shutdown()
     assert got is not None and reason in got
-    assert c._safe(np.zeros(4)) is None
+    assert c.rules.unsafe(np.zeros(4), c.estimator.state_names) is None
 
 
 class FlakyBus(can.BusABC):

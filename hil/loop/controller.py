@@ -1,213 +1,37 @@
-"""The 20 Hz controller loop: read -> update -> write over python-can, with safety.
-
-Each cycle (DESIGN.md section 3, ros2_control's read/update/write):
-
-1. **read**: send ``Sync``; wait, up to a deadline inside the period, for the node's frame
-   answering it; check its crc, alive counter and sync counter (:class:`E2EReceiver`);
-2. **update**: run the Kalman filter (predict-only when the frame is missing), check safety,
-   ask the policy for an action;
-3. **write**: turn the action into the task's command and send it, ``enable = 1`` only while
-   ACTIVE.
-
-Two ways to take frames off the bus (``LoopConfig.reader``). ``direct`` (the default): the
-loop's own thread calls ``bus.recv(timeout)`` with the time left to the deadline, and keeps
-reading until the frame answering this cycle's Sync arrives, so older frames are consumed and
-never mistaken for it. ``thread``: python-can's :class:`can.Notifier` thread moves frames into
-a queue that the loop drains the same way. Both give latest-value semantics and stay correct
-on ``slcan``, whose ``recv(timeout=0)`` returns None on an ack line even with frames queued
-behind it: neither ever calls ``recv(0)``, and a None before the deadline only means "read
-on". ``direct`` saves a thread hand-off per frame (docs/loop.md has the measurements).
-
-Deadlines are absolute (``time.monotonic_ns``); an overrun is counted, the missed cycles are
-skipped, and the warning is rate-limited. The real-time path never raises: every
-failure becomes a state (FAULT or STOPPED) and the loop sends a zero command with
-``enable = 0`` before it returns.
-"""
+"""The controller: one run of the loop over a python-can bus (see :mod:`hil.loop`)."""
 
 from __future__ import annotations
 
-import collections
-import enum
 import gc
 import math
-import queue
 import sys
 import threading
 import time
-from array import array
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
-from typing import Any, Protocol
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import can
 import numpy as np
 
 from hil.estimation import CycleFilter, signals_of
-from hil.protocol import (
-    Codec,
-    E2EReceiver,
-    E2ESender,
-    E2EStatus,
-    NodeState,
-    ProtocolError,
+from hil.loop.config import (
+    EpisodeHook,
+    EstimatorLike,
+    ExitCode,
+    LoopConfig,
+    LoopState,
+    LoopStats,
+    PolicyLike,
+    RecorderLike,
+    percentiles,
 )
+from hil.loop.readers import READERS, FrameReader, Garbage, LinkError
+from hil.loop.safety import SafetyRules
+from hil.loop.schedule import Schedule
+from hil.protocol import Codec, E2EReceiver, E2ESender, E2EStatus, NodeState, ProtocolError
 from hil.tasks import Task
 
-
-class LoopState(enum.Enum):
-    INACTIVE = "inactive"  # states are read, commands carry enable = 0
-    ACTIVE = "active"  # commands flow with enable = 1
-    FAULT = "fault"  # stopped by a safety check
-    STOPPED = "stopped"  # stopped on request or at the end of the run
-
-
-class ExitCode(enum.IntEnum):
-    """``hil run``'s exit codes."""
-
-    OK = 0  # the run ended as asked (cycles or duration reached)
-    BAD_INPUT = 2  # bad arguments or files; nothing moved
-    FAULT = 3  # a safety check stopped the run; the stop command was sent
-    NO_LINK = 4  # the bus could not be opened or never answered
-    LINK_LOST = 5  # FAULT with the bus gone (e.g. the adapter's pty): the stop command failed
-    INTERRUPTED = 130  # SIGINT; the stop command was sent
-    TERMINATED = 143  # SIGTERM; the stop command was sent
-
-
-class EstimatorLike(Protocol):
-    def reset(self, measurement: Mapping[str, float] | None = None) -> None: ...
-
-    def step(
-        self, measurement: Mapping[str, float] | None, command: Mapping[str, float] | None = None
-    ) -> np.ndarray: ...
-
-    def policy_state(self) -> np.ndarray: ...
-
-    @property
-    def state(self) -> np.ndarray: ...
-
-
-class EpisodeHook(Protocol):
-    """Episodes within one run (``hil collect``): ``begin`` starts the next one (a SimControl
-    reset, or the operator's confirmation) and returns False when there is none left;
-    ``done`` says whether the episode is over at this state, after ``steps`` actions."""
-
-    def begin(self, controller: Controller) -> bool: ...
-
-    def done(self, state: np.ndarray, steps: int) -> bool: ...
-
-
-class PolicyLike(Protocol):
-    def act(self, state: Any) -> int: ...
-
-
-class RecorderLike(Protocol):
-    def can_frame(self, msg: can.Message, *, rx: bool) -> None: ...
-
-    def cycle(
-        self,
-        step: int,
-        t: float,
-        state: Any,
-        measured: Mapping[str, float] | None,
-        action: int | None,
-    ) -> None: ...
-
-
-@dataclass
-class LoopConfig:
-    period: float = 0.05
-    mode: str = "realtime"  # or "lockstep"
-    cycles: int | None = None
-    duration: float | None = None
-    deadline_fraction: float = 0.6  # realtime: wait for the answer until this part of the period
-    lockstep_timeout: float = 1.0  # lockstep: how long to wait for an answer
-    max_missing: int = 2  # FAULT when no valid frame for more than this many cycles
-    e2e_window: int = 100
-    max_e2e_errors: int = 10  # FAULT when crc/sync errors in the window exceed this
-    warmup_cycles: int = 2  # valid frames read INACTIVE before going ACTIVE
-    warn_interval: float = 5.0  # seconds between repeated overrun warnings
-    reader: str = "direct"  # or "thread": a can.Notifier thread feeds a queue
-    status_interval: float = 2.0  # seconds between progress lines on the log (0: none)
-    after_goal: float | None = None  # p3at: stop this many seconds after reaching the path
-
-
-@dataclass
-class LoopStats:
-    cycles: int = 0
-    active_cycles: int = 0
-    overruns: int = 0
-    skipped_cycles: int = 0
-    missing: int = 0
-    e_stops: int = 0
-    send_errors: int = 0
-    heartbeats: int = 0
-    node_faults: int = 0
-    node_reboots: int = 0  # a BOOT heartbeat or an alive counter restart from our node
-    garbage_lines: int = 0  # lines the interface could not parse (SLCAN line noise)
-    out_of_order: int = 0  # measurement frames older than the last accepted one
-    read_errors: int = 0  # the bus raised on recv (the adapter gone)
-    foreign_frames: int = 0  # frames the contract does not assign to our node: not acted on
-    drained_at_start: int = 0  # frames queued before the first Sync, consumed, never used
-    # array("d"): 8 bytes a value, not a 32-byte float object and pointer (a list grew the
-    # controller by 4.6 MB an hour at 20 Hz; these arrays grow by 1.2 MB an hour).
-    period_errors_ms: array[float] = field(default_factory=lambda: array("d"))
-    latencies_ms: array[float] = field(default_factory=lambda: array("d"))
-    fault_reason: str | None = None
-
-
-def _percentiles(values: Sequence[float]) -> dict[str, float | None]:
-    if not values:
-        return {"p50": None, "p99": None, "max": None}
-    arr = np.asarray(values)
-    return {
-        "p50": float(np.percentile(arr, 50)),
-        "p99": float(np.percentile(arr, 99)),
-        "max": float(arr.max()),
-    }
-
-
-def _is_line_garbage(exc: BaseException) -> bool:
-    """Whether a ``recv`` error is one unreadable line, not a lost bus: python-can's ``slcan``
-    raises ValueError / IndexError on a line it cannot parse, and CanOperationError from a
-    UnicodeDecodeError on a line that is not ASCII."""
-    if isinstance(exc, (ValueError, IndexError)):
-        return True
-    return isinstance(exc, can.CanError) and isinstance(exc.__cause__, UnicodeDecodeError)
-
-
-def _drop_bad_line(bus: can.BusABC) -> None:
-    """python-can 4.6.1's ``slcan`` keeps a line that does not decode as text in its line
-    buffer and fails again on every later read: drop that line (up to its terminator),
-    keeping what was read after it."""
-    buf = getattr(bus, "_buffer", None)
-    if isinstance(buf, bytearray):
-        ends = [i for i in (buf.find(b"\r"), buf.find(b"\x07")) if i >= 0]
-        del buf[: min(ends) + 1 if ends else len(buf)]
-
-
-# The channel of the error frames _QueueListener makes from recv errors (real error frames
-# from the bus carry the bus's channel): data b"garbage" for an unreadable line.
-_READ_ERROR = "hil.loop: recv error"
-_GARBAGE = b"garbage"
-
-
-class _QueueListener(can.Listener):
-    def __init__(self, q: queue.SimpleQueue[can.Message], bus: can.BusABC | None = None) -> None:
-        self.q = q
-        self.bus = bus
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self.q.put(msg)
-
-    def on_error(self, exc: Exception) -> None:
-        if _is_line_garbage(exc):
-            if self.bus is not None:
-                _drop_bad_line(self.bus)  # in the notifier's thread, the one that reads
-            self.q.put(can.Message(is_error_frame=True, channel=_READ_ERROR, data=_GARBAGE))
-            return
-        data = str(exc).encode()[:8]
-        self.q.put(can.Message(is_error_frame=True, channel=_READ_ERROR, data=data))
-        time.sleep(0.005)  # a bus that is gone raises at once: do not spin
+__all__ = ["Controller", "install_signal_handlers"]
 
 
 class Controller:
@@ -252,11 +76,12 @@ class Controller:
         self._outcome_tracker = task.outcome(self.config.period)
         self.outcome: dict[str, Any] = self._outcome_tracker.result
         self._stop_request: ExitCode | None = None
-        self._queue: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
-        self._errors: collections.deque[int] = collections.deque(maxlen=self.config.e2e_window)
-        self._missing_run = 0
-        self._send_fail_run = 0  # failed sends of any frame in a row
-        self._command_fail_run = 0  # failed command sends in a row (Syncs between them)
+        if self.config.reader not in READERS:
+            raise ValueError(
+                f"reader must be one of {', '.join(READERS)}, got {self.config.reader!r}"
+            )
+        self.reader: FrameReader = READERS[self.config.reader](bus)
+        self.rules = SafetyRules(self.config, task.safe_limits)
         self._stopping = False  # sending the final stop command
         self.filter = CycleFilter(estimator)
         self._last_warn = -math.inf
@@ -291,21 +116,11 @@ class Controller:
             self.bus.send(msg, timeout=self.config.period)
         except can.CanError as exc:
             self.stats.send_errors += 1
-            self._send_fail_run += 1
-            if command:
-                self._command_fail_run += 1
-            if self._send_fail_run > self.config.max_missing:
-                self._fault(f"cannot send on the bus ({self._send_fail_run} times in a row): {exc}")
-            elif self._command_fail_run > self.config.max_missing:
-                # Syncs go out and answers come back, but the node gets no command: its own
-                # watchdog would stop the actuator; the loop stops first.
-                self._fault(
-                    f"cannot send the command ({self._command_fail_run} cycles in a row): {exc}"
-                )
+            reason = self.rules.send_failed(command, exc)
+            if reason:
+                self._fault(reason)
             return False
-        self._send_fail_run = 0
-        if command:
-            self._command_fail_run = 0
+        self.rules.sent(command)
         if self.recorder is not None:
             if self._stopping:
                 try:
@@ -368,12 +183,10 @@ class Controller:
             self.stats.node_reboots += 1
         self._fault(f"node rebooted: {how}")
 
-    def _garbage(self, exc: BaseException) -> None:
+    def _garbage(self) -> None:
         """One unreadable line: counted like a bad crc (it was most likely a frame)."""
         self.stats.garbage_lines += 1
-        self._errors.append(1)
-        if isinstance(exc.__cause__, UnicodeDecodeError):
-            _drop_bad_line(self.bus)
+        self.rules.frame_error()
 
     def _read(self, sync: int, deadline_ns: int) -> dict[str, float] | None:
         """Wait until ``deadline_ns`` for the frame answering Sync ``sync``."""
@@ -381,33 +194,19 @@ class Controller:
             left = (deadline_ns - time.monotonic_ns()) / 1e9
             if left <= 0:
                 return None
-            if self.config.reader == "direct":
-                try:
-                    got = self.bus.recv(timeout=left)
-                except (can.CanError, OSError, ValueError, IndexError) as exc:
-                    if _is_line_garbage(exc):
-                        self._garbage(exc)
-                        continue
-                    self.stats.read_errors += 1
-                    self._fault(f"cannot read from the bus: {exc}")
-                    return None
-                if got is None:
-                    continue  # an ack line or a timeout: the deadline check decides
-                msg = got
-            else:
-                try:
-                    msg = self._queue.get(timeout=left)
-                except queue.Empty:
-                    return None
+            try:
+                msg = self.reader.get(left)
+            except Garbage:
+                self._garbage()
+                continue
+            except LinkError as exc:
+                self.stats.read_errors += 1
+                self._fault(f"cannot read from the bus: {exc}")
+                return None
+            if msg is None:
+                continue  # an ack line or a timeout: the deadline check decides
             if self.recorder is not None and not msg.is_error_frame:
                 self.recorder.can_frame(msg, rx=True)
-            if msg.is_error_frame and msg.channel == _READ_ERROR:
-                if bytes(msg.data) == _GARBAGE:
-                    self._garbage(ValueError("unreadable line"))
-                    continue
-                self.stats.read_errors += 1
-                self._fault(f"cannot read from the bus: {bytes(msg.data)!r}")
-                return None
             if msg.arbitration_id != self.meas_id or msg.is_extended_id or msg.is_error_frame:
                 self._take(msg)
                 continue
@@ -431,19 +230,9 @@ class Controller:
             # earlier Sync (stale) and a wrong length are errors of the crc/sync rule. A
             # repeated frame is not.
             if status in (E2EStatus.BAD_CRC, E2EStatus.WRONG_SYNC, E2EStatus.WRONG_LENGTH):
-                self._errors.append(1)
+                self.rules.frame_error()
 
     # ------------------------------------------------------------------ the loop
-    def _safe(self, state: np.ndarray) -> str | None:
-        if not np.all(np.isfinite(state)):
-            return f"non-finite state {state}"
-        limits = self.task.safe_limits  # wider than the task's reward region
-        names = getattr(self.estimator, "state_names", self.task.state_names)
-        for name, limit in limits.items():
-            if name in names and abs(state[list(names).index(name)]) > limit:
-                return f"{name} = {state[list(names).index(name)]:.3f} outside +-{limit}"
-        return None
-
     def cycle(self, k: int, sync_ns: int, deadline_ns: int) -> None:
         sync = self.counter
         self.counter = (self.counter + 1) & 0xFF
@@ -452,15 +241,15 @@ class Controller:
         measured = None
         if values is None:
             self.stats.missing += 1
-            self._missing_run += 1
-            if self._missing_run > self.config.max_missing:
-                self._fault(f"no valid frame for {self._missing_run} cycles")
+            reason = self.rules.frame_missing()
+            if reason:
+                self._fault(reason)
         else:
-            self._missing_run = 0
-            self._errors.append(0)
+            self.rules.frame_ok()
             measured = signals_of(values)
-        if sum(self._errors) > self.config.max_e2e_errors:
-            self._fault(f"{sum(self._errors)} crc/sync errors in the last {len(self._errors)}")
+        reason = self.rules.error_rate()
+        if reason:
+            self._fault(reason)
         action: int | None = None
         est = None
         if self.state in (LoopState.INACTIVE, LoopState.ACTIVE):
@@ -469,7 +258,8 @@ class Controller:
             except (ValueError, RuntimeError) as exc:
                 self._fault(f"estimator: {exc}")
         if est is not None and self.state is not LoopState.FAULT and not self._episode_ends(est):
-            reason = self._safe(np.asarray(est))
+            names = getattr(self.estimator, "state_names", self.task.state_names)
+            reason = self.rules.unsafe(np.asarray(est), names)
             if reason:
                 self._fault(f"unsafe state: {reason}")
         if (
@@ -538,31 +328,26 @@ class Controller:
     def run(self) -> dict[str, Any]:
         """Run until the cycle or duration limit, a fault, or a stop request."""
         cfg = self.config
-        if cfg.reader not in ("direct", "thread"):
-            raise ValueError(f"reader must be 'direct' or 'thread', got {cfg.reader!r}")
-        notifier = (
-            can.Notifier(self.bus, [_QueueListener(self._queue, self.bus)], timeout=0.005)
-            if cfg.reader == "thread"
-            else None
+        schedule = Schedule(
+            cfg.period, cfg.mode == "realtime", cfg.deadline_fraction, cfg.lockstep_timeout
         )
-        period_ns = round(cfg.period * 1e9)
-        realtime = cfg.mode == "realtime"
+        self.reader.start()
         gc.collect()
         gc.freeze()  # start-up objects out of the collector's way for the whole run
         try:
             self.stats.drained_at_start = self._drain_queued()
-            start = time.monotonic_ns()
-            self._t0 = start / 1e9
-            self._last_status = start
+            schedule.start()
+            self._t0 = schedule.start_ns / 1e9
+            self._last_status = schedule.start_ns
             k = 0
             if self.episodes is not None:
                 self._begin_episode()
-            scheduled = time.monotonic_ns()
+            schedule.rebase()
             self._rebase = False
             while True:
                 if cfg.cycles is not None and self.stats.cycles >= cfg.cycles:
                     break
-                if cfg.duration is not None and (scheduled - start) / 1e9 >= cfg.duration:
+                if cfg.duration is not None and schedule.elapsed_s() >= cfg.duration:
                     break
                 if self._stop_request is not None:
                     self.exit_code = self._stop_request
@@ -574,38 +359,29 @@ class Controller:
                         break
                 if self.state is LoopState.FAULT:
                     break
-                if realtime:
-                    self._sleep_until(scheduled)
-                    now = time.monotonic_ns()
-                    self.stats.period_errors_ms.append((now - scheduled) / 1e6)
-                    deadline = scheduled + int(period_ns * cfg.deadline_fraction)
-                else:
-                    now = time.monotonic_ns()
-                    deadline = now + int(cfg.lockstep_timeout * 1e9)
+                now, deadline = schedule.wait()
+                if schedule.realtime:
+                    self.stats.period_errors_ms.append(schedule.lateness_ns / 1e6)
                 self.cycle(k, now, deadline)
                 k += 1
                 if self._rebase:
                     self._rebase = False
-                    scheduled = time.monotonic_ns()  # the next cycle at once, then on period
+                    schedule.rebase()
                 if cfg.status_interval > 0 and now - self._last_status > cfg.status_interval * 1e9:
                     self._last_status = now
-                    self.log(self.status_line(now - start))
-                scheduled += period_ns
-                if realtime:
-                    late = time.monotonic_ns() - scheduled
-                    if late > 0:
-                        missed = late // period_ns + 1
-                        self.stats.overruns += 1
-                        self.stats.skipped_cycles += int(missed)
-                        scheduled += int(missed) * period_ns
-                        k += int(missed)
-                        t = time.monotonic()
-                        if t - self._last_warn > cfg.warn_interval:
-                            self._last_warn = t
-                            self.log(
-                                f"overrun: cycle {k} late by {late / 1e6:.2f} ms "
-                                f"({self.stats.overruns} so far)"
-                            )
+                    self.log(self.status_line(now - schedule.start_ns))
+                missed, late = schedule.advance()
+                if missed:
+                    self.stats.overruns += 1
+                    self.stats.skipped_cycles += missed
+                    k += missed
+                    t = time.monotonic()
+                    if t - self._last_warn > cfg.warn_interval:
+                        self._last_warn = t
+                        self.log(
+                            f"overrun: cycle {k} late by {late / 1e6:.2f} ms "
+                            f"({self.stats.overruns} so far)"
+                        )
         except Exception as exc:
             # An error no rule foresaw (a policy raising TypeError, a full disk under the
             # recorder, a bug): FAULT, the stop command below, then the error goes on to the
@@ -622,8 +398,7 @@ class Controller:
                 # stop the actuator now.
                 self.exit_code = ExitCode.LINK_LOST
                 self.log("the stop command could not be sent: the bus is gone")
-            if notifier is not None:
-                notifier.stop(timeout=1.0)
+            self.reader.stop()
             gc.unfreeze()
         return self.summary()
 
@@ -637,16 +412,10 @@ class Controller:
         end = time.monotonic_ns() + int(limit_s * 1e9)
         n = 0
         while time.monotonic_ns() < end:
-            if self.config.reader == "direct":
-                try:
-                    msg = self.bus.recv(timeout=0.002)
-                except (can.CanError, OSError, ValueError, IndexError):
-                    return n
-            else:
-                try:
-                    msg = self._queue.get(timeout=0.002)
-                except queue.Empty:
-                    return n
+            try:
+                msg = self.reader.get(0.002)
+            except (Garbage, LinkError):
+                return n
             if msg is None or msg.is_error_frame:
                 return n
             n += 1
@@ -655,16 +424,6 @@ class Controller:
             if msg.arbitration_id != self.meas_id:
                 self._take(msg)
         return n
-
-    @staticmethod
-    def _sleep_until(target_ns: int) -> None:
-        """Sleep to ``target_ns`` on an absolute deadline: coarse sleep, then a short spin."""
-        while True:
-            left = target_ns - time.monotonic_ns()
-            if left <= 0:
-                return
-            if left > 300_000:
-                time.sleep((left - 200_000) / 1e9)
 
     def status_line(self, elapsed_ns: int) -> str:
         """One progress line: where the run is, the state, and the counters."""
@@ -696,8 +455,8 @@ class Controller:
             "active_cycles": s.active_cycles,
             "overruns": s.overruns,
             "skipped_cycles": s.skipped_cycles,
-            "period_error_ms": _percentiles(s.period_errors_ms),
-            "latency_ms": _percentiles(s.latencies_ms),
+            "period_error_ms": percentiles(s.period_errors_ms),
+            "latency_ms": percentiles(s.latencies_ms),
             "crc_errors": self.rx.counts[E2EStatus.BAD_CRC.value],
             "sync_errors": self.rx.counts[E2EStatus.WRONG_SYNC.value],
             "repeated_frames": self.rx.counts[E2EStatus.REPEATED.value],

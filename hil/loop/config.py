@@ -1,0 +1,140 @@
+"""What a run of the loop is configured with, what it counts, how it ends, and what it needs
+of its parts (the estimator, the policy, the recorder, an episode hook)."""
+
+from __future__ import annotations
+
+import enum
+from array import array
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Protocol
+
+import can
+import numpy as np
+
+if TYPE_CHECKING:
+    from hil.loop.controller import Controller
+
+__all__ = [
+    "EpisodeHook",
+    "EstimatorLike",
+    "ExitCode",
+    "LoopConfig",
+    "LoopState",
+    "LoopStats",
+    "PolicyLike",
+    "RecorderLike",
+    "percentiles",
+]
+
+
+class LoopState(enum.Enum):
+    INACTIVE = "inactive"  # states are read, commands carry enable = 0
+    ACTIVE = "active"  # commands flow with enable = 1
+    FAULT = "fault"  # stopped by a safety check
+    STOPPED = "stopped"  # stopped on request or at the end of the run
+
+
+class ExitCode(enum.IntEnum):
+    """``hil run``'s exit codes."""
+
+    OK = 0  # the run ended as asked (cycles or duration reached)
+    BAD_INPUT = 2  # bad arguments or files; nothing moved
+    FAULT = 3  # a safety check stopped the run; the stop command was sent
+    NO_LINK = 4  # the bus could not be opened or never answered
+    LINK_LOST = 5  # FAULT with the bus gone (e.g. the adapter's pty): the stop command failed
+    INTERRUPTED = 130  # SIGINT; the stop command was sent
+    TERMINATED = 143  # SIGTERM; the stop command was sent
+
+
+class EstimatorLike(Protocol):
+    def reset(self, measurement: Mapping[str, float] | None = None) -> None: ...
+
+    def step(
+        self, measurement: Mapping[str, float] | None, command: Mapping[str, float] | None = None
+    ) -> np.ndarray: ...
+
+    def policy_state(self) -> np.ndarray: ...
+
+    @property
+    def state(self) -> np.ndarray: ...
+
+
+class EpisodeHook(Protocol):
+    """Episodes within one run (``hil collect``): ``begin`` starts the next one (a SimControl
+    reset, or the operator's confirmation) and returns False when there is none left;
+    ``done`` says whether the episode is over at this state, after ``steps`` actions."""
+
+    def begin(self, controller: Controller) -> bool: ...
+
+    def done(self, state: np.ndarray, steps: int) -> bool: ...
+
+
+class PolicyLike(Protocol):
+    def act(self, state: Any) -> int: ...
+
+
+class RecorderLike(Protocol):
+    def can_frame(self, msg: can.Message, *, rx: bool) -> None: ...
+
+    def cycle(
+        self,
+        step: int,
+        t: float,
+        state: Any,
+        measured: Mapping[str, float] | None,
+        action: int | None,
+    ) -> None: ...
+
+
+@dataclass
+class LoopConfig:
+    period: float = 0.05
+    mode: str = "realtime"  # or "lockstep"
+    cycles: int | None = None
+    duration: float | None = None
+    deadline_fraction: float = 0.6  # realtime: wait for the answer until this part of the period
+    lockstep_timeout: float = 1.0  # lockstep: how long to wait for an answer
+    max_missing: int = 2  # FAULT when no valid frame for more than this many cycles
+    e2e_window: int = 100
+    max_e2e_errors: int = 10  # FAULT when crc/sync errors in the window exceed this
+    warmup_cycles: int = 2  # valid frames read INACTIVE before going ACTIVE
+    warn_interval: float = 5.0  # seconds between repeated overrun warnings
+    reader: str = "direct"  # or "thread": a can.Notifier thread feeds a queue
+    status_interval: float = 2.0  # seconds between progress lines on the log (0: none)
+    after_goal: float | None = None  # p3at: stop this many seconds after reaching the path
+
+
+@dataclass
+class LoopStats:
+    cycles: int = 0
+    active_cycles: int = 0
+    overruns: int = 0
+    skipped_cycles: int = 0
+    missing: int = 0
+    e_stops: int = 0
+    send_errors: int = 0
+    heartbeats: int = 0
+    node_faults: int = 0
+    node_reboots: int = 0  # a BOOT heartbeat or an alive counter restart from our node
+    garbage_lines: int = 0  # lines the interface could not parse (SLCAN line noise)
+    out_of_order: int = 0  # measurement frames older than the last accepted one
+    read_errors: int = 0  # the bus raised on recv (the adapter gone)
+    foreign_frames: int = 0  # frames the contract does not assign to our node: not acted on
+    drained_at_start: int = 0  # frames queued before the first Sync, consumed, never used
+    # array("d"): 8 bytes a value, not a 32-byte float object and pointer (a list grew the
+    # controller by 4.6 MB an hour at 20 Hz; these arrays grow by 1.2 MB an hour).
+    period_errors_ms: array[float] = field(default_factory=lambda: array("d"))
+    latencies_ms: array[float] = field(default_factory=lambda: array("d"))
+    fault_reason: str | None = None
+
+
+def percentiles(values: Sequence[float]) -> dict[str, float | None]:
+    if not values:
+        return {"p50": None, "p99": None, "max": None}
+    arr = np.asarray(values)
+    return {
+        "p50": float(np.percentile(arr, 50)),
+        "p99": float(np.percentile(arr, 99)),
+        "max": float(arr.max()),
+    }
