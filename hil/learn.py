@@ -52,8 +52,11 @@ class LearnError(ValueError):
     """Bad input to ``hil learn``: ``error: ...`` and exit code 2."""
 
 
-class Stopped(Exception):
-    """An episode ended the learning run: a fault, a lost bus or a signal."""
+class Stopped(BaseException):
+    """An episode ended the learning run: a fault, a lost bus or a signal. Like
+    KeyboardInterrupt it is a stop, not an error: it passes through the controller's run
+    (which sends the stop command on its way out) without being taken for an unexpected
+    error there."""
 
     def __init__(self, exit_code: int, reason: str) -> None:
         super().__init__(reason)

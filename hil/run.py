@@ -167,8 +167,10 @@ def execute(
     except BaseException as exc:
         # What was recorded stays; the summary says how the run ended.
         summary = {"error": f"{type(exc).__name__}: {exc}", "exit_code": None}
-        if controller is not None:
+        if controller is not None and isinstance(exc, Exception):
             summary = {**controller.summary(), **summary, "exit_code": int(controller.exit_code)}
+        elif controller is not None:  # a stop (a signal at hil learn's prompt): cut short
+            summary = {**controller.summary(), **summary, "exit_code": None}
         if recorder is not None:
             try:
                 summary["record"] = str(recorder.close(summary))

@@ -593,10 +593,14 @@ def test_another_dbc_is_checked_against_the_contract(tmp_path: Path) -> None:
     other.write_text(
         'VERSION ""\n\nBU_: A\n\nBO_ 128 Sync: 8 A\n SG_ counter : 0|8@1+ (1,0) [0|255] "" A\n'
     )
-    with pytest.raises(ProtocolError, match="lacks CartPoleEncoders"):
+    with pytest.raises(ProtocolError, match="lacks Heartbeat, SimControl"):
         load_database(str(other))
     text = DBC_PATH.read_text()
-    assert text.count("SG_ crc : 56|8@1+") == 4
+    assert text.count("SG_ crc : 56|8@1+") == 6  # two E2E messages for each of three tasks
+    no_nodes = tmp_path / "no_nodes.dbc"
+    no_nodes.write_text("\n".join(ln for ln in text.splitlines() if "VAL_ 1792 node_id" not in ln))
+    with pytest.raises(ProtocolError, match="node_id needs a value table"):
+        load_database(str(no_nodes))
     crc_moved = tmp_path / "crc_moved.dbc"
     crc_moved.write_text(text.replace("SG_ crc : 56|8@1+", "SG_ crc : 32|8@1+", 1))
     with pytest.raises(ProtocolError, match="crc must be byte 7"):

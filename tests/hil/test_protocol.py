@@ -28,6 +28,8 @@ FIXED_NAMES = {
     "CartPoleCommand": {"force", "enable", "sync_counter", "alive_counter", "crc"},
     "P3atOdometry": {"x", "y", "theta", "sync_counter", "alive_counter", "crc"},
     "P3atCommand": {"v", "omega", "enable", "sync_counter", "alive_counter", "crc"},
+    "PendulumEncoder": {"pole_angle", "sync_counter", "alive_counter", "crc"},
+    "PendulumCommand": {"force", "enable", "sync_counter", "alive_counter", "crc"},
     "Heartbeat": {"node_id", "state", "faults"},
 }
 
