@@ -3,7 +3,7 @@
 :class:`SimP3atRig` implements ``hil.learning.api.Rig`` for the P3-AT without a bus: the
 emulator's plant (``firmware_sim.plants.p3at.P3at`` with a plant variant's parameters), the
 node's odometry frame (x to 1 cm and theta to 2 pi / 4096, wrapped; y clipped to the field, as
-``firmware_sim.node._PlantAdapter.sample`` sends it; the DBC then rounds y to 1 mm), and the
+``firmware_sim.plants.p3at.P3atNode.sample`` sends it; the DBC then rounds y to 1 mm), and the
 loop's own filter (``hil.estimation.make_estimator("p3at")``, nominal parameters) driven as
 ``hil.loop.Controller.cycle`` drives it: after each reset the filter starts on the first frame
 and ``warmup_cycles`` frames in all are read with a zero command (3, as ``hil learn``'s
