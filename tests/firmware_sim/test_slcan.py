@@ -13,6 +13,7 @@ import can
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from strategies import slcan_frames
 
 from firmware_sim.slcan import (
     BEL,
@@ -201,24 +202,7 @@ def test_parse_line_never_raises_and_frames_reformat_to_the_same_line(line: byte
         assert format_frame(cmd.frame) == line[:1] + line[1:].upper() + CR
 
 
-def _frame(extended: bool, can_id: int, remote: bool, dlc: int, data: bytes) -> Frame:
-    can_id = can_id if extended else can_id & 0x7FF
-    if remote:
-        return Frame(can_id, extended, True, dlc, b"")
-    return Frame(can_id, extended, False, len(data), data)
-
-
-frames = st.builds(
-    _frame,
-    st.booleans(),
-    st.integers(0, 0x1FFFFFFF),
-    st.booleans(),
-    st.integers(0, 8),
-    st.binary(max_size=8),
-)
-
-
-@given(frames)
+@given(slcan_frames)
 def test_format_then_parse_round_trips(frame: Frame) -> None:
     line = format_frame(frame)
     assert line.endswith(CR) and len(line) <= 27
@@ -275,7 +259,7 @@ def test_splitter_is_chunking_invariant_and_never_raises(data: bytes, cuts: list
 
 
 @settings(max_examples=300)
-@given(st.binary(max_size=300), frames, st.lists(st.integers(0, 400), max_size=12))
+@given(st.binary(max_size=300), slcan_frames, st.lists(st.integers(0, 400), max_size=12))
 def test_a_frame_after_any_garbage_and_a_cr_is_parsed(
     garbage: bytes, frame: Frame, cuts: list[int]
 ) -> None:

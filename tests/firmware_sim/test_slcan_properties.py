@@ -13,6 +13,7 @@ import can
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from strategies import FAST, slcan_frames
 
 from firmware_sim.slcan import (
     BEL,
@@ -24,36 +25,18 @@ from firmware_sim.slcan import (
     format_frame,
 )
 
-FAST = settings(max_examples=80, deadline=None)
-
-
-def _frame(extended: bool, can_id: int, remote: bool, dlc: int, data: bytes) -> Frame:
-    can_id = can_id if extended else can_id & 0x7FF
-    if remote:
-        return Frame(can_id, extended, True, dlc, b"")
-    return Frame(can_id, extended, False, len(data), data)
-
-
-frames = st.builds(
-    _frame,
-    st.booleans(),
-    st.integers(0, 0x1FFFFFFF),
-    st.booleans(),
-    st.integers(0, 8),
-    st.binary(max_size=8),
-)
 # Lines the host may send: real commands, frames, near-misses and noise (no terminators).
 commands = st.sampled_from(
     [b"O", b"L", b"C", b"V", b"N", b"F", b"Z0", b"Z1", b"S6", b"S9", b"s031C", b"", b"X"]
 )
-near_frames = frames.map(lambda f: format_frame(f)[:-1]).flatmap(
+near_frames = slcan_frames.map(lambda f: format_frame(f)[:-1]).flatmap(
     lambda line: st.integers(0, len(line)).map(lambda k: line[:k])  # cut anywhere
 )
 noise = st.binary(max_size=80).map(lambda b: b.replace(b"\r", b"").replace(b"\n", b""))
-any_line = st.one_of(commands, near_frames, noise, frames.map(lambda f: format_frame(f)[:-1]))
+any_line = st.one_of(commands, near_frames, noise, slcan_frames.map(lambda f: format_frame(f)[:-1]))
 
 
-@FAST
+@settings(FAST, max_examples=80)
 @given(st.lists(any_line, max_size=40))
 def test_the_state_machine_never_raises_and_forwards_only_while_open(lines: list[bytes]) -> None:
     device = SlcanDevice()
@@ -81,9 +64,9 @@ def _chunks(data: bytes, cuts: list[int]) -> list[bytes]:
 garbage = noise.filter(lambda b: b[:1] not in (b"t", b"T", b"r", b"R"))
 
 
-@FAST
+@settings(FAST, max_examples=80)
 @given(
-    st.lists(st.tuples(st.lists(garbage, max_size=3), frames), max_size=25),
+    st.lists(st.tuples(st.lists(garbage, max_size=3), slcan_frames), max_size=25),
     st.lists(st.integers(0, 4000), max_size=20),
 )
 def test_a_stream_of_frames_and_garbage_cut_anywhere_gives_back_the_frames(
@@ -145,12 +128,8 @@ def _drain(fd: int) -> None:
             return
 
 
-@settings(
-    max_examples=30,
-    deadline=None,
-    suppress_health_check=[HealthCheck.function_scoped_fixture],
-)
-@given(st.binary(max_size=600), frames)
+@settings(FAST, max_examples=30, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.binary(max_size=600), slcan_frames)
 def test_the_pty_adapter_survives_any_bytes_and_still_forwards_the_next_frame(
     device: SlcanPtyBus, host_fd: int, data: bytes, frame: Frame
 ) -> None:

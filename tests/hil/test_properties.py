@@ -8,16 +8,25 @@ import gzip
 import itertools
 import tempfile
 from pathlib import Path
-from typing import Any
 
 import can
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from strategies import (
+    FAST,
+    can_ids,
+    can_messages,
+    contract_ids,
+    dbc_message_values,
+    e2e_heads,
+    e2e_message_names,
+    e2e_payloads,
+    frame_bits,
+)
 
 from hil.logs import LogError, extract, replay_frames
 from hil.protocol import (
-    E2E_MESSAGES,
     Codec,
     E2EReceiver,
     E2EStatus,
@@ -29,44 +38,13 @@ from hil.tasks import get_task
 
 CODEC = Codec()
 DB = load_database()
-FAST = settings(max_examples=60, deadline=None)
 CONTRACT_IDS = sorted(m.frame_id for m in DB.messages)
 EXAMPLE_LOG = Path(__file__).resolve().parents[2] / "logs" / "examples" / "cartpole-explore"
 
 
 # ---------------------------------------------------------------------------- codec
-def _raw_range(sig: Any) -> tuple[int, int]:
-    bits = sig.length
-    lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if sig.is_signed else (0, (1 << bits) - 1)
-    if sig.minimum is not None:
-        lo = max(lo, round((sig.minimum - sig.offset) / sig.scale))
-    if sig.maximum is not None:
-        hi = min(hi, round((sig.maximum - sig.offset) / sig.scale))
-    return lo, hi
-
-
-@st.composite
-def message_values(draw: st.DrawFn) -> tuple[str, dict[str, float]]:
-    """A contract message and signal values it can carry (multiplexed ones included)."""
-    message = draw(st.sampled_from(DB.messages))
-    values: dict[str, float] = {}
-    for sig in message.signals:
-        if sig.is_multiplexer:
-            ids = sorted({v for s in message.signals for v in (s.multiplexer_ids or [])})
-            values[sig.name] = draw(st.sampled_from(ids))
-    for sig in message.signals:
-        if sig.is_multiplexer or sig.name == "crc":
-            continue
-        if sig.multiplexer_ids and values.get(sig.multiplexer_signal) not in sig.multiplexer_ids:
-            continue
-        lo, hi = _raw_range(sig)
-        value = draw(st.integers(lo, hi)) * sig.scale + sig.offset
-        values[sig.name] = min(max(value, sig.minimum), sig.maximum)
-    return str(message.name), values
-
-
 @FAST
-@given(message_values())
+@given(dbc_message_values())
 def test_encode_decode_encode_gives_the_same_bytes(case: tuple[str, dict[str, float]]) -> None:
     name, values = case
     frame = CODEC.encode(name, values)
@@ -78,11 +56,7 @@ def test_encode_decode_encode_gives_the_same_bytes(case: tuple[str, dict[str, fl
 
 
 @FAST
-@given(
-    st.sampled_from(E2E_MESSAGES),
-    st.binary(min_size=7, max_size=7),
-    st.integers(0, 63),
-)
+@given(e2e_message_names, e2e_heads, frame_bits)
 def test_every_single_bit_flip_is_caught_by_the_receiver(name: str, head: bytes, bit: int) -> None:
     """Any frame with a valid crc, one bit flipped anywhere (crc byte included): BAD_CRC."""
     data = bytearray(head + bytes([crc8_sae_j1850(head)]))
@@ -118,7 +92,7 @@ def test_every_one_and_two_bit_error_is_caught_and_three_bit_errors_mostly() -> 
 
 @FAST
 @given(
-    st.one_of(st.sampled_from(CONTRACT_IDS), st.integers(0, 0x7FF)),
+    can_ids,
     st.binary(min_size=0, max_size=64),  # up to CAN FD's 64 bytes
     st.booleans(),
 )
@@ -136,7 +110,7 @@ def test_decode_of_any_frame_gives_values_or_protocol_error(
 
 
 @FAST
-@given(st.sampled_from(CONTRACT_IDS), st.binary(min_size=8, max_size=8))
+@given(contract_ids, st.binary(min_size=8, max_size=8))
 def test_decode_of_any_8_byte_payload_of_a_contract_id_never_raises_else(
     frame_id: int, data: bytes
 ) -> None:
@@ -149,22 +123,8 @@ def test_decode_of_any_8_byte_payload_of_a_contract_id_never_raises_else(
         assert CODEC.name_of(frame_id) == "SimControl", "only a multiplexed message may fail"
 
 
-# Payload lengths up to CAN FD's 64 bytes, and frames whose first 8 bytes carry a good crc
-# followed by more bytes (a receiver that checks only the first 8 would take them).
-def _with_good_crc(data: bytes) -> bytes:
-    head = bytearray(data[:8])
-    head[7] = crc8_sae_j1850(bytes(head[:7]))
-    return bytes(head) + data[8:]
-
-
-payloads = st.one_of(
-    st.binary(min_size=0, max_size=64),
-    st.binary(min_size=8, max_size=64).map(_with_good_crc),
-)
-
-
 @FAST
-@given(st.sampled_from(E2E_MESSAGES), payloads, st.integers(0, 255), st.booleans())
+@given(e2e_message_names, e2e_payloads, st.integers(0, 255), st.booleans())
 def test_the_receiver_classifies_any_payload(name: str, data: bytes, sync: int, fd: bool) -> None:
     """Arbitrary bytes under an E2E id, classic or CAN FD: a status, never an exception; OK
     only for 8 bytes with a good crc and the expected sync counter."""
@@ -197,9 +157,7 @@ frame_like_line = st.from_regex(
 )
 
 
-@settings(
-    max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
-)
+@settings(FAST, max_examples=25, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
     st.lists(st.tuples(st.integers(0, 1400), st.one_of(text_line, frame_like_line)), max_size=12),
     st.integers(0, 200),
@@ -231,19 +189,8 @@ def test_garbled_log_lines_are_counted_or_give_one_log_error(
     assert len(samples["states"]) == report["samples"] > 0
 
 
-frames = st.builds(
-    can.Message,
-    arbitration_id=st.one_of(st.sampled_from(CONTRACT_IDS), st.integers(0, 0x7FF)),
-    data=st.binary(max_size=8),
-    is_extended_id=st.booleans(),
-    is_remote_frame=st.booleans(),
-    is_error_frame=st.booleans(),
-    timestamp=st.floats(0, 1e9),
-)
-
-
 @FAST
-@given(st.lists(frames, max_size=60), st.sampled_from(["cartpole", "p3at"]))
+@given(st.lists(can_messages, max_size=60), st.sampled_from(["cartpole", "p3at"]))
 def test_replay_of_arbitrary_frames_never_raises(msgs: list[can.Message], task: str) -> None:
     cycles = replay_frames(msgs, get_task(task))
     syncs = [

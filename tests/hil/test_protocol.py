@@ -6,6 +6,7 @@ import can
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from strategies import FAST, dbc_signal_values, e2e_heads, frame_bits
 
 from hil.protocol import (
     CHECK_VALUE,
@@ -61,54 +62,19 @@ def test_crc_matches_the_catalogue_check_value():
         assert crc8_sae_j1850(data) == ref(data)
 
 
-@given(st.binary(min_size=7, max_size=7), st.integers(0, 63))
+@given(e2e_heads, frame_bits)
 def test_a_flipped_bit_is_always_detected(payload, bit):
     frame = bytearray(payload + bytes([crc8_sae_j1850(payload)]))
     frame[bit // 8] ^= 1 << (bit % 8)
     assert crc8_sae_j1850(bytes(frame[:7])) != frame[7]
 
 
-def _raw_strategy(signal):
-    """Raw integer values the signal's bits and declared [min, max] allow."""
-    bits = signal.length
-    lo, hi = (
-        (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if signal.is_signed else (0, (1 << bits) - 1)
-    )
-    if signal.minimum is not None:
-        lo = max(lo, round((signal.minimum - signal.offset) / signal.scale))
-    if signal.maximum is not None:
-        hi = min(hi, round((signal.maximum - signal.offset) / signal.scale))
-    return st.integers(lo, hi)
-
-
-def _values(message, draw):
-    values = {}
-    mux_values = None
-    for sig in message.signals:
-        if sig.is_multiplexer:
-            mux_values = sorted({v for s in message.signals for v in (s.multiplexer_ids or [])})
-            values[sig.name] = draw(st.sampled_from(mux_values))
-    for sig in message.signals:
-        if sig.is_multiplexer or sig.name == "crc":
-            continue
-        if sig.multiplexer_ids and values.get(sig.multiplexer_signal) not in sig.multiplexer_ids:
-            continue
-        value = draw(_raw_strategy(sig)) * sig.scale + sig.offset
-        # raw * scale can land one ulp outside the declared decimal bound; clamp to it.
-        if sig.minimum is not None:
-            value = max(value, sig.minimum)
-        if sig.maximum is not None:
-            value = min(value, sig.maximum)
-        values[sig.name] = value
-    return values
-
-
 @pytest.mark.parametrize("name", [m.name for m in DB.messages])
-@settings(max_examples=150, deadline=None)
+@settings(FAST, max_examples=150)
 @given(data=st.data())
 def test_every_message_round_trips_through_cantools(name, data):
     message = DB.get_message_by_name(name)
-    values = _values(message, data.draw)
+    values = data.draw(dbc_signal_values(message))
     frame = CODEC.encode(name, values)
     assert frame.arbitration_id == message.frame_id and len(frame.data) == 8
     decoded_name, decoded = CODEC.decode(frame)
