@@ -2,9 +2,9 @@
 
 The CAN logs are replayed through the controller's own filter and task code (``hil.logs``),
 so the states a policy is trained on are the states the loop computes online. The learning
-itself is ``crpi`` (``crpi train``'s settings and JSON line); the library never imports this
-module, and ``crpi train --from-logs`` / ``crpi extract`` are kept as the same commands,
-which import it only when they run.
+itself is ``crpi`` (``crpi.train_options``: ``crpi train``'s settings and JSON line); the
+library never imports this module, and ``crpi train --from-logs`` / ``crpi extract`` are kept
+as the same commands, whose CLI imports it only when they run.
 
 A ``hil learn`` folder (one holding ``learn.json``) given alone to ``--from-logs`` is rebuilt
 with the settings it recorded (``hil.learn.rebuild``): the learner's fits are replayed from its
@@ -19,8 +19,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from crpi.cli import (
+from crpi.train_options import (
     EXTRACT_DESCRIPTION,
+    METHOD_HELP,
     add_extract_options,
     add_train_options,
     check_out,
@@ -90,8 +91,6 @@ def extract_command(args: argparse.Namespace) -> int:
 
 def add_parsers(sub: Any) -> None:
     """``hil train`` and ``hil extract``."""
-    from crpi.cli import _METHOD_HELP
-
     tr = sub.add_parser(
         "train",
         help="learn a policy from CAN logs (or rebuild a hil learn run)",
@@ -101,7 +100,7 @@ def add_parsers(sub: Any) -> None:
         "train_settings are the defaults. A hil learn folder given alone is rebuilt with the "
         "settings it recorded (only --method may be given). Prints one JSON line: method, "
         "samples, subset_size, features, lspi_iterations, converged, seconds, task, logs.",
-        epilog=_METHOD_HELP,
+        epilog=METHOD_HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     tr.add_argument("--from-logs", nargs="+", type=Path, required=True, metavar="PATH")

@@ -7,13 +7,10 @@ import enum
 from array import array
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
 import can
 import numpy as np
-
-if TYPE_CHECKING:
-    from hil.loop.controller import Controller
 
 __all__ = [
     "EpisodeHook",
@@ -65,7 +62,7 @@ class EpisodeHook(Protocol):
     reset, or the operator's confirmation) and returns False when there is none left;
     ``done`` says whether the episode is over at this state, after ``steps`` actions."""
 
-    def begin(self, controller: Controller) -> bool: ...
+    def begin(self, controller: Any) -> bool: ...  # a hil.loop.Controller
 
     def done(self, state: np.ndarray, steps: int) -> bool: ...
 
