@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import gc
+import logging
 import os
 import sys
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -51,3 +54,33 @@ def trained_policies(pendulum_samples: crpi.Samples) -> dict[str, tuple[crpi.Pol
             warnings.simplefilter("ignore", crpi.ConvergenceWarning)
             out[method] = crpi.train(pendulum_samples, method, seed=0)
     return out
+
+
+class _LeakedBuses(logging.Handler):
+    """Collects python-can's own leak report: ``BusABC.__del__`` logs "... was not properly
+    shut down" for a bus collected before its ``shutdown()``."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.leaks: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        text = record.getMessage()
+        if "was not properly shut down" in text:
+            self.leaks.append(text)
+
+
+@pytest.fixture(autouse=True)
+def no_leaked_bus() -> Iterator[None]:
+    """Every python-can bus a test opens is shut down by the end of it (python-can's leak
+    check, made a failure): collected at the end of the test, a bus that was not shut down
+    reports itself."""
+    handler = _LeakedBuses()
+    logger = logging.getLogger("can")
+    logger.addHandler(handler)
+    try:
+        yield
+        gc.collect()
+    finally:
+        logger.removeHandler(handler)
+    assert not handler.leaks, f"python-can buses not shut down: {handler.leaks}"
