@@ -28,6 +28,8 @@ from hil.loop import Controller, LoopConfig
 from hil.protocol.transport import add_bus_options
 from hil.tasks import TASKS, Task, get_task
 
+LOCKSTEP_TIMEOUT = 5.0  # s: how long collect waits for an answer in lockstep
+
 
 class RandomPolicy:
     """Uniformly random actions from a seeded generator."""
@@ -117,7 +119,12 @@ def collect(args: argparse.Namespace) -> int:
     episodes = Episodes(
         task, args.episodes, manual_reset=args.manual_reset, progress=not args.quiet
     )
-    config = LoopConfig(period=task.period, mode=args.mode, status_interval=0)
+    # In lockstep the emulator answers when it is scheduled: a host busy with other work can
+    # stall it past the loop's default 1 s, which would cut an episode in two in the log.
+    # Waiting longer costs nothing there (hil learn waits as long).
+    config = LoopConfig(
+        period=task.period, mode=args.mode, status_interval=0, lockstep_timeout=LOCKSTEP_TIMEOUT
+    )
     try:
         summary = execute(
             task,
