@@ -93,6 +93,26 @@ class LSPIPendulum:
         out: NDArray[np.float64] = num / den
         return out
 
+    def integrate(
+        self,
+        th: NDArray[np.float64],
+        om: NDArray[np.float64],
+        u: NDArray[np.float64],
+        dt: float,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(theta, theta_dot) after ``dt`` with the force ``u`` held: classical RK4 in
+        sub-steps of at most ``dt / substeps`` of a control period (``self.dt``)."""
+        n = max(1, int(np.ceil(dt / (self.dt / self.substeps) - 1e-9)))
+        h = dt / n
+        for _ in range(n):
+            k1t, k1o = om, self._accel(th, om, u)
+            k2t, k2o = om + h / 2 * k1o, self._accel(th + h / 2 * k1t, om + h / 2 * k1o, u)
+            k3t, k3o = om + h / 2 * k2o, self._accel(th + h / 2 * k2t, om + h / 2 * k2o, u)
+            k4t, k4o = om + h * k3o, self._accel(th + h * k3t, om + h * k3o, u)
+            th = th + h / 6 * (k1t + 2 * k2t + 2 * k3t + k4t)
+            om = om + h / 6 * (k1o + 2 * k2o + 2 * k3o + k4o)
+        return th, om
+
     def reset(self, n: int, rng: np.random.Generator, spread: float = 0.1) -> NDArray[np.float64]:
         """``n`` initial states, (theta, theta_dot) uniform in [-spread, spread]^2."""
         return rng.uniform(-spread, spread, size=(n, 2))
@@ -105,15 +125,7 @@ class LSPIPendulum:
         if acts.size and (acts.min() < 0 or acts.max() >= self.n_actions):
             raise ValueError(f"actions must lie in [0, {self.n_actions}), got {acts}")
         u = np.asarray(self.forces)[acts] + rng.uniform(-self.noise, self.noise, size=acts.shape)
-        th, om = states[:, 0].copy(), states[:, 1].copy()
-        h = self.dt / self.substeps
-        for _ in range(self.substeps):
-            k1t, k1o = om, self._accel(th, om, u)
-            k2t, k2o = om + h / 2 * k1o, self._accel(th + h / 2 * k1t, om + h / 2 * k1o, u)
-            k3t, k3o = om + h / 2 * k2o, self._accel(th + h / 2 * k2t, om + h / 2 * k2o, u)
-            k4t, k4o = om + h * k3o, self._accel(th + h * k3t, om + h * k3o, u)
-            th = th + h / 6 * (k1t + 2 * k2t + 2 * k3t + k4t)
-            om = om + h / 6 * (k1o + 2 * k2o + 2 * k3o + k4o)
+        th, om = self.integrate(states[:, 0].copy(), states[:, 1].copy(), u, self.dt)
         nxt = np.stack([th, om], axis=1)
         fallen = np.abs(th) > self.fall_angle
         return nxt, np.where(fallen, -1.0, 0.0), fallen
@@ -228,17 +240,7 @@ class Pendulum:
     def step(self, force: float, dt: float) -> None:
         p = self.params
         u = float(force) + (self._rng.uniform(-p.noise, p.noise) if self.noise else 0.0)
-        n = max(1, int(np.ceil(dt / (p.dt / p.substeps) - 1e-9)))
-        h = dt / n
-        th, om = np.array([self._s[0]]), np.array([self._s[1]])
-        uu = np.array([u])
-        for _ in range(n):
-            k1t, k1o = om, p._accel(th, om, uu)
-            k2t, k2o = om + h / 2 * k1o, p._accel(th + h / 2 * k1t, om + h / 2 * k1o, uu)
-            k3t, k3o = om + h / 2 * k2o, p._accel(th + h / 2 * k2t, om + h / 2 * k2o, uu)
-            k4t, k4o = om + h * k3o, p._accel(th + h * k3t, om + h * k3o, uu)
-            th = th + h / 6 * (k1t + 2 * k2t + 2 * k3t + k4t)
-            om = om + h / 6 * (k1o + 2 * k2o + 2 * k3o + k4o)
+        th, om = p.integrate(np.array([self._s[0]]), np.array([self._s[1]]), np.array([u]), dt)
         self._s = np.array([th[0], om[0]])
 
 

@@ -265,3 +265,48 @@ class TimeToGoal(Outcome):
         if "cycles_to_path" not in self.result and self.task.absorbing(policy_state):
             self.result["time_to_path_s"] = cycle * self.period
             self.result["cycles_to_path"] = cycle
+
+
+class BalancingTask(Task):
+    """A task that must keep its plant inside a region (the cart-pole, the pendulum): its
+    absorbing states are the falls. What such tasks share: the outcome counts the cycles
+    inside, ``hil learn`` evaluates from a person-like start for ``--goal-cycles`` cycles and
+    keeps the longest, ``hil demo`` reports the cycles balanced. A subclass sets
+    ``region_text`` (the region in words)."""
+
+    outcome_kind = CyclesInside
+
+    @property
+    def region_text(self) -> str:
+        """The region the plant must stay in, in words (``hil demo``'s summary)."""
+        raise NotImplementedError
+
+    def episode_outcome(self, steps: int, absorbed: bool) -> dict[str, Any]:
+        """Cycles balanced: the acted steps, every one of them inside the region (an episode
+        ends at the first state outside)."""
+        n = int(steps)
+        return {"cycles_balanced": n, "longest_balanced_run": n, "fell": bool(absorbed)}
+
+    def evaluation_episode(self, goal_cycles: int, cap: int) -> tuple[int, Any]:
+        return goal_cycles, None
+
+    def learn_goal_reached(self, steps: int, outcome: dict[str, Any], goal_cycles: int) -> bool:
+        return steps >= goal_cycles and not outcome.get("fell", False)
+
+    def learn_score(self, steps: int, outcome: dict[str, Any]) -> float:
+        return float(steps)
+
+    def summary_line(self, summary: dict[str, Any]) -> str:
+        o, n = summary.get("outcome", {}), summary.get("active_cycles", 0)
+        kept = o.get("cycles_balanced", 0)
+        return (
+            f"balanced {kept} of {n} cycles ({kept * summary['period']:.1f} s inside "
+            f"{self.region_text})"
+        )
+
+    def goal_met(self, summary: dict[str, Any]) -> bool:
+        o = summary.get("outcome", {})
+        return bool(
+            summary.get("exit_code") == 0
+            and o.get("cycles_balanced") == summary.get("active_cycles")
+        )

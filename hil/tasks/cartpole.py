@@ -26,10 +26,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hil.tasks.base import CyclesInside, Task
+from hil.tasks.base import BalancingTask
 
 
-class CartPoleTask(Task):
+class CartPoleTask(BalancingTask):
     name = "cartpole"
     state_names = ("x", "x_dot", "theta", "theta_dot")
     gamma = 0.95
@@ -40,7 +40,6 @@ class CartPoleTask(Task):
     measured_signals = ("cart_position", "pole_angle")
     plant_state_names = ("x", "x_dot", "theta", "theta_dot")
     safe_limits = {"x": 0.45, "theta": math.pi / 4}  # noqa: RUF012
-    outcome_kind = CyclesInside
     learn_max_resets = 50
     learn_max_minutes = 10.0
     rerun_pairs = {"x": "cart_position", "theta": "pole_angle"}  # noqa: RUF012
@@ -95,23 +94,8 @@ class CartPoleTask(Task):
             f"upright (within {self.person_theta:g} rad), both at rest"
         )
 
-    def episode_outcome(self, steps: int, absorbed: bool) -> dict[str, Any]:
-        """Cycles balanced: the acted steps, every one of them inside the region (an episode
-        ends at the first state outside)."""
-        n = int(steps)
-        return {"cycles_balanced": n, "longest_balanced_run": n, "fell": bool(absorbed)}
-
     estimator_entry = "hil.estimation:CartPoleEstimator"
     learner_entry = "hil.learning.cartpole:for_task"
-
-    def evaluation_episode(self, goal_cycles: int, cap: int) -> tuple[int, Any]:
-        return goal_cycles, None
-
-    def learn_goal_reached(self, steps: int, outcome: dict[str, Any], goal_cycles: int) -> bool:
-        return steps >= goal_cycles and not outcome.get("fell", False)
-
-    def learn_score(self, steps: int, outcome: dict[str, Any]) -> float:
-        return float(steps)
 
     demo_seconds = 20.0
 
@@ -119,21 +103,6 @@ class CartPoleTask(Task):
     def region_text(self) -> str:
         return (
             f"|theta| <= {math.degrees(self.angle_limit):.0f} deg, |x| <= {self.position_limit} m"
-        )
-
-    def summary_line(self, summary: dict[str, Any]) -> str:
-        o, n = summary.get("outcome", {}), summary.get("active_cycles", 0)
-        kept = o.get("cycles_balanced", 0)
-        return (
-            f"balanced {kept} of {n} cycles ({kept * summary['period']:.1f} s inside "
-            f"{self.region_text})"
-        )
-
-    def goal_met(self, summary: dict[str, Any]) -> bool:
-        o = summary.get("outcome", {})
-        return bool(
-            summary.get("exit_code") == 0
-            and o.get("cycles_balanced") == summary.get("active_cycles")
         )
 
     def describe(self) -> dict[str, Any]:

@@ -20,10 +20,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hil.tasks.base import CyclesInside, Task
+from hil.tasks.base import BalancingTask
 
 
-class PendulumTask(Task):
+class PendulumTask(BalancingTask):
     name = "pendulum"
     state_names = ("theta", "theta_dot")
     gamma = 0.95
@@ -36,7 +36,6 @@ class PendulumTask(Task):
     # A fallen pole is harmless on this plant, but a run that lets it swing past 3 pi / 4 has
     # lost it: FAULT, as the cart-pole's range does.
     safe_limits = {"theta": 3 * math.pi / 4}  # noqa: RUF012
-    outcome_kind = CyclesInside
     fall_angle = math.pi / 2
     start_spread = 0.1
     # crpi's defaults are the paper's pendulum settings.
@@ -75,40 +74,15 @@ class PendulumTask(Task):
     def reset_instructions(self, start: NDArray[np.float64] | None) -> str:
         return f"hold the pole upright (within {self.start_spread:g} rad), at rest"
 
-    def episode_outcome(self, steps: int, absorbed: bool) -> dict[str, Any]:
-        n = int(steps)
-        return {"cycles_balanced": n, "longest_balanced_run": n, "fell": bool(absorbed)}
-
     estimator_entry = "hil.estimation:PendulumEstimator"
     learner_entry = "hil.learning.plain:for_task"
 
-    def evaluation_episode(self, goal_cycles: int, cap: int) -> tuple[int, Any]:
-        return goal_cycles, None
+    @property
+    def region_text(self) -> str:
+        return f"|theta| <= {math.degrees(self.fall_angle):.0f} deg"
 
-    def learn_goal_reached(self, steps: int, outcome: dict[str, Any], goal_cycles: int) -> bool:
-        return steps >= goal_cycles and not outcome.get("fell", False)
-
-    def learn_score(self, steps: int, outcome: dict[str, Any]) -> float:
-        return float(steps)
-
-    region_text = "|theta| <= 90 deg"
     demo_from_logs_episodes = 100  # hil demo --pendulum: collect, train from logs, run
     demo_cycles = 3000
-
-    def summary_line(self, summary: dict[str, Any]) -> str:
-        o, n = summary.get("outcome", {}), summary.get("active_cycles", 0)
-        kept = o.get("cycles_balanced", 0)
-        return (
-            f"balanced {kept} of {n} cycles ({kept * summary['period']:.1f} s inside "
-            f"{self.region_text})"
-        )
-
-    def goal_met(self, summary: dict[str, Any]) -> bool:
-        o = summary.get("outcome", {})
-        return bool(
-            summary.get("exit_code") == 0
-            and o.get("cycles_balanced") == summary.get("active_cycles")
-        )
 
     def describe(self) -> dict[str, Any]:
         return {**super().describe(), "forces": list(self.forces)}
