@@ -14,6 +14,12 @@ from pathlib import Path
 
 from firmware_sim.process import ServeProcess
 
+# can_logger stops on SIGINT (KeyboardInterrupt). A SIGINT that is ignored here, as it is in
+# a job a shell started in the background, would be ignored by can_logger too (an ignored
+# signal stays ignored across exec, and Python then installs no handler): it would never
+# stop. Handle it here, so that the child starts with the default.
+signal.signal(signal.SIGINT, signal.default_int_handler)
+
 GROUP = "239.74.163.2"
 out = Path(sys.argv[1])
 folder = out.parent
@@ -43,7 +49,22 @@ with ServeProcess(["--plant", "cartpole", *bus, "--mode", "lockstep", "--seed", 
     result["collect_rc"] = run.returncode
     result["collect_stderr"] = run.stderr[-2000:]
     time.sleep(0.5)
+    try:
+        status = Path(f"/proc/{logger.pid}/status").read_text()
+        result["logger_signals"] = [
+            ln for ln in status.splitlines() if ln.startswith(("SigBlk", "SigIgn", "SigCgt"))
+        ]
+    except OSError:
+        pass
     logger.send_signal(signal.SIGINT)
-    logger.communicate(timeout=20)
+    try:
+        tail, _ = logger.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        # Say why in the result instead of leaving the logger running: its signal masks, and
+        # what it printed.
+        logger.kill()
+        tail, _ = logger.communicate()
+        result["logger_hung"] = True
+    result["logger_output"] = (seen + (tail or b"")).decode(errors="replace")[-2000:]
     result["logger_rc"] = logger.returncode
 out.write_text(json.dumps(result))

@@ -325,6 +325,7 @@ def test_training_works_from_a_can_logger_recording(
     assert proc.returncode == 0, proc.stderr
     got = json.loads(result.read_text())
     assert got["logger_started"] and got["collect_rc"] == 0, got
+    assert not got.get("logger_hung"), got  # can_logger must end on SIGINT, its file closed
     ours, _ = extract([tmp_path / "run"])
     theirs, theirs_report = extract([tmp_path / "logger.asc"])
     assert theirs_report["task"] == "cartpole" and theirs_report["episodes"] == 100
