@@ -70,17 +70,38 @@ class _LeakedBuses(logging.Handler):
             self.leaks.append(text)
 
 
+_buses_opened = [0]  # python-can buses made in this process so far
+
+
+def _count_buses() -> None:
+    import can
+
+    init = can.BusABC.__init__
+
+    def counting_init(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        _buses_opened[0] += 1
+        init(self, *args, **kwargs)
+
+    can.BusABC.__init__ = counting_init  # type: ignore[method-assign]
+
+
+_count_buses()
+
+
 @pytest.fixture(autouse=True)
 def no_leaked_bus() -> Iterator[None]:
     """Every python-can bus a test opens is shut down by the end of it (python-can's leak
     check, made a failure): collected at the end of the test, a bus that was not shut down
-    reports itself."""
+    reports itself. The full collection (some 0.1 s) runs only after a test that opened a
+    bus in this process."""
     handler = _LeakedBuses()
     logger = logging.getLogger("can")
     logger.addHandler(handler)
+    opened = _buses_opened[0]
     try:
         yield
-        gc.collect()
+        if _buses_opened[0] != opened:
+            gc.collect()
     finally:
         logger.removeHandler(handler)
     assert not handler.leaks, f"python-can buses not shut down: {handler.leaks}"
