@@ -271,10 +271,25 @@ class BalancingTask(Task):
     """A task that must keep its plant inside a region (the cart-pole, the pendulum): its
     absorbing states are the falls. What such tasks share: the outcome counts the cycles
     inside, ``hil learn`` evaluates from a person-like start for ``--goal-cycles`` cycles and
-    keeps the longest, ``hil demo`` reports the cycles balanced. A subclass sets
+    keeps the longest, ``hil demo`` reports the cycles balanced. Both push a cart with a force:
+    the actions are force levels (``default_forces``, or ``forces=``). A subclass gives
     ``region_text`` (the region in words)."""
 
     outcome_kind = CyclesInside
+    default_forces: tuple[float, ...]  # N, the force levels of the actions
+
+    def __init__(self, forces: tuple[float, ...] | None = None) -> None:
+        self.forces = tuple(float(f) for f in (self.default_forces if forces is None else forces))
+        self.action_names = tuple(f"force {f:+g} N" for f in self.forces)
+
+    def command(self, action: int, state: NDArray[np.float64]) -> dict[str, float]:
+        return {"force": self.forces[self.check_action(action)]}
+
+    def zero_command(self) -> dict[str, float]:
+        return {"force": 0.0}
+
+    def describe(self) -> dict[str, Any]:
+        return {**super().describe(), "forces": list(self.forces)}
 
     @property
     def region_text(self) -> str:

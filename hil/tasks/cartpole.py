@@ -51,15 +51,7 @@ class CartPoleTask(BalancingTask):
     train_settings: dict[str, Any] = {"n_subset": 600, "n_neighbors": 20, "n_features": 100}  # noqa: RUF012
     explore_episodes = 3000
 
-    def __init__(self, forces: tuple[float, ...] = (-8.0, 0.0, 8.0)) -> None:
-        self.forces = tuple(float(f) for f in forces)
-        self.action_names = tuple(f"force {f:+g} N" for f in self.forces)
-
-    def command(self, action: int, state: NDArray[np.float64]) -> dict[str, float]:
-        return {"force": self.forces[self.check_action(action)]}
-
-    def zero_command(self) -> dict[str, float]:
-        return {"force": 0.0}
+    default_forces = (-8.0, 0.0, 8.0)
 
     def inside(self, state: NDArray[np.float64]) -> bool:
         return bool(abs(state[2]) <= self.angle_limit and abs(state[0]) <= self.position_limit)
@@ -104,9 +96,6 @@ class CartPoleTask(BalancingTask):
         return (
             f"|theta| <= {math.degrees(self.angle_limit):.0f} deg, |x| <= {self.position_limit} m"
         )
-
-    def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "forces": list(self.forces)}
 
 
 CARTPOLE = CartPoleTask()

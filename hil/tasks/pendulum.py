@@ -45,15 +45,7 @@ class PendulumTask(BalancingTask):
     learn_max_minutes = 10.0
     rerun_pairs = {"theta": "pole_angle"}  # noqa: RUF012
 
-    def __init__(self, forces: tuple[float, ...] = (-50.0, 0.0, 50.0)) -> None:
-        self.forces = tuple(float(f) for f in forces)
-        self.action_names = tuple(f"force {f:+g} N" for f in self.forces)
-
-    def command(self, action: int, state: NDArray[np.float64]) -> dict[str, float]:
-        return {"force": self.forces[self.check_action(action)]}
-
-    def zero_command(self) -> dict[str, float]:
-        return {"force": 0.0}
+    default_forces = (-50.0, 0.0, 50.0)
 
     def absorbing(self, state: NDArray[np.float64]) -> bool:
         return bool(abs(state[0]) > self.fall_angle)
@@ -83,9 +75,6 @@ class PendulumTask(BalancingTask):
 
     demo_from_logs_episodes = 100  # hil demo --pendulum: collect, train from logs, run
     demo_cycles = 3000
-
-    def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "forces": list(self.forces)}
 
 
 PENDULUM = PendulumTask()
