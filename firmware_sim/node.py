@@ -186,7 +186,18 @@ class NodeFirmware:
                 if msg is not None:
                     self.handle(msg)
             self._tick()
+        self._drain()
         return self.stats
+
+    def _drain(self, idle: float = 0.05) -> None:
+        """Handle the frames that arrived before the stop: a command sent just before the
+        host closed its adapter and the stop signal came is counted, not lost. Ends after
+        ``idle`` seconds without a frame, or after a bounded number of frames (a flooded bus)."""
+        for _ in range(16 * MAX_FRAMES_PER_TICK):
+            msg = self.bus.recv(timeout=idle)
+            if msg is None:
+                return
+            self.handle(msg)
 
     def _tick(self) -> None:
         """Wall-clock duties: realtime integration, watchdog and heartbeat."""

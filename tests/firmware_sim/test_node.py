@@ -176,6 +176,26 @@ def test_realtime_watchdog_trips_three_periods_after_the_last_command():
         h.close()
 
 
+def test_frames_queued_before_the_stop_are_handled_not_lost():
+    """A Sync and its command reach the node's queue, and the stop comes before the node took
+    them (the host closed its adapter and sent SIGTERM right after its last command): serve()
+    still answers the Sync and counts the command before it returns."""
+    channel = f"node-test-{next(_channels)}"
+    node_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    host = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    try:
+        node = NodeFirmware(node_bus, "cartpole", seed=0)
+        host.send(CODEC.encode("Sync", {"counter": 7}))
+        host.send(E2ESender(CODEC, CARTPOLE.command_message).frame({"force": 0.0, "enable": 1}, 7))
+        node.stop()
+        stats = node.serve(max_seconds=5)
+        assert stats.syncs == 1 and stats.answers == 1
+        assert stats.commands_ok == 1
+    finally:
+        host.shutdown()
+        node_bus.shutdown()
+
+
 def test_bad_crc_and_stale_sync_commands_are_ignored_and_counted(cartpole: Harness):
     cartpole.sync()
     cartpole.command({"force": 2.0})
