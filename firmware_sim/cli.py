@@ -214,7 +214,7 @@ def _serve(args: argparse.Namespace) -> int:
     if args.interface is None:
         from firmware_sim.slcan import SlcanPtyBus
 
-        pty_bus = SlcanPtyBus()
+        pty_bus = SlcanPtyBus(io_thread=False)  # the node loop is always in recv()
         bus = pty_bus
         ready.update(interface="slcan", channel=pty_bus.slave_path)
     else:

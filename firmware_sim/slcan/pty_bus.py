@@ -1,7 +1,9 @@
 """The I/O side: :class:`SlcanPtyBus`, the adapter on the master side of a pty, exposed to the
-emulator as a python-can bus. One I/O thread reads the host's lines into
-:class:`~firmware_sim.slcan.device.SlcanDevice` and writes the replies and forwarded frames
-back through the adapter's FIFO; ``stats`` counts what happened."""
+emulator as a python-can bus. The host's lines go into
+:class:`~firmware_sim.slcan.device.SlcanDevice`, whose replies and the forwarded frames go back
+through the adapter's FIFO; ``stats`` counts what happened. By default an I/O thread does the
+reading and the writing; with ``io_thread=False`` the caller's ``recv()`` does it itself (no
+thread hand-off on the receive path)."""
 
 from __future__ import annotations
 
@@ -66,6 +68,15 @@ class SlcanPtyBus(can.BusABC):
         once through a pipe).
     :param read_size: bytes read from the pty per call.
     :param hardware_version, software_version, serial_number: the ``V`` and ``N`` replies.
+    :param io_thread: True (default): an I/O thread reads the pty, answers the host's
+        commands and flushes the FIFO at any time; ``recv()`` takes frames off a queue.
+        False: no thread; ``recv()`` itself waits on the pty (and the wake pipe), reads what
+        is there, answers the host's lines at once, flushes the FIFO and returns the first
+        frame, keeping the rest for the next calls. The host's commands (``O``, ``V``, ...)
+        are then answered only while someone is in ``recv()``: meant for a node whose loop
+        always is (``firmware-sim serve``), it saves the hand-off from the I/O thread to the
+        receiver (some 0.1-0.3 ms per frame on a small machine). ``send()`` is the same in
+        both modes (thread-safe, never blocks).
 
     The emulator process keeps the slave fd open for the lifetime of the bus, so the pty
     never hangs up: a host can close and reopen the slave path. pyserial's open flushes what
@@ -84,6 +95,7 @@ class SlcanPtyBus(can.BusABC):
         hardware_version: int = 10,
         software_version: int = 13,
         serial_number: str = "CRP1",
+        io_thread: bool = True,
         **kwargs: Any,
     ) -> None:
         if tx_queue_size < 1:
@@ -105,6 +117,13 @@ class SlcanPtyBus(can.BusABC):
         self._read_size = read_size
         self._splitter = LineSplitter()
         self._rx: queue.Queue[can.Message] = queue.Queue(maxsize=rx_queue_size)
+        # io_thread=False: the frames read but not yet returned by recv(), and the lock that
+        # recv() holds while it uses the fds (shutdown() waits for it before closing them).
+        self._io_thread = bool(io_thread)
+        self._inline: collections.deque[can.Message] = collections.deque()
+        self._inline_size = rx_queue_size
+        self._recv_lock = threading.Lock()
+        self._error_count = 0
         # The adapter's FIFO towards the host: whole lines, each (bytes, is_frame). The head
         # line may be partly written; its rest is in _tx_head and is always finished first,
         # so the host never sees a torn line.
@@ -133,10 +152,11 @@ class SlcanPtyBus(can.BusABC):
             os.set_blocking(self._wake_w, False)
             self.channel_info = f"SLCAN adapter emulation on {self.slave_path}"
             super().__init__(channel=self.slave_path if channel is None else channel, **kwargs)
-            self._thread = threading.Thread(
-                target=self._run, name=f"slcan-pty {self.slave_path}", daemon=True
-            )
-            self._thread.start()
+            if self._io_thread:
+                self._thread = threading.Thread(
+                    target=self._run, name=f"slcan-pty {self.slave_path}", daemon=True
+                )
+                self._thread.start()
         except BaseException:
             self._closed = True
             for fd in fds:
@@ -148,6 +168,9 @@ class SlcanPtyBus(can.BusABC):
         # After shutdown, raise: BusABC.recv(None) would otherwise spin on (None, False).
         if self._closed:
             raise can.CanOperationError("recv() on a shut-down SlcanPtyBus")
+        if not self._io_thread:
+            with self._recv_lock:
+                return self._recv_inline(timeout), False
         try:
             if timeout is None:
                 # block, but wake up to notice a shutdown
@@ -198,7 +221,8 @@ class SlcanPtyBus(can.BusABC):
             self._noise_rng = random.Random(seed)
 
     def shutdown(self) -> None:
-        """Stop the I/O thread and close the pty. Safe to call more than once."""
+        """Stop the I/O thread (or wake a ``recv()`` in progress) and close the pty. Safe to
+        call more than once."""
         if self._closed:
             return
         self._closed = True
@@ -210,6 +234,13 @@ class SlcanPtyBus(can.BusABC):
             if self._thread.is_alive():  # pragma: no cover - only if the thread hangs
                 LOG.error("slcan I/O thread did not stop; leaving its fds open")
                 return
+        if not self._io_thread:
+            # a recv() in another thread is woken by the pipe and sees _closed: wait for it
+            # to leave its select() before the fds it waits on are closed
+            if not self._recv_lock.acquire(timeout=5.0):  # pragma: no cover - a hung recv
+                LOG.error("slcan recv() did not return; leaving its fds open")
+                return
+            self._recv_lock.release()
         for fd in (self._master, self._slave, self._wake_r, self._wake_w):
             os.close(fd)
 
@@ -278,33 +309,72 @@ class SlcanPtyBus(can.BusABC):
         self._tx.clear()
         self._tx.extend(kept)
 
+    def _recv_inline(self, timeout: float | None) -> can.Message | None:
+        """``recv()`` without the I/O thread (with ``_recv_lock`` held): wait on the pty and
+        the wake pipe until a frame is there, ``timeout`` has passed or the bus shuts down;
+        answer the host's lines and flush the FIFO on the way."""
+        if self._inline:
+            return self._inline.popleft()
+        deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
+        while True:  # bounded by the deadline, or (timeout None) by a frame or shutdown
+            if self._closed:
+                raise can.CanOperationError("SlcanPtyBus shut down during recv()")
+            wait = (
+                self._poll_interval if deadline is None else max(0.0, deadline - time.monotonic())
+            )
+            try:
+                self._poll_once(wait)
+            except Exception:
+                self._count_error()
+            if self._inline:
+                return self._inline.popleft()
+            if deadline is not None and time.monotonic() >= deadline:
+                return None
+
+    def _poll_once(self, wait: float) -> None:
+        """One select() on the pty and the wake pipe (at most ``wait`` seconds), then read
+        and answer what came, and write what is pending and fits."""
+        with self._tx_lock:
+            want_write = bool(self._tx or self._tx_head)
+        readable, writable, _ = select.select(
+            [self._master, self._wake_r], [self._master] if want_write else [], [], wait
+        )
+        if self._wake_r in readable:
+            try:
+                os.read(self._wake_r, 4096)
+            except BlockingIOError:
+                pass
+        if self._master in readable:
+            self._read_and_handle()
+        if writable:
+            with self._tx_lock:
+                self._flush_locked()
+
+    def _count_error(self) -> None:
+        self._error_count += 1
+        self.stats["errors"] += 1
+        if self._error_count <= 3 or self._error_count % 1000 == 0:  # rate-limited log
+            LOG.exception("slcan I/O error #%d (going on)", self._error_count)
+
+    def _deliver(self, msg: can.Message) -> bool:
+        """Hand a host frame to recv(); False when its queue is full."""
+        if self._io_thread:
+            try:
+                self._rx.put_nowait(msg)
+            except queue.Full:
+                return False
+            return True
+        if len(self._inline) >= self._inline_size:
+            return False
+        self._inline.append(msg)
+        return True
+
     def _run(self) -> None:
-        error_count = 0
         while not self._stop.is_set():  # bounded by shutdown
             try:
-                with self._tx_lock:
-                    want_write = bool(self._tx or self._tx_head)
-                readable, writable, _ = select.select(
-                    [self._master, self._wake_r],
-                    [self._master] if want_write else [],
-                    [],
-                    self._poll_interval,
-                )
-                if self._wake_r in readable:
-                    try:
-                        os.read(self._wake_r, 4096)
-                    except BlockingIOError:
-                        pass
-                if self._master in readable:
-                    self._read_and_handle()
-                if writable:
-                    with self._tx_lock:
-                        self._flush_locked()
+                self._poll_once(self._poll_interval)
             except Exception:
-                error_count += 1
-                self.stats["errors"] += 1
-                if error_count <= 3 or error_count % 1000 == 0:  # rate-limited log
-                    LOG.exception("slcan I/O thread error #%d (going on)", error_count)
+                self._count_error()
                 self._stop.wait(self._poll_interval)
 
     def _read_and_handle(self) -> None:
@@ -317,7 +387,7 @@ class SlcanPtyBus(can.BusABC):
                 raise
             data = b""
         if not data:  # hung up; cannot happen while we hold the slave fd: idle a little
-            self._stop.wait(self._poll_interval)
+            self._stop.wait(self._poll_interval if self._io_thread else 0.001)
             return
         stats = self.stats
         stats["bytes_in"] += len(data)
@@ -340,10 +410,9 @@ class SlcanPtyBus(can.BusABC):
                 with self._tx_lock:
                     self._drop_queued_frames_locked()
             if reply.frame is not None:
-                try:
-                    self._rx.put_nowait(reply.frame.to_message(now, self.slave_path))
+                if self._deliver(reply.frame.to_message(now, self.slave_path)):
                     stats["frames_in"] += 1
-                except queue.Full:
+                else:
                     stats["dropped_in"] += 1
                     self.device.raise_flags(FLAG_TX_FIFO_FULL | FLAG_DATA_OVERRUN)
             replies += reply.data

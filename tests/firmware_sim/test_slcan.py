@@ -4,6 +4,7 @@ python-can ``slcan`` host talking to it."""
 from __future__ import annotations
 
 import os
+import queue
 import select
 import threading
 import time
@@ -52,10 +53,52 @@ def no_leaks() -> Iterator[None]:
     assert threading.active_count() == threads, [t.name for t in threading.enumerate()]
 
 
-@pytest.fixture
-def device() -> Iterator[SlcanPtyBus]:
-    with SlcanPtyBus() as bus:
-        yield bus
+class InlinePump:
+    """An ``io_thread=False`` adapter with a receiver that is always in ``recv()``, as the
+    node's serve loop is: a thread calls ``recv()`` and keeps the frames for this object's
+    ``recv()``; everything else is the bus itself."""
+
+    def __init__(self, bus: SlcanPtyBus) -> None:
+        self.bus = bus
+        self.frames: queue.Queue[can.Message] = queue.Queue()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="inline-pump")
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():  # bounded by close()
+            msg = self.bus.recv(0.005)
+            if msg is not None:
+                self.frames.put(msg)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        try:
+            return self.frames.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=HOST_TIMEOUT)
+        self.bus.shutdown()
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.bus, name)
+
+
+@pytest.fixture(params=["io-thread", "inline"])
+def device(request: pytest.FixtureRequest) -> Iterator[SlcanPtyBus]:
+    """The adapter in both modes: with its I/O thread, and with ``io_thread=False`` behind
+    a receiver that is always in ``recv()`` (:class:`InlinePump`)."""
+    if request.param == "io-thread":
+        with SlcanPtyBus() as bus:
+            yield bus
+        return
+    pump = InlinePump(SlcanPtyBus(io_thread=False))
+    try:
+        yield pump  # type: ignore[misc]
+    finally:
+        pump.close()
 
 
 def open_host(path: str) -> can.BusABC:
@@ -659,3 +702,114 @@ def test_python_can_recv_timeout_zero_returns_none_on_an_ack(
     assert host.recv(timeout=0) is None  # the z line
     got = host.recv(timeout=0)
     assert got is not None and got.arbitration_id == 0x2
+
+
+# --------------------------------------------------------------------------- io_thread=False
+def test_inline_mode_answers_the_host_only_inside_recv() -> None:
+    """No thread: a host line waits in the pty until recv() runs, which answers it at once
+    and returns the frames, the first now and the rest on the next calls."""
+    threads = threading.active_count()
+    with SlcanPtyBus(io_thread=False) as device:
+        assert threading.active_count() == threads
+        raw = RawHost(device.slave_path)
+        try:
+            raw.write(b"V\rN\rO\r")
+            time.sleep(0.05)
+            assert raw.read(1, timeout=0.05) == b""  # nobody read it yet
+            assert device.recv(0) is None
+            assert raw.read(len(b"V1013\rNCRP1\r\r")) == b"V1013\rNCRP1\r\r"
+            raw.write(b"t1232AABB\rt7FF0\rT1ABCDEF01FF\rgarbage\r" + b"X" * 300 + b"\r")
+            got = recv_n(device, 3)
+            assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
+                (0x123, b"\xaa\xbb"),
+                (0x7FF, b""),
+                (0x1ABCDEF0, b"\xff"),
+            ]
+            assert all(abs(m.timestamp - time.time()) < 5 for m in got)
+            assert raw.read(9, timeout=0.5) == b"z\rz\rZ\r" + BEL + BEL
+            stats = device.stats
+            assert stats["frames_in"] == 3 and stats["bel_replies"] == 2
+            assert stats["overlong_lines"] == 1 and stats["cr_replies"] == 6
+            assert stats["errors"] == 0
+        finally:
+            raw.close()
+
+
+def test_inline_mode_flushes_the_fifo_in_recv() -> None:
+    """Lines queued for a host that did not read go out when recv() runs, whole and in
+    order; without a recv() nothing moves."""
+    with SlcanPtyBus(io_thread=False, tx_queue_size=100) as device:
+        raw = RawHost(device.slave_path)
+        try:
+            raw.write(b"O\r")
+            assert device.recv(0.05) is None and raw.read(1) == b"\r"
+            n = 800  # more than the pty buffer (some 750 frame lines): the rest is queued
+            for i in range(n):
+                device.send(can.Message(arbitration_id=0x100, data=i.to_bytes(8, "big")))
+            pending = device.tx_pending
+            assert pending > 0
+            seen: list[int] = []
+            splitter = LineSplitter()
+            for _ in range(1000):  # bounded
+                data = raw.read(4096, timeout=0.02)
+                if not data and device.tx_pending == pending and pending:
+                    device.recv(0.01)  # the host made room: recv() writes what waits
+                pending = device.tx_pending
+                for line in splitter.feed(data):
+                    cmd = parse_line(line) if line is not None else None
+                    assert cmd is not None and cmd.frame is not None, line
+                    seen.append(int.from_bytes(cmd.frame.data, "big"))
+                if len(seen) == n:
+                    break
+            assert seen == list(range(n))
+            assert device.stats["frames_out"] == n and device.tx_pending == 0
+        finally:
+            raw.close()
+
+
+def test_inline_mode_host_close_and_reopen_with_python_can() -> None:
+    with SlcanPtyBus(io_thread=False) as device:
+        for k in range(2):
+            host = open_host(device.slave_path)
+            try:
+                host.send(can.Message(arbitration_id=0x10 + k, is_extended_id=False))
+                got = device.recv(HOST_TIMEOUT)
+                assert got is not None and got.arbitration_id == 0x10 + k
+                assert device.is_open
+                device.send(can.Message(arbitration_id=0x20 + k, is_extended_id=False))
+                back = host.recv(HOST_TIMEOUT)
+                while back is not None and back.arbitration_id != 0x20 + k:
+                    back = host.recv(HOST_TIMEOUT)
+                assert back is not None
+            finally:
+                host.shutdown()  # C
+            device.recv(0.05)  # reads the C
+            assert not device.is_open
+            device.send(can.Message(arbitration_id=0x2, is_extended_id=False))  # closed
+        assert device.stats["dropped_closed"] == 2
+
+
+def test_inline_mode_shutdown_wakes_a_blocked_recv_and_later_calls_raise() -> None:
+    device = SlcanPtyBus(io_thread=False, poll_interval=5.0)
+    errors: list[BaseException] = []
+
+    def blocked() -> None:
+        try:
+            device.recv(None)
+        except can.CanOperationError as exc:
+            errors.append(exc)
+
+    reader = threading.Thread(target=blocked)
+    reader.start()
+    time.sleep(0.05)
+    start = time.monotonic()
+    device.shutdown()
+    reader.join(timeout=HOST_TIMEOUT)
+    assert not reader.is_alive() and len(errors) == 1
+    assert time.monotonic() - start < 1.0  # woken by the pipe, not by the 5 s poll
+    device.shutdown()
+    for timeout in (0, 0.01, None):
+        with pytest.raises(can.CanOperationError):
+            device.recv(timeout)
+    with pytest.raises(can.CanOperationError):
+        device.send(can.Message(arbitration_id=1))
