@@ -11,6 +11,9 @@ loop has:
   with 1 ms between exchanges: the difference is what waking an idle process costs here.
 * ``emulator_rtt``: ``firmware-sim serve --mode realtime`` behind its SLCAN pty, a raw pty
   client writing Sync lines: the emulated node's answer time (adapter, firmware, plant).
+  ``emulator_rtt.<plant>.node`` is the node's own measure of the same answers, from the
+  Sync's bytes read off the pty to the answer line written (``answer_us_p50`` / ``p99`` /
+  ``max`` of its stop line), and the most plant time it integrated between the two.
 * ``slcan_recv_buffered``: python-can's ``slcan`` ``recv()`` of one frame that is already in
   the pty buffer: the cost of its byte-by-byte read.
 * ``update``: the controller's work between the answer and the command (Kalman filter step
@@ -120,6 +123,16 @@ def emulator_rtt(n: int) -> dict[str, Any]:
             out[plant] = _stats(_round_trips(fd, n, 0.05, line, answer))
             os.write(fd, b"C\r")
             os.close(fd)
+            _, stopped = node.stop()
+            stats = stopped.get("stats", {})
+            if "answer_us_p50" in stats:
+                out[plant]["node"] = {
+                    "p50_us": stats["answer_us_p50"],
+                    "p99_us": stats["answer_us_p99"],
+                    "max_us": stats["answer_us_max"],
+                    "sync_integrated_max_us": stats["sync_integrated_us_max"],
+                    "answers": stats["answers"],
+                }
     return out
 
 
@@ -209,6 +222,11 @@ def table(result: dict[str, Any]) -> str:
             cell(r["emulator_rtt"]["cartpole"]),
         ),
         ("emulator Sync -> answer, P3-AT", cell(r["emulator_rtt"]["p3at"])),
+        *[
+            (f"the same, {name}, in the node (pty read -> answer written)", cell(s["node"]))
+            for name, s in r["emulator_rtt"].items()
+            if "node" in s
+        ],
         ("python-can slcan recv() of a frame already buffered", cell(r["slcan_recv_buffered"])),
         ("Kalman step + Policy.act, cart-pole, back to back", cell(r["update"]["cartpole"]["hot"])),
         ("the same after 47 ms asleep", cell(r["update"]["cartpole"]["after_idle"])),

@@ -23,13 +23,30 @@ The node follows the wire contract (``hil/protocol``, DESIGN.md section 3):
 * A ``Sync`` with the same counter as the previous one, less than half a period after it
   (a duplicated frame), is ignored and counted (``repeated_syncs``): the plant does not
   advance twice.
+
+Answer first. A Sync is answered before any other work: in realtime mode the plant is kept
+integrated to within ``REALTIME_TICK`` (1 ms) of the wall clock while the node idles, so that
+at a Sync only that short remainder is integrated (up to the Sync's arrival, the time its
+frame was read from the bus, ``msg.timestamp``) before the answer is sampled and sent; the
+watchdog and the heartbeat come after. In lockstep mode the period is integrated as soon as
+the cycle's valid command arrives (while the host works), and the next Sync is answered
+without integrating; when no valid command came (the watchdog case, the first cycles) the
+Sync advances the period itself, as before. The trajectory is the same bit for bit: what the
+early advance did is undone (plant and generator restored) when anything that would have come
+before it arrives first, a second valid command or a SimControl, and redone at the Sync.
+``NodeStats`` measures the answer time in the node (``answer_us_p50`` / ``answer_us_p99`` /
+``answer_us_max``, from the Sync's arrival to the answer's write) and the most plant time
+integrated between a Sync and its answer (``sync_integrated_us_max``).
 """
 
 from __future__ import annotations
 
+import collections
+import copy
 import math
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -53,6 +70,9 @@ Mode = Literal["lockstep", "realtime"]
 WATCHDOG_PERIODS = 3
 MAX_FRAMES_PER_TICK = 64  # frames taken off the queue before each tick (serve)
 HEARTBEAT_PERIOD = 0.1
+REALTIME_TICK = 0.001  # realtime: the plant is kept integrated this close to the wall clock
+IDLE_WAIT = 0.01  # the longest recv() wait of the serve loop
+ANSWER_SAMPLES = 4096  # answer times kept for the percentiles (the latest ones)
 
 
 @dataclass
@@ -89,6 +109,42 @@ class NodeStats:
     reboots: int = 0
     repeated_syncs: int = 0
     extra: dict[str, int] = field(default_factory=dict)
+    # Answer time in the node: from the Sync's arrival (``msg.timestamp``: for the SLCAN pty
+    # the moment its bytes were read) to the answer's write, over the latest ANSWER_SAMPLES
+    # answers (the percentiles are refreshed by :meth:`summarize`, which serve() calls).
+    answer_us_p50: float = 0.0
+    answer_us_p99: float = 0.0
+    answer_us_max: float = 0.0
+    # The most plant time integrated between a Sync's arrival and its answer (us): realtime,
+    # the remainder since the last tick; lockstep, a period when the Sync advanced it.
+    sync_integrated_us_max: float = 0.0
+    # lockstep: periods integrated at the cycle's command (ahead of the Sync), at the Sync,
+    # and early advances undone (a second command or a SimControl came first)
+    advanced_at_command: int = 0
+    advanced_at_sync: int = 0
+    ahead_undone: int = 0
+
+    def __post_init__(self) -> None:
+        self._answer_us: collections.deque[float] = collections.deque(maxlen=ANSWER_SAMPLES)
+
+    def record_answer(self, us: float, integrated_us: float) -> None:
+        self._answer_us.append(us)
+        if us > self.answer_us_max:
+            self.answer_us_max = us
+        if integrated_us > self.sync_integrated_us_max:
+            self.sync_integrated_us_max = integrated_us
+
+    def answer_times_us(self) -> list[float]:
+        """The answer times kept (the latest ANSWER_SAMPLES), oldest first."""
+        return list(self._answer_us)
+
+    def summarize(self) -> NodeStats:
+        """Refresh ``answer_us_p50`` and ``answer_us_p99`` from the answer times kept."""
+        if self._answer_us:
+            a = np.asarray(self._answer_us, dtype=np.float64)
+            self.answer_us_p50 = float(np.percentile(a, 50))
+            self.answer_us_p99 = float(np.percentile(a, 99))
+        return self
 
 
 class NodeFirmware:
@@ -143,6 +199,9 @@ class NodeFirmware:
         self.last_sync: int | None = None
         self._last_sync_time = -math.inf
         self._fresh = True  # lockstep: the next Sync samples without advancing
+        # lockstep: the plant (copy) and generator state before the period integrated at the
+        # cycle's command; None when the next Sync has to advance the period itself
+        self._ahead: tuple[Any, Mapping[str, Any]] | None = None
         self._missed = 0  # lockstep watchdog: Syncs since the last valid command
         self._last_cmd_time = time.monotonic()
         self._plant_time = time.monotonic()
@@ -170,7 +229,7 @@ class NodeFirmware:
         while not self._stop.is_set():
             if deadline is not None and time.monotonic() >= deadline:
                 break
-            msg = self.bus.recv(timeout=0.01)
+            msg = self.bus.recv(timeout=self._idle_wait())
             # Take every frame already queued before the wall-clock duties. Real firmware
             # receives frames by interrupt as they arrive; when this process was not
             # scheduled for a while (a loaded host), commands that did arrive in time are
@@ -187,7 +246,16 @@ class NodeFirmware:
                     self.handle(msg)
             self._tick()
         self._drain()
-        return self.stats
+        return self.stats.summarize()
+
+    def _idle_wait(self) -> float:
+        """How long the serve loop may wait for a frame: in realtime until the plant is a
+        tick behind the wall clock (or the heartbeat is due)."""
+        if self.mode != "realtime":
+            return IDLE_WAIT
+        now = time.monotonic()
+        due = min(self._plant_time + REALTIME_TICK, self._next_heartbeat)
+        return min(IDLE_WAIT, max(0.0, due - now))
 
     def _drain(self, idle: float = 0.05) -> None:
         """Handle the frames that arrived before the stop: a command sent just before the
@@ -215,11 +283,21 @@ class NodeFirmware:
             )
             self._send_heartbeat()
 
-    def _integrate(self, now: float) -> None:
+    def _integrate(self, now: float) -> float:
+        """Realtime: integrate the plant up to ``now`` (monotonic); the plant time done."""
         dt = now - self._plant_time
         if dt > 0:
             self.adapter.advance(dt)
             self._plant_time = now
+            return dt
+        return 0.0
+
+    @staticmethod
+    def _arrival(msg: can.Message, now: float) -> float:
+        """The monotonic time ``msg`` arrived: ``now`` less its age by ``msg.timestamp``
+        (wall clock, set by the bus on reception); ``now`` when the timestamp is unusable."""
+        age = time.time() - msg.timestamp
+        return now - age if 0.0 <= age < 1.0 else now
 
     # ------------------------------------------------------------------ frames
     def handle(self, msg: can.Message) -> None:
@@ -254,21 +332,31 @@ class NodeFirmware:
         self._last_sync_time = now
         self.stats.syncs += 1
         self.last_sync = counter
+        integrated = 0.0
         if self.mode == "lockstep":
             if self.state == NodeState.ACTIVE:
                 self._missed += 1
                 if self._missed > WATCHDOG_PERIODS:
                     self._trip_watchdog()
-            if not self._fresh:
+            if self._fresh:
+                self._ahead = None  # the state was set since: it is what this Sync samples
+            elif self._ahead is not None:
+                self._ahead = None  # integrated at the cycle's command already
+            else:
                 self.adapter.advance(self.period)
+                self.stats.advanced_at_sync += 1
+                integrated = self.period
             self._fresh = False
         else:
-            self._integrate(time.monotonic())
-        self._answer()
+            # the remainder since the last tick, up to the Sync's arrival
+            integrated = self._integrate(self._arrival(msg, now))
+        self._answer(msg.timestamp, integrated)
         if self.mode == "lockstep" and self.stats.syncs % 2 == 0:
             self._send_heartbeat()
 
-    def _answer(self) -> None:
+    def _answer(self, arrived: float, integrated: float) -> None:
+        """Sample the plant and send the measurement frame; ``arrived`` (``msg.timestamp`` of
+        the Sync) and ``integrated`` (the plant time integrated for it, s) go to the stats."""
         inj = self.injection
         if inj.silent:
             return
@@ -291,6 +379,7 @@ class NodeFirmware:
             time.sleep(inj.delay)
         self._send(frame)
         self.stats.answers += 1
+        self.stats.record_answer((time.time() - arrived) * 1e6, integrated * 1e6)
 
     def _on_command(self, msg: can.Message) -> None:
         status, values = self.cmd_rx.check(msg, expected_sync=self.last_sync)
@@ -308,13 +397,38 @@ class NodeFirmware:
             return
         self.stats.commands_ok += 1
         if self.mode == "realtime":
-            self._integrate(time.monotonic())
+            now = time.monotonic()
+            self._integrate(self._arrival(msg, now))
+        else:
+            self._undo_ahead()  # a second command this cycle: it is the one that counts
         self._missed = 0
         self._last_cmd_time = time.monotonic()
-        if self.state == NodeState.FAULT:
-            return  # latched: the actuator stays at zero
-        self.adapter.apply(values)
-        self.state = NodeState.ACTIVE if values.get("enable") else NodeState.READY
+        if self.state != NodeState.FAULT:  # latched: the actuator stays at zero
+            self.adapter.apply(values)
+            self.state = NodeState.ACTIVE if values.get("enable") else NodeState.READY
+        if self.mode == "lockstep" and not self._fresh:
+            self._advance_ahead()
+
+    def _advance_ahead(self) -> None:
+        """Lockstep: integrate the coming period now, after the cycle's command, keeping what
+        is needed to undo it (the plant, copied, and the generator's state)."""
+        plant = self.adapter.plant
+        memo: dict[int, Any] = {id(self.rng): self.rng, id(self.params): self.params}
+        self._ahead = (copy.deepcopy(plant, memo), self.rng.bit_generator.state)
+        self.adapter.advance(self.period)
+        self.stats.advanced_at_command += 1
+
+    def _undo_ahead(self) -> None:
+        """Undo the period integrated at the command (the next Sync integrates it), before
+        anything that would have come before it: the trajectory stays what it was."""
+        if self._ahead is None:
+            return
+        plant, rng_state = self._ahead
+        self._ahead = None
+        self.adapter.plant = plant
+        self.rng.bit_generator.state = rng_state
+        self.stats.advanced_at_command -= 1
+        self.stats.ahead_undone += 1
 
     def _trip_watchdog(self) -> None:
         self.adapter.zero()
@@ -332,6 +446,7 @@ class NodeFirmware:
         if target not in (0, self.node_id):
             return
         self.stats.sim_controls += 1
+        self._undo_ahead()  # as if the period were still to be integrated at the next Sync
         cmd = int(v["command"])
         if cmd == 0:
             self._reset(self.task.initial_state(self.rng))
@@ -381,6 +496,7 @@ class NodeFirmware:
         power-up. The plant, being physics, goes on; fault injection (the test harness's,
         not the firmware's) stays."""
         self.stats.reboots += 1
+        self._undo_ahead()
         self.adapter.zero()
         self.sender.reset()
         self.cmd_rx.reset()
@@ -424,5 +540,8 @@ class NodeFirmware:
             self.stats.extra["send_errors"] = self.stats.extra.get("send_errors", 0) + 1
 
     def true_state(self) -> np.ndarray:
-        """The plant's true state (for tests and the estimator's evaluation)."""
-        return np.asarray(self.adapter.plant.state, dtype=np.float64)
+        """The plant's true state (for tests and the estimator's evaluation). In lockstep,
+        the state of the last Sync until the next one (also when the coming period was
+        integrated early, at the command)."""
+        plant = self.adapter.plant if self._ahead is None else self._ahead[0]
+        return np.asarray(plant.state, dtype=np.float64)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from firmware_sim.node import NodeFirmware
+from firmware_sim.slcan import SlcanPtyBus
 from hil.protocol import Codec, E2EReceiver, E2ESender, E2EStatus, FaultBits, NodeState
 from hil.tasks import CARTPOLE
 
@@ -319,3 +320,149 @@ def test_p3at_odometry_frames_hold_any_pose(pose):
         assert h.node.stats.extra.get("encode_errors", 0) == 0
     finally:
         h.close()
+
+
+# --------------------------------------------------------------------------- answer first
+def test_lockstep_trajectory_is_the_plant_advanced_one_period_per_sync():
+    """The node integrates a cycle's period when its command arrives (ahead of the Sync),
+    and undoes that when a second command or a SimControl comes first: the answers are
+    still exactly those of the plant driven directly, one ``advance(period)`` per Sync after
+    the last command of the cycle, the first Sync after a reset sampling the reset state."""
+    from firmware_sim.plants import get_plant
+
+    seed = 5
+    h = Harness("cartpole", mode="lockstep", seed=seed)
+    ref = get_plant("cartpole").node_plant(np.random.default_rng(seed), noise=True)
+    period = h.node.period
+    try:
+        start = [0.01, 0.05, 0.02, 0.0]
+        h.sim_control(command=2, state_0=start[0], state_1=start[1])
+        h.sim_control(command=3, state_2=start[2], state_3=start[3])
+        ref.reset(np.asarray(start))
+        fresh = True
+        for k in range(60):
+            status, values = h.sync()
+            if not fresh:
+                ref.advance(period)
+            fresh = False
+            assert status is E2EStatus.OK and values is not None, k
+            expected = ref.sample()
+            for name, value in expected.items():
+                assert values[name] == pytest.approx(value, abs=1e-9), (k, name)
+            force = round(3.0 * np.sin(0.7 * k), 2)
+            h.command({"force": force})
+            ref.apply({"force": force, "enable": 1})
+            if k % 7 == 3:  # a second valid command in the cycle: the one that counts
+                h.command({"force": -force})
+                ref.apply({"force": -force, "enable": 1})
+            elif k == 20:  # a reset right after the command
+                h.sim_control(command=2, state_0=-0.02, state_1=0.0)
+                h.sim_control(command=3, state_2=-0.01, state_3=0.1)
+                ref.reset(np.asarray([-0.02, 0.0, -0.01, 0.1]))
+                fresh = True
+            elif k == 40:  # a reseed right after the command: a new plant, new noise
+                h.sim_control(command=4, seed=77)
+                ref.rng = np.random.default_rng(77)
+                ref.make()
+        stats = h.node.stats
+        assert stats.advanced_at_command >= 45  # most periods integrated ahead of the Sync
+        assert stats.ahead_undone >= 10  # the second commands, the reset and the reseed
+        assert stats.advanced_at_sync <= 3  # the cycles whose early advance was undone
+    finally:
+        h.close()
+
+
+def _slcan_node(plant: str, **kw: object) -> tuple[SlcanPtyBus, NodeFirmware, threading.Thread]:
+    bus = SlcanPtyBus(io_thread=False)
+    node = NodeFirmware(bus, plant, **kw)  # type: ignore[arg-type]
+    thread = threading.Thread(target=node.serve, kwargs={"max_seconds": 60})
+    thread.start()
+    return bus, node, thread
+
+
+def test_realtime_answers_over_the_slcan_pty_integrate_at_most_a_tick_before_answering():
+    """Realtime behind the SLCAN pty (``io_thread=False``, as ``firmware-sim serve`` runs
+    it), a python-can ``slcan`` host: the node keeps the plant integrated near the wall
+    clock, so between a Sync's arrival and its answer it integrates only the rest of a tick
+    (REALTIME_TICK, 1 ms; a 10 ms idle wait would leave up to 10 ms), and it measures its
+    answer times."""
+    from firmware_sim.node import REALTIME_TICK
+
+    bus, node, thread = _slcan_node("cartpole", mode="realtime", seed=0)
+    host = can.Bus(interface="slcan", channel=bus.slave_path, sleep_after_open=0)
+    rx = E2EReceiver(CODEC, CARTPOLE.measurement_message)
+    rng = np.random.default_rng(0)
+    try:
+        n = 40
+        for c in range(n):
+            host.send(CODEC.encode("Sync", {"counter": c}))
+            deadline = time.monotonic() + 1.0
+            status = None
+            while status is None and time.monotonic() < deadline:
+                msg = host.recv(0.1)
+                if msg is not None and msg.arbitration_id == rx.frame_id:
+                    status, _ = rx.check(msg, expected_sync=c)
+            assert status is E2EStatus.OK, c
+            time.sleep(float(rng.uniform(0.005, 0.03)))
+    finally:
+        host.shutdown()
+        node.stop()
+        thread.join(timeout=5)
+        bus.shutdown()
+    stats = node.stats.summarize()
+    assert stats.answers == n and len(stats.answer_times_us()) == n
+    # at most a tick, with room for a scheduling delay of the node's thread on a busy host
+    assert 0 < stats.sync_integrated_us_max <= 2.5 * REALTIME_TICK * 1e6
+    assert 0 < stats.answer_us_p50 <= stats.answer_us_p99 <= stats.answer_us_max < 50_000
+
+
+@pytest.mark.parametrize("transport", ["virtual", "slcan-pty"])
+def test_realtime_answer_carries_the_state_at_the_syncs_arrival(transport: str):
+    """A cart coasting at 0.3 m/s (no friction, no noise, no force, pole upright): the
+    positions answered differ by 0.3 m/s times the time between the Syncs' sends, within
+    one integration substep (1 ms) and the encoder's quantum: the node samples the plant at
+    each Sync's arrival, not whenever it gets round to it."""
+    from firmware_sim.plants.cartpole import CartPole
+
+    v = 0.3
+    if transport == "virtual":
+        h = Harness("cartpole", mode="realtime", seed=0, noise=False)
+        node, send, recv, close = h.node, h.bus.send, h.bus.recv, h.close
+    else:
+        bus, node, thread = _slcan_node("cartpole", mode="realtime", seed=0, noise=False)
+        host = can.Bus(interface="slcan", channel=bus.slave_path, sleep_after_open=0)
+
+        def close() -> None:
+            host.shutdown()
+            node.stop()
+            thread.join(timeout=5)
+            bus.shutdown()
+
+        send, recv = host.send, host.recv
+    try:
+        node.adapter.plant = CartPole(friction=False, noise=False)
+        send(CODEC.encode("SimControl", {"command": 2, "state_0": -0.1, "state_1": v}))
+        send(CODEC.encode("SimControl", {"command": 3, "state_2": 0.0, "state_3": 0.0}))
+        time.sleep(0.05)
+        rx = E2EReceiver(CODEC, CARTPOLE.measurement_message)
+        sent, xs = [], []
+        for c in range(15):
+            t = time.time()
+            send(CODEC.encode("Sync", {"counter": c}))
+            values = None
+            deadline = time.monotonic() + 1.0
+            while values is None and time.monotonic() < deadline:
+                msg = recv(0.1)
+                if msg is not None and msg.arbitration_id == rx.frame_id:
+                    _, values = rx.check(msg, expected_sync=c)
+            assert values is not None, c
+            sent.append(t)
+            xs.append(values["cart_position"])
+            time.sleep(0.02)
+    finally:
+        close()
+    quantum = CODEC.message("CartPoleEncoders").get_signal_by_name("cart_position").scale
+    moved = np.asarray(xs) - xs[0]
+    expected = v * (np.asarray(sent) - sent[0])
+    assert moved[-1] > 0.05
+    np.testing.assert_allclose(moved, expected, atol=v * 1e-3 + 2 * quantum)
