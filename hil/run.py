@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.loop import Controller, ExitCode, LoopConfig, install_signal_handlers
+from hil.loop.readers import READERS
 from hil.protocol.transport import add_bus_options
 from hil.tasks import TASKS, Task, get_task
 
@@ -44,14 +45,19 @@ def open_bus(interface: str | None, channel: str | None) -> Any:
     import can
 
     kwargs: dict[str, Any] = {}
-    if interface == "slcan" and channel and channel.startswith("/dev/pts/"):
+    asked = interface
+    if interface == "slcan":
+        # python-can's slcan with the buffered reader of hil.protocol.slcan (the same frames,
+        # a tenth of the CPU per frame); python-can tools reach it as interface fast_slcan.
+        interface = "fast_slcan"
+    if interface == "fast_slcan" and channel and channel.startswith("/dev/pts/"):
         kwargs["sleep_after_open"] = 0  # an emulated adapter on a pty needs no settle time
     try:
         if interface is None and channel is None:
             return can.Bus(**kwargs)  # python-can's own configuration (can.rc, env, can.conf)
         return can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanError, ValueError, ImportError, OSError, NotImplementedError) as exc:
-        raise ConnectionError(f"cannot open the CAN bus ({interface}, {channel}): {exc}") from None
+        raise ConnectionError(f"cannot open the CAN bus ({asked}, {channel}): {exc}") from None
 
 
 def stage_start(controller: Controller, start: Any) -> None:
@@ -229,7 +235,11 @@ def run(args: argparse.Namespace) -> int:
 
         record = Path(args.record) if args.record else default_run_folder(task.name)
     config = LoopConfig(
-        period=args.period, mode=args.mode, cycles=args.cycles, duration=args.duration
+        period=args.period,
+        mode=args.mode,
+        cycles=args.cycles,
+        duration=args.duration,
+        reader=getattr(args, "reader", "direct"),
     )
     print(f"hil run: {task.name}, {args.mode}, period {args.period} s", file=sys.stderr)
     summary = execute(
@@ -284,6 +294,14 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--record", help="the run folder [logs/<time>-<task>/]")
     p.add_argument("--no-record", action="store_true", help="do not record")
     p.add_argument("--rt", action="store_true", help="ask for SCHED_FIFO scheduling")
+    p.add_argument(
+        "--reader",
+        choices=tuple(READERS),
+        default="direct",
+        help="how frames are taken off the bus: direct (the loop's own thread reads, also "
+        "while it waits for the next cycle; the default) or thread (a python-can Notifier "
+        "thread fills a queue the loop drains) [direct]",
+    )
     p.add_argument(
         "--start",
         metavar="VALUES",

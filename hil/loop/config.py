@@ -98,6 +98,10 @@ class LoopConfig:
     warmup_cycles: int = 2  # valid frames read INACTIVE before going ACTIVE
     warn_interval: float = 5.0  # seconds between repeated overrun warnings
     reader: str = "direct"  # or "thread": a can.Notifier thread feeds a queue
+    # Realtime: the last part of the wait for a cycle's start is spent running the cycle's
+    # work once on a twin of the estimator (and the policy on its state), then spinning, so
+    # the real work at the deadline runs warm. Seconds; 0 sleeps (and reads) to the start.
+    warm_before: float = 0.0005
     status_interval: float = 2.0  # seconds between progress lines on the log (0: none)
     after_goal: float | None = None  # p3at: stop this many seconds after reaching the path
 
@@ -119,6 +123,8 @@ class LoopStats:
     read_errors: int = 0  # the bus raised on recv (the adapter gone)
     foreign_frames: int = 0  # frames the contract does not assign to our node: not acted on
     drained_at_start: int = 0  # frames queued before the first Sync, consumed, never used
+    idle_frames: int = 0  # frames read while waiting for a cycle's start (realtime)
+    warm_ups: int = 0  # cycles whose work ran first on the estimator's twin (warm_before)
     # array("d"): 8 bytes a value, not a 32-byte float object and pointer (a list grew the
     # controller by 4.6 MB an hour at 20 Hz; these arrays grow by 1.2 MB an hour).
     period_errors_ms: array[float] = field(default_factory=lambda: array("d"))

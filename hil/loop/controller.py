@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import gc
 import math
 import sys
@@ -27,7 +28,7 @@ from hil.loop.config import (
 )
 from hil.loop.readers import READERS, FrameReader, Garbage, LinkError
 from hil.loop.safety import SafetyRules
-from hil.loop.schedule import Schedule
+from hil.loop.schedule import Schedule, sleep_until
 from hil.protocol import Codec, E2EReceiver, E2ESender, E2EStatus, NodeState, ProtocolError
 from hil.tasks import Task
 
@@ -88,6 +89,9 @@ class Controller:
         self._t0 = 0.0
         self._last_status = 0
         self._last_pstate: np.ndarray | None = None
+        self._last_measured: dict[str, float] | None = None
+        self._twin: Any = None  # the estimator's twin that _warm steps
+        self._answer_ended = False
 
     # ------------------------------------------------------------------ control
     def request_stop(self, code: ExitCode = ExitCode.INTERRUPTED) -> None:
@@ -189,48 +193,99 @@ class Controller:
         self.rules.frame_error()
 
     def _read(self, sync: int, deadline_ns: int) -> dict[str, float] | None:
-        """Wait until ``deadline_ns`` for the frame answering Sync ``sync``."""
+        """Wait until ``deadline_ns`` for the frame answering Sync ``sync``; every other
+        frame that comes meanwhile is recorded and handled."""
         while True:
             left = (deadline_ns - time.monotonic_ns()) / 1e9
             if left <= 0:
                 return None
-            try:
-                msg = self.reader.get(left)
-            except Garbage:
-                self._garbage()
-                continue
-            except LinkError as exc:
-                self.stats.read_errors += 1
-                self._fault(f"cannot read from the bus: {exc}")
-                return None
-            if msg is None:
-                continue  # an ack line or a timeout: the deadline check decides
-            if self.recorder is not None and not msg.is_error_frame:
-                self.recorder.can_frame(msg, rx=True)
-            if msg.arbitration_id != self.meas_id or msg.is_extended_id or msg.is_error_frame:
-                self._take(msg)
-                continue
-            last_alive, lost = self.rx.last_alive, self.rx.lost
-            status, values = self.rx.check(msg, expected_sync=sync)
-            if status is E2EStatus.OK and values is not None:
-                if self.rx.lost - lost > self.config.max_missing:
-                    # More frames skipped than the loop lets pass without a fault: the
-                    # sender's counter restarted (a reboot), this is not the same run.
-                    self._node_rebooted(
-                        f"alive counter {last_alive} -> {int(values['alive_counter'])}"
-                    )
-                    return None
+            got = self._next_frame(left)
+            if got is None:
+                if self.state is LoopState.FAULT:
+                    return None  # the bus failed
+                continue  # an ack line, an unreadable line or a timeout: the deadline decides
+            values = self._on_frame(got, sync)
+            if values is not None or self._answer_ended:
                 return values
-            alive = self.rx.alive_of(msg)
-            if status is E2EStatus.WRONG_SYNC and last_alive is not None and alive is not None:
-                if 0 < (last_alive - alive) & 0xFF < 128:
-                    self.stats.out_of_order += 1  # older than the frame already accepted
-            # The receiver counts every status (self.rx.counts, the summary's crc_errors,
-            # sync_errors, repeated_frames, malformed_frames); a bad crc, a late answer to an
-            # earlier Sync (stale) and a wrong length are errors of the crc/sync rule. A
-            # repeated frame is not.
-            if status in (E2EStatus.BAD_CRC, E2EStatus.WRONG_SYNC, E2EStatus.WRONG_LENGTH):
-                self.rules.frame_error()
+
+    def _next_frame(self, timeout: float) -> can.Message | None:
+        """One frame from the reader within ``timeout``; an unreadable line is counted, a
+        failed bus is a FAULT (then None)."""
+        try:
+            return self.reader.get(timeout)
+        except Garbage:
+            self._garbage()
+        except LinkError as exc:
+            self.stats.read_errors += 1
+            self._fault(f"cannot read from the bus: {exc}")
+        return None
+
+    def _idle_until(self, start_ns: int) -> None:
+        """Realtime: pass the time to the next cycle's start reading the bus, so that every
+        frame (other nodes', heartbeats, a late answer) is recorded and handled while it
+        arrives and the cycle never starts behind a queue. The last ``warm_before`` seconds
+        run the cycle's work on a twin of the estimator and then spin (see :meth:`_warm`)."""
+        warm_ns = int(self.config.warm_before * 1e9)
+        next_sync = self.counter
+        while self.state is not LoopState.FAULT:
+            left = start_ns - time.monotonic_ns()
+            if left <= warm_ns:
+                break
+            got = self._next_frame((left - warm_ns) / 1e9)
+            if got is not None:
+                self.stats.idle_frames += 1
+                self._on_frame(got, next_sync)  # no answer is due: counted as out of cycle
+        if warm_ns > 0:
+            self._warm()
+        sleep_until(start_ns)
+
+    def _warm(self) -> None:
+        """Run this cycle's work (the estimator's step, the policy) once on a twin of the
+        estimator, so that the real work a moment later finds its code and data in the
+        caches: after 47 ms asleep the cart-pole's filter step and policy took 0.75-0.87 ms
+        (p50), warmed 0.35 ms (benchmarks.latency). Best effort: any error drops the twin
+        (a new one is copied on the next cycle)."""
+        if self._last_measured is None or self.filter.valid_frames == 0:
+            return
+        try:
+            if self._twin is None:
+                self._twin = copy.deepcopy(self.estimator)
+            self._twin.step(self._last_measured, self.last_command)
+            self.policy.act(np.asarray(self._twin.policy_state(), dtype=np.float64))
+            self.stats.warm_ups += 1
+        except Exception:
+            self._twin = None
+
+    def _on_frame(self, msg: can.Message, sync: int) -> dict[str, float] | None:
+        """Record and handle one frame; the values when it is the valid answer to ``sync``.
+        ``_answer_ended`` tells the caller to stop waiting (a reboot was seen)."""
+        self._answer_ended = False
+        if self.recorder is not None and not msg.is_error_frame:
+            self.recorder.can_frame(msg, rx=True)
+        if msg.arbitration_id != self.meas_id or msg.is_extended_id or msg.is_error_frame:
+            self._take(msg)
+            return None
+        last_alive, lost = self.rx.last_alive, self.rx.lost
+        status, values = self.rx.check(msg, expected_sync=sync)
+        if status is E2EStatus.OK and values is not None:
+            if self.rx.lost - lost > self.config.max_missing:
+                # More frames skipped than the loop lets pass without a fault: the
+                # sender's counter restarted (a reboot), this is not the same run.
+                self._node_rebooted(f"alive counter {last_alive} -> {int(values['alive_counter'])}")
+                self._answer_ended = True
+                return None
+            return values
+        alive = self.rx.alive_of(msg)
+        if status is E2EStatus.WRONG_SYNC and last_alive is not None and alive is not None:
+            if 0 < (last_alive - alive) & 0xFF < 128:
+                self.stats.out_of_order += 1  # older than the frame already accepted
+        # The receiver counts every status (self.rx.counts, the summary's crc_errors,
+        # sync_errors, repeated_frames, malformed_frames); a bad crc, a late answer to an
+        # earlier Sync (stale) and a wrong length are errors of the crc/sync rule. A
+        # repeated frame is not.
+        if status in (E2EStatus.BAD_CRC, E2EStatus.WRONG_SYNC, E2EStatus.WRONG_LENGTH):
+            self.rules.frame_error()
+        return None
 
     # ------------------------------------------------------------------ the loop
     def cycle(self, k: int, sync_ns: int, deadline_ns: int) -> None:
@@ -247,6 +302,7 @@ class Controller:
         else:
             self.rules.frame_ok()
             measured = signals_of(values)
+            self._last_measured = measured
         reason = self.rules.error_rate()
         if reason:
             self._fault(reason)
@@ -359,7 +415,9 @@ class Controller:
                         break
                 if self.state is LoopState.FAULT:
                     break
-                now, deadline = schedule.wait()
+                now, deadline = schedule.wait(self._idle_until)
+                if self.state is LoopState.FAULT:
+                    break  # the bus failed while the loop waited
                 if schedule.realtime:
                     self.stats.period_errors_ms.append(schedule.lateness_ns / 1e6)
                 self.cycle(k, now, deadline)
@@ -468,6 +526,8 @@ class Controller:
             "heartbeats": s.heartbeats,
             "foreign_frames": s.foreign_frames,
             "drained_at_start": s.drained_at_start,
+            "idle_frames": s.idle_frames,
+            "warm_ups": s.warm_ups,
             "node_faults": s.node_faults,
             "node_reboots": s.node_reboots,
             "garbage_lines": s.garbage_lines,

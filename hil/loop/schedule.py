@@ -4,6 +4,7 @@ the node answers in lockstep; overruns counted and skipped, never caught up in a
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 __all__ = ["Schedule", "sleep_until"]
 
@@ -44,9 +45,11 @@ class Schedule:
         """Scheduled time since the start (what ``LoopConfig.duration`` limits)."""
         return (self.next_ns - self.start_ns) / 1e9
 
-    def wait(self) -> tuple[int, int]:
+    def wait(self, idle: Callable[[int], None] = sleep_until) -> tuple[int, int]:
+        """(now, deadline) of the next cycle; in realtime ``idle(start_ns)`` passes the time
+        to its start (the controller reads the bus meanwhile)."""
         if self.realtime:
-            sleep_until(self.next_ns)
+            idle(self.next_ns)
             now = time.monotonic_ns()
             self.lateness_ns = now - self.next_ns
             return now, self.next_ns + self.deadline_ns

@@ -91,6 +91,9 @@ class Cycle:
     index: int
     sync: int
     rx: list[can.Message] = field(default_factory=list)
+    # Frames read while the loop waited for this cycle's start (realtime): a late answer to
+    # the previous Sync arrives here, never in ``rx``.
+    rx_before: list[can.Message] = field(default_factory=list)
     command: dict[str, float] | None = None
     measured: dict[str, float] | None = None
     action: int | None = None
@@ -107,10 +110,14 @@ def cycles_of(events: list[tuple[Any, ...]]) -> tuple[list[Cycle], list[dict[str
     cycles: list[Cycle] = []
     cur: Cycle | None = None
     after: list[dict[str, float]] = []
+    between: list[can.Message] = []
     for ev in events:
         kind, *rest = ev
         if kind == "tx" and rest[0].arbitration_id == SYNC:
-            cur = Cycle(len(cycles), rest[0].data[0])
+            cur = Cycle(len(cycles), rest[0].data[0], rx_before=between)
+            between = []
+        elif kind == "rx" and cur is None:
+            between.append(rest[0])
         elif kind == "rx" and cur is not None:
             cur.rx.append(rest[0])
         elif kind == "tx" and rest[0].arbitration_id == CMD:
@@ -400,8 +407,9 @@ def test_latency_past_the_deadline_makes_answers_stale_and_faults(rig):
     first = cycle_of_sync(cycles, late[0])
     check_acted_only_on_fresh_valid_data(cycles, r.proxy)
     check_safe_within(cycles, after, first, 3)
-    # Each late answer arrived in the next cycle, was recognised as stale and dropped.
-    stale_seen = [m for c in cycles[first:] for m in c.rx if m.arbitration_id == MEAS]
+    # Each late answer arrived after its cycle's deadline (read while the loop waited for
+    # the next cycle), was recognised as stale and dropped.
+    stale_seen = [m for c in cycles[first:] for m in c.rx_before + c.rx if m.arbitration_id == MEAS]
     assert stale_seen
     assert all(
         m.data[5] != c.sync for c in cycles[first:] for m in c.rx if m.arbitration_id == MEAS
