@@ -76,7 +76,12 @@ class SlcanPtyBus(can.BusABC):
         are then answered only while someone is in ``recv()``: meant for a node whose loop
         always is (``firmware-sim serve``), it saves the hand-off from the I/O thread to the
         receiver (some 0.1-0.3 ms per frame on a small machine). ``send()`` is the same in
-        both modes (thread-safe, never blocks).
+        both modes (thread-safe, never blocks). The replies to a read that brought frames
+        (their ``z`` / ``Z`` acknowledgements) are held until the receiver has had the frame:
+        they go out just before the next line ``send()`` writes (the node's answer) or at
+        the next ``recv()``, whichever comes first, still in order and ahead of that line,
+        so that the answer is not delayed by their write (nor by the host waking up for
+        them).
 
     The emulator process keeps the slave fd open for the lifetime of the bus, so the pty
     never hangs up: a host can close and reopen the slave path. pyserial's open flushes what
@@ -123,6 +128,7 @@ class SlcanPtyBus(can.BusABC):
         self._inline: collections.deque[can.Message] = collections.deque()
         self._inline_size = rx_queue_size
         self._recv_lock = threading.Lock()
+        self._held = b""  # io_thread=False: replies waiting for the receiver's next step
         self._error_count = 0
         # The adapter's FIFO towards the host: whole lines, each (bytes, is_frame). The head
         # line may be partly written; its rest is in _tx_head and is always finished first,
@@ -204,6 +210,10 @@ class SlcanPtyBus(can.BusABC):
             if line is not None and self._noise > 0 and self._noise_rng.random() < self._noise:
                 line = garble_line(line, self._noise_rng.choice(GARBLE_KINDS), self._noise_rng)
                 self.stats["garbled_lines"] += 1
+            if self._held:
+                if line is not None and self._write_after_held_locked(line):
+                    return
+                self._release_held_locked()
             if line is None:
                 self.stats["dropped_closed"] += 1
             elif not self._enqueue_locked(line, is_frame=True):
@@ -309,10 +319,42 @@ class SlcanPtyBus(can.BusABC):
         self._tx.clear()
         self._tx.extend(kept)
 
+    def _write_after_held_locked(self, line: bytes) -> bool:
+        """The held replies and the frame ``line`` in one write, when nothing is queued
+        (else False: nothing done). What does not fit is queued, replies first."""
+        if self._tx or self._tx_head:
+            return False
+        held, self._held = self._held, b""
+        data = held + line
+        rest = self._write_some(data)
+        if not rest:
+            self.stats["frames_out"] += 1
+            return True
+        done = len(data) - len(rest)
+        if done < len(held):  # the replies did not all fit: their rest first, then the line
+            self._tx_head, self._tx_head_is_frame = held[done:], False
+            self._tx.append((line, True))
+        elif done > len(held):  # the line is torn: finish it before anything else
+            self._tx_head, self._tx_head_is_frame = rest, True
+        else:
+            self._tx.append((line, True))
+        self._wake()
+        return True
+
+    def _release_held_locked(self) -> None:
+        """Write (or queue) the held replies (with ``_tx_lock``)."""
+        held, self._held = self._held, b""
+        if not self._enqueue_locked(held, is_frame=False):
+            self.stats["dropped_replies"] += 1
+
     def _recv_inline(self, timeout: float | None) -> can.Message | None:
         """``recv()`` without the I/O thread (with ``_recv_lock`` held): wait on the pty and
         the wake pipe until a frame is there, ``timeout`` has passed or the bus shuts down;
         answer the host's lines and flush the FIFO on the way."""
+        if self._held:
+            with self._tx_lock:
+                if self._held:
+                    self._release_held_locked()
         if self._inline:
             return self._inline.popleft()
         deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
@@ -419,5 +461,9 @@ class SlcanPtyBus(can.BusABC):
         stats["garbage_bytes"] += self._splitter.discarded_bytes - discarded_before
         if replies:
             with self._tx_lock:
-                if not self._enqueue_locked(bytes(replies), is_frame=False):
+                if self._held:  # not expected: recv() released them before reading
+                    self._release_held_locked()
+                if not self._io_thread and self._inline:
+                    self._held = bytes(replies)  # until the receiver has had the frames
+                elif not self._enqueue_locked(bytes(replies), is_frame=False):
                     stats["dropped_replies"] += 1
