@@ -62,6 +62,7 @@ from hil.protocol import (
     FaultBits,
     NodeState,
     ProtocolError,
+    crc8_sae_j1850,
 )
 from hil.tasks import get_task
 
@@ -73,6 +74,92 @@ HEARTBEAT_PERIOD = 0.1
 REALTIME_TICK = 0.001  # realtime: the plant is kept integrated this close to the wall clock
 IDLE_WAIT = 0.01  # the longest recv() wait of the serve loop
 ANSWER_SAMPLES = 4096  # answer times kept for the percentiles (the latest ones)
+
+
+class _FrameCodec:
+    """One message of the contract packed and unpacked as ``Codec`` does, without its
+    per-frame work (the strict checks' name look-ups, the dict copies, cantools' generic
+    packing): the layout is read once from the DBC. Only for what it can do exactly: 8
+    bytes, no multiplexing, little-endian integer signals without value tables; ``ok`` is
+    False otherwise. Each signal's raw value is cantools' own conversion of it; the range
+    check is cantools' strict one. ``pack`` returns None when it cannot encode (a value out of
+    range, a signal missing): the caller then takes the ``Codec`` way, which raises the
+    ``ProtocolError``. Equality with ``Codec`` is a test (tests/firmware_sim/test_node.py)."""
+
+    def __init__(self, codec: Codec, name: str, *, e2e: bool) -> None:
+        msg = codec.message(name)
+        self.frame_id = int(msg.frame_id)
+        self.length = int(msg.length)
+        self.ok = (
+            self.length == 8
+            and not msg.is_container
+            and not msg.is_multiplexed()
+            and all(
+                sig.byte_order == "little_endian"
+                and not sig.is_float
+                and not sig.conversion.choices
+                and sig.multiplexer_ids is None
+                for sig in msg.signals
+            )
+        )
+        self.e2e = e2e
+        if e2e:
+            crc = msg.get_signal_by_name("crc")
+            self.ok = self.ok and crc.start == 56 and crc.length == 8
+        # (name, start, mask, signed bit or 0, min raw, max raw, scaled_to_raw, lo, hi)
+        self.signals: list[tuple[str, int, int, int, int, int, Any, float, float]] = []
+        self.decoders: list[tuple[str, int, int, int, Any]] = []
+        for sig in msg.signals:
+            mask = (1 << sig.length) - 1
+            sign = 1 << (sig.length - 1) if sig.is_signed else 0
+            lo_raw, hi_raw = (-sign, sign - 1) if sig.is_signed else (0, mask)
+            tol = abs(sig.conversion.scale) * 1e-6  # cantools' strict range check
+            lo = -math.inf if sig.minimum is None else sig.minimum - tol
+            hi = math.inf if sig.maximum is None else sig.maximum + tol
+            self.decoders.append((sig.name, sig.start, mask, sign, sig.conversion.raw_to_scaled))
+            if e2e and sig.name == "crc":
+                continue
+            self.signals.append(
+                (
+                    sig.name,
+                    sig.start,
+                    mask,
+                    sign,
+                    lo_raw,
+                    hi_raw,
+                    sig.conversion.numeric_scaled_to_raw,
+                    lo,
+                    hi,
+                )
+            )
+
+    def pack(self, values: Mapping[str, Any]) -> can.Message | None:
+        word = 0
+        for name, start, mask, _, lo_raw, hi_raw, to_raw, lo, hi in self.signals:
+            value = values.get(name)
+            if not isinstance(value, int | float) or not lo <= value <= hi:
+                return None
+            raw = to_raw(value)
+            if not lo_raw <= raw <= hi_raw:
+                return None
+            word |= (raw & mask) << start
+        data = bytearray(word.to_bytes(8, "little"))
+        if self.e2e:
+            data[7] = crc8_sae_j1850(data[:7])
+        return can.Message(arbitration_id=self.frame_id, data=data, is_extended_id=False)
+
+    def unpack(self, data: bytes | bytearray) -> dict[str, Any] | None:
+        """The physical values of ``data`` (None for a wrong length)."""
+        if len(data) != self.length:
+            return None
+        word = int.from_bytes(data, "little")
+        out: dict[str, Any] = {}
+        for name, start, mask, sign, to_scaled in self.decoders:
+            raw = (word >> start) & mask
+            if sign and raw & sign:
+                raw -= sign << 1
+            out[name] = to_scaled(raw, False)
+        return out
 
 
 @dataclass
@@ -126,9 +213,11 @@ class NodeStats:
 
     def __post_init__(self) -> None:
         self._answer_us: collections.deque[float] = collections.deque(maxlen=ANSWER_SAMPLES)
+        self._integrated_us: collections.deque[float] = collections.deque(maxlen=ANSWER_SAMPLES)
 
     def record_answer(self, us: float, integrated_us: float) -> None:
         self._answer_us.append(us)
+        self._integrated_us.append(integrated_us)
         if us > self.answer_us_max:
             self.answer_us_max = us
         if integrated_us > self.sync_integrated_us_max:
@@ -137,6 +226,10 @@ class NodeStats:
     def answer_times_us(self) -> list[float]:
         """The answer times kept (the latest ANSWER_SAMPLES), oldest first."""
         return list(self._answer_us)
+
+    def integrated_times_us(self) -> list[float]:
+        """The plant time integrated between each of those Syncs and its answer (us)."""
+        return list(self._integrated_us)
 
     def summarize(self) -> NodeStats:
         """Refresh ``answer_us_p50`` and ``answer_us_p99`` from the answer times kept."""
@@ -191,6 +284,9 @@ class NodeFirmware:
         self.adapter = spec.node_plant(self.rng, noise=noise, params=params)
         self.params: Any = self.adapter.plant.params
         self.sender = E2ESender(self.codec, self.task.measurement_message)
+        # the answer and the Sync, packed and unpacked without cantools' per-frame work
+        self._answer_codec = _FrameCodec(self.codec, self.task.measurement_message, e2e=True)
+        self._sync_codec = _FrameCodec(self.codec, "Sync", e2e=False)
         self.cmd_rx = E2EReceiver(self.codec, self.task.command_message)
         self.state = NodeState.BOOT
         self.faults = 0
@@ -319,11 +415,13 @@ class NodeFirmware:
             self._on_command(msg)
 
     def _on_sync(self, msg: can.Message) -> None:
-        try:
-            _, values = self.codec.decode(msg)
-        except ProtocolError:
-            self.stats.wrong_length += 1
-            return
+        values = self._sync_codec.unpack(msg.data) if self._sync_codec.ok else None
+        if values is None:
+            try:
+                _, values = self.codec.decode(msg)
+            except ProtocolError:
+                self.stats.wrong_length += 1
+                return
         now = time.monotonic()
         counter = int(values["counter"])
         if counter == self.last_sync and now - self._last_sync_time < 0.5 * self.period:
@@ -361,7 +459,7 @@ class NodeFirmware:
         if inj.silent:
             return
         try:
-            frame = self.sender.frame(self.adapter.sample(), self.last_sync or 0)
+            frame = self._encode_answer(self.adapter.sample(), self.last_sync or 0)
         except ProtocolError:
             # A reading outside its field (never expected: sample() wraps and clips); the
             # firmware answers nothing rather than stop, and counts it.
@@ -380,6 +478,18 @@ class NodeFirmware:
         self._send(frame)
         self.stats.answers += 1
         self.stats.record_answer((time.time() - arrived) * 1e6, integrated * 1e6)
+
+    def _encode_answer(self, signals: dict[str, float], sync_counter: int) -> can.Message:
+        """``self.sender.frame(signals, sync_counter)``, the same bytes, faster."""
+        sender = self.sender
+        if self._answer_codec.ok:
+            frame = self._answer_codec.pack(
+                {**signals, "sync_counter": sync_counter & 0xFF, "alive_counter": sender.alive}
+            )
+            if frame is not None:
+                sender.alive = (sender.alive + 1) & 0xFF
+                return frame
+        return sender.frame(signals, sync_counter)  # raises the ProtocolError, if any
 
     def _on_command(self, msg: can.Message) -> None:
         status, values = self.cmd_rx.check(msg, expected_sync=self.last_sync)
