@@ -5,6 +5,9 @@ connect to (for ``--slcan-pty``, the pty's slave path), the plant variant and ev
 parameter in use, then serves until SIGINT or SIGTERM and shuts down cleanly. Its statistics
 go to stderr as one JSON line at exit. Bad arguments give ``error: ...`` and exit code 2.
 
+``firmware-sim load`` joins a bus as a client of its own and sends unrelated traffic (other
+ECUs), for loading a bus that more than two parties share.
+
 ``firmware-sim plants`` lists the plants; with ``--plant`` a plant's parameters, with
 ``--variants N`` the table of its variants 0..N (docs/plants.md).
 """
@@ -115,10 +118,75 @@ def build_parser() -> argparse.ArgumentParser:
         help="also send HZ frames/s of unrelated traffic (ids 0x300-0x30F, outside the "
         "contract) on the bus, as other nodes would; counted in the exit statistics",
     )
+    load = sub.add_parser(
+        "load",
+        help="play other ECUs: unrelated traffic on a bus, from a client of its own",
+        description="Join a python-can bus as a client of its own and send HZ frames/s of "
+        "unrelated traffic (ids 0x300-0x30F, outside the contract; 8 bytes: a frame counter, "
+        "then 0x55), as other nodes of a shared bus would, until SIGINT / SIGTERM or "
+        "--max-seconds. Unlike serve --bus-load, the load does not come from the emulated "
+        "node. Needs a bus that more than two parties can join (virtual within one process, "
+        "udp_multicast, socketcan); an SLCAN pty has two ends, the node and the host, so "
+        "there the load comes from serve --bus-load. Prints a ready line (JSON) on stdout "
+        "and its counters (JSON) on stderr at exit.",
+    )
+    load.add_argument("--rate", type=float, required=True, metavar="HZ", help="frames/s")
+    add_bus_options(load)
+    load.add_argument(
+        "--max-seconds", type=float, help="stop by itself after this many seconds (for scripts)"
+    )
     from firmware_sim.faults import add_proxy_parser
 
     add_proxy_parser(sub)
     return parser
+
+
+def _load(args: argparse.Namespace) -> int:
+    """``firmware-sim load``: a separate python-can client sending unrelated frames."""
+    import threading
+
+    import can
+
+    from firmware_sim.busload import BusLoad
+    from hil.protocol.transport import check_transport
+
+    if args.interface is None:
+        raise ValueError("firmware-sim load needs --interface (and --channel)")
+    if args.interface in ("slcan", "fast_slcan"):
+        raise ValueError(
+            "an SLCAN pty has two ends (the node and the host): use firmware-sim serve "
+            "--bus-load HZ there"
+        )
+    if args.max_seconds is not None and not 0 < args.max_seconds <= 1e9:
+        raise ValueError(f"--max-seconds must be in (0, 1e9], got {args.max_seconds}")
+    check_transport(args.interface, allow_network=args.allow_network)
+    try:
+        bus = can.Bus(interface=args.interface, channel=args.channel)
+    except (can.CanError, ValueError, ImportError, OSError) as exc:
+        raise ValueError(f"cannot open interface {args.interface!r}: {exc}") from None
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        load = BusLoad(bus, args.rate)
+        print(
+            json.dumps(
+                {"ready": True, "interface": args.interface, "channel": args.channel,
+                 "rate": args.rate}
+            ),
+            flush=True,
+        )  # fmt: skip
+        load.start()
+        stop.wait(args.max_seconds)
+        stats = load.stop()
+    finally:
+        bus.shutdown()
+    print(json.dumps({"stopped": True, "bus_load": stats}), file=sys.stderr, flush=True)
+    return 0
 
 
 def _overrides(assignments: Sequence[str]) -> dict[str, str]:
@@ -264,6 +332,8 @@ def _serve(args: argparse.Namespace) -> int:
 def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "plants":
         return _plants(args)
+    if args.command == "load":
+        return _load(args)
     if args.command == "proxy":
         from firmware_sim.faults import run_proxy
 

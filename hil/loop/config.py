@@ -101,7 +101,7 @@ class LoopConfig:
     # Realtime: the last part of the wait for a cycle's start is spent running the cycle's
     # work once on a twin of the estimator (and the policy on its state), then spinning, so
     # the real work at the deadline runs warm. Seconds; 0 sleeps (and reads) to the start.
-    warm_before: float = 0.0005
+    warm_before: float = 0.002
     status_interval: float = 2.0  # seconds between progress lines on the log (0: none)
     after_goal: float | None = None  # p3at: stop this many seconds after reaching the path
 

@@ -237,7 +237,10 @@ class Controller:
                 self._on_frame(got, next_sync)  # no answer is due: counted as out of cycle
         if warm_ns > 0:
             self._warm()
-        sleep_until(start_ns)
+            while time.monotonic_ns() < start_ns:
+                pass  # spin: a sleep here would let the caches go cold again
+        else:
+            sleep_until(start_ns)
 
     def _warm(self) -> None:
         """Run this cycle's work (the estimator's step, the policy) once on a twin of the
