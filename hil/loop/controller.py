@@ -463,13 +463,16 @@ class Controller:
             gc.unfreeze()
         return self.summary()
 
-    def _drain_queued(self, limit_s: float = 1.0) -> int:
+    def _drain_queued(self, limit_s: float | None = None) -> int:
         """Before the first Sync, consume the frames queued since the bus was opened: on a
-        busy bus (2,000 frames/s) the 0.1-0.3 s of start-up leave hundreds, and python-can's
-        slcan reader (about 0.1 ms a frame) would make the first cycles' answers late until
-        it caught up (FAULT after 3). They are recorded and heartbeats checked, as in any
-        cycle; none is used as a measurement. Bounded by ``limit_s``; a read error is left
-        to the first cycle."""
+        busy bus (4,000 frames/s) the 0.1-0.3 s of start-up leave hundreds, which would make
+        the first cycles' answers late until the reader caught up (FAULT after 3). They are
+        recorded and heartbeats checked, as in any cycle; none is used as a measurement.
+        Ends when 2 ms pass without a frame or after ``limit_s`` (two periods by default: on
+        a bus that never falls silent the traffic is live by then, and a realtime plant is
+        not left running for long); a read error is left to the first cycle."""
+        if limit_s is None:
+            limit_s = 2 * self.config.period
         end = time.monotonic_ns() + int(limit_s * 1e9)
         n = 0
         while time.monotonic_ns() < end:
