@@ -211,8 +211,10 @@ class Pendulum:
     """One LSPI pendulum in continuous time, for the CAN node: ``step(force, dt)`` over any
     ``dt`` (lockstep: one control period; realtime: the wall-clock time since the last step),
     RK4 with sub-steps of at most ``constants.dt / constants.substeps``. The force noise
-    (uniform in +-``constants.noise``) is drawn once per call and held over it, so one
-    control period in lockstep is exactly one step of :class:`LSPIPendulum`."""
+    (uniform in +-``constants.noise``) is drawn once per ``constants.dt`` of plant time and
+    held over it, however the time is cut into calls: one control period in lockstep is
+    exactly one step of :class:`LSPIPendulum`, and a realtime node that integrates in 1 ms
+    pieces sees the same noise process."""
 
     def __init__(
         self,
@@ -225,6 +227,8 @@ class Pendulum:
         self.noise = bool(noise)
         self._rng = rng if rng is not None else np.random.default_rng()
         self._s = np.zeros(2)
+        self._noise_left = 0.0  # plant time the current noise value still holds for
+        self._u_noise = 0.0
 
     @property
     def state(self) -> NDArray[np.float64]:
@@ -236,11 +240,26 @@ class Pendulum:
         if s.shape != (2,) or not np.all(np.isfinite(s)):
             raise ValueError(f"a pendulum state is (theta, theta_dot), finite; got {state!r}")
         self._s = s.copy()
+        self._noise_left = 0.0  # a new noise value with the first step after a reset
 
     def step(self, force: float, dt: float) -> None:
         p = self.params
-        u = float(force) + (self._rng.uniform(-p.noise, p.noise) if self.noise else 0.0)
-        th, om = p.integrate(np.array([self._s[0]]), np.array([self._s[1]]), np.array([u]), dt)
+        if not self.noise:
+            self._integrate(float(force), dt)
+            return
+        while dt > 0:
+            if self._noise_left <= 1e-12 * p.dt:
+                self._u_noise = float(self._rng.uniform(-p.noise, p.noise))
+                self._noise_left = p.dt
+            piece = dt if dt <= self._noise_left * (1 + 1e-9) else self._noise_left
+            self._integrate(float(force) + self._u_noise, piece)
+            self._noise_left -= piece
+            dt -= piece
+
+    def _integrate(self, u: float, dt: float) -> None:
+        th, om = self.params.integrate(
+            np.array([self._s[0]]), np.array([self._s[1]]), np.array([u]), dt
+        )
         self._s = np.array([th[0], om[0]])
 
 

@@ -142,3 +142,21 @@ def test_balance_steps_counts_until_each_pendulum_falls():
     assert steps[0] == 400, "a PD controller keeps the pole up"
     assert 0 < steps[1] < 400 and 0 < steps[2] < 400
     assert steps[2] < steps[0]
+
+
+def test_the_node_pendulum_noise_is_held_a_period_however_the_time_is_cut():
+    """A realtime node integrates in 1 ms pieces, lockstep in whole periods: the same noise
+    process both ways (one draw per 0.1 s of plant time), so the states agree to the
+    integrator's tolerance and the generators end in the same state."""
+    from firmware_sim.plants.pendulum import Pendulum
+
+    whole = Pendulum(rng=np.random.default_rng(5))
+    pieces = Pendulum(rng=np.random.default_rng(5))
+    for p in (whole, pieces):
+        p.reset([0.05, 0.0])
+    for _ in range(5):
+        whole.step(10.0, 0.1)
+        for _ in range(100):
+            pieces.step(10.0, 0.001)
+    np.testing.assert_allclose(pieces.state, whole.state, atol=1e-6)
+    assert whole._rng.bit_generator.state == pieces._rng.bit_generator.state
