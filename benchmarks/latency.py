@@ -26,6 +26,7 @@ Prints one JSON object (microseconds, p50 / p99) and writes its table to docs/RE
 from __future__ import annotations
 
 import argparse
+import copy
 import multiprocessing as mp
 import os
 import select
@@ -192,11 +193,25 @@ def update(n: int) -> dict[str, Any]:
             est.step(meas, cmd)  # noqa: B023 - used within this iteration only
             policy.act(est.policy_state())  # noqa: B023
 
+        twin = copy.deepcopy(est)
+
+        def warm() -> None:
+            # What hil.loop does in the last LoopConfig.warm_before of its wait: the work once
+            # on a twin of the estimator, then a spin to the deadline.
+            twin.step(meas, cmd)  # noqa: B023
+            policy.act(twin.policy_state())  # noqa: B023
+
         res = {}
-        for label, gap in (("hot", 0.0), ("after_idle", 0.047)):
+        for label, gap in (("hot", 0.0), ("after_idle", 0.047), ("warmed", 0.047)):
             times = []
             for _ in range(n):
-                if gap:
+                if label == "warmed":
+                    start = time.monotonic_ns() + int(gap * 1e9)
+                    time.sleep(gap - 0.002)
+                    warm()
+                    while time.monotonic_ns() < start:
+                        pass
+                elif gap:
                     time.sleep(gap)
                 t0 = time.perf_counter_ns()
                 work()
@@ -230,8 +245,16 @@ def table(result: dict[str, Any]) -> str:
         ("python-can slcan recv() of a frame already buffered", cell(r["slcan_recv_buffered"])),
         ("Kalman step + Policy.act, cart-pole, back to back", cell(r["update"]["cartpole"]["hot"])),
         ("the same after 47 ms asleep", cell(r["update"]["cartpole"]["after_idle"])),
+        (
+            "the same after 45 ms asleep, warmed up on a twin and spun 2 ms (hil.loop)",
+            cell(r["update"]["cartpole"]["warmed"]),
+        ),
         ("Kalman step + Policy.act, P3-AT, back to back", cell(r["update"]["p3at"]["hot"])),
         ("the same after 47 ms asleep", cell(r["update"]["p3at"]["after_idle"])),
+        (
+            "the same after 45 ms asleep, warmed up on a twin and spun 2 ms (hil.loop)",
+            cell(r["update"]["p3at"]["warmed"]),
+        ),
     ]
     lines = [
         "## Where the Sync -> command latency goes",
