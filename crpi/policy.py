@@ -83,6 +83,10 @@ class Policy:
         self._wb = np.ascontiguousarray(w[:, : basis.n_features].T)
         self._wc = w[:, -1].copy() if constant else np.zeros(w.shape[0])
 
+    #: ``act`` has no side effects (no generator, no counter): a caller may call it for any
+    #: state without changing later actions (the loop's warm-up does, ``hil.loop``).
+    pure_act = True
+
     @property
     def n_actions(self) -> int:
         return int(self.weights.shape[0])

@@ -245,16 +245,20 @@ class Controller:
     def _warm(self) -> None:
         """Run this cycle's work (the estimator's step, the policy) once on a twin of the
         estimator, so that the real work a moment later finds its code and data in the
-        caches: after 47 ms asleep the cart-pole's filter step and policy took 0.75-0.87 ms
-        (p50), warmed 0.35 ms (benchmarks.latency). Best effort: any error drops the twin
-        (a new one is copied on the next cycle)."""
+        caches: after 47 ms asleep the cart-pole's filter step and policy took 0.74 ms
+        (p50), warmed 0.38 ms (benchmarks.latency). The policy is asked only when it says
+        that ``act`` has no side effects (``pure_act``, as :class:`crpi.Policy` does): an
+        exploration policy draws from its generator or counts its calls, and a warm-up
+        must not change what it does. Best effort: any error drops the twin (a new one is
+        copied on the next cycle)."""
         if self._last_measured is None or self.filter.valid_frames == 0:
             return
         try:
             if self._twin is None:
                 self._twin = copy.deepcopy(self.estimator)
             self._twin.step(self._last_measured, self.last_command)
-            self.policy.act(np.asarray(self._twin.policy_state(), dtype=np.float64))
+            if getattr(self.policy, "pure_act", False):
+                self.policy.act(np.asarray(self._twin.policy_state(), dtype=np.float64))
             self.stats.warm_ups += 1
         except Exception:
             self._twin = None

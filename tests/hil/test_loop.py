@@ -296,3 +296,39 @@ def test_send_failures_are_counted_and_only_a_run_of_them_faults(fails, faulted)
     else:
         assert s["state"] == "stopped" and s["exit_code"] == ExitCode.OK
         assert s["send_errors"] == 3 and s["cycles"] == 200
+
+
+class CountingPolicy(FeedbackPolicy):
+    """Counts its calls, as an exploration policy counts its steps (hil.learning.p3at)."""
+
+    def __init__(self, pure: bool) -> None:
+        super().__init__()
+        self.calls = 0
+        self.pure_act = pure
+
+    def act(self, state: np.ndarray) -> int:
+        self.calls += 1
+        return super().act(state)
+
+
+@pytest.mark.parametrize("pure", [False, True])
+def test_the_warm_up_asks_only_a_policy_without_side_effects(rig, pure):
+    """Realtime, the last 2 ms before each cycle run its work on a twin of the estimator;
+    the policy is asked too only when it says ``pure_act``: a policy that counts or draws
+    is called once per acted cycle, exactly."""
+    bus, _ = rig
+    policy = CountingPolicy(pure)
+    c = Controller(
+        bus,
+        CARTPOLE,
+        policy,
+        make_estimator(CARTPOLE.name),
+        config=LoopConfig(mode="realtime", cycles=20, status_interval=0),
+        log=lambda s: None,
+    )
+    s = c.run()
+    assert s["state"] == "stopped" and s["warm_ups"] >= 10
+    if pure:
+        assert policy.calls == s["active_cycles"] + s["warm_ups"]
+    else:
+        assert policy.calls == s["active_cycles"]
