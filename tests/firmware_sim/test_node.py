@@ -469,7 +469,9 @@ def test_realtime_answer_carries_the_state_at_the_syncs_arrival(transport: str):
     quantum = CODEC.message("CartPoleEncoders").get_signal_by_name("cart_position").scale
     moved = np.asarray(xs) - xs[0]
     tb, ta = np.asarray(before), np.asarray(after)
-    tol = v * 1e-3 + 2 * quantum
+    # One substep; over the pty also the node's read of the line, which a busy host (CI)
+    # delays by a millisecond or two after the host's send.
+    tol = v * (1e-3 if transport == "virtual" else 3e-3) + 2 * quantum
     assert moved[-1] > 0.05
     low, high = v * (tb - ta[0]) - tol, v * (ta - tb[0]) + tol
     assert np.all((low <= moved) & (moved <= high)), (moved - v * (tb - tb[0]), ta - tb)
