@@ -75,6 +75,7 @@ class FaultSettings:
     burst_length: int = 0
     latency: float = 0.0  # seconds added to a frame
     latency_rate: float = 1.0  # the fraction of frames that get the latency
+    delay_every: int = 0  # give the latency to every Nth faulty frame only (0: by latency_rate)
     duplicate: float = 0.0  # send a frame twice
     reorder: float = 0.0  # hold a frame and send it after the next one (a swap)
     hold_timeout: float = 0.2  # a held frame goes out after this long without a next frame
@@ -94,8 +95,9 @@ class FaultSettings:
                 raise ValueError(f"{name} must be >= 0 s, got {getattr(self, name)}")
         if self.burst_length < 0 or self.skip < 0:
             raise ValueError("burst_length and skip must be >= 0")
-        if self.flip_every < 0:
-            raise ValueError(f"flip_every must be >= 0, got {self.flip_every}")
+        for name in ("flip_every", "delay_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 1 <= self.flip_bits <= 64:
             raise ValueError(f"flip_bits must be 1..64, got {self.flip_bits}")
         if self.ids is not None:
@@ -183,7 +185,7 @@ class _Direction:
             fwd.data = flipped
             actions.append("flipped")
         due = now
-        if faulty and s.latency > 0 and (s.latency_rate >= 1 or self.rng.random() < s.latency_rate):
+        if faulty and s.latency > 0 and self._late():
             due = now + s.latency
             actions.append("delayed")
         out.append(fwd)
@@ -210,6 +212,14 @@ class _Direction:
         for frame in out:
             self._schedule(due, frame)
         self._release_held(now)
+
+    def _late(self) -> bool:
+        """Whether this faulty frame gets the latency: every Nth (``delay_every``), or at
+        ``latency_rate``."""
+        s = self.settings
+        if s.delay_every > 0:
+            return (self._matched - s.skip) % s.delay_every == 0
+        return s.latency_rate >= 1 or self.rng.random() < s.latency_rate
 
     def _count(self, actions: Iterable[str]) -> None:
         for a in actions:
@@ -398,7 +408,7 @@ def parse_settings(text: str) -> FaultSettings:
         try:
             if name == "ids":
                 values[name] = frozenset(int(v, 0) for v in value.split("+") if v)
-            elif name in ("burst_length", "flip_bits", "flip_every", "skip"):
+            elif name in ("burst_length", "flip_bits", "flip_every", "delay_every", "skip"):
                 values[name] = int(value)
             else:
                 values[name] = float(value)
@@ -412,8 +422,9 @@ PROXY_DESCRIPTION = """\
 Forward CAN frames between two python-can buses, a and b, injecting faults on the way: dropped \
 frames (at a rate or in bursts), added latency, duplicated and reordered frames, flipped data \
 bits. Each direction has its own settings, given as comma-separated name=value pairs: drop, \
-burst_rate, burst_length, latency (s), latency_rate, duplicate, reorder, hold_timeout (s), flip, \
-flip_bits, flip_every (also flip every Nth frame), ids (0x180+0x700: only these ids get faults), \
+burst_rate, burst_length, latency (s), latency_rate, delay_every (the latency for every Nth frame \
+only), duplicate, reorder, hold_timeout (s), flip, flip_bits, flip_every (also flip every Nth \
+frame), ids (0x180+0x700: only these ids get faults), \
 skip (the first N matching frames pass untouched). Rates are probabilities per frame. Decisions \
 are repeatable from --seed. A JSON ready line goes to stdout (with the b side's pty for \
 --b-slcan-pty); the counters go to stderr as one JSON line at exit (SIGINT, SIGTERM or \

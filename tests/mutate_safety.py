@@ -5,15 +5,18 @@
     python tests/mutate_safety.py 3-crc-sync-rule-removed
 
 Each breakage is a text substitution in one source file, undone when its run ends (also on
-Ctrl-C). A breakage that no longer matches the source stops the script: the rule moved, and
-this list must follow it. Exit code 1 when some breakage made no test fail.
+Ctrl-C and SIGTERM). Run it in a checkout nobody else is using: while a breakage runs, the
+source file holds it. A breakage that no longer matches the source stops the script: the rule
+moved, and this list must follow it. Exit code 1 when some breakage made no test fail.
 """
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,6 +67,95 @@ BREAKAGES: dict[str, tuple[str, list[tuple[str, str]]]] = {
         "hil/loop/safety.py",
         [("if self.command_fail_run > self.config.max_missing:", "if False:")],
     ),
+    "7-node-watchdog-fed-by-any-command": (
+        "firmware_sim/node.py",
+        [
+            (
+                "        status, values = self.cmd_rx.check(msg, expected_sync=self.last_sync)\n",
+                "        self._missed = 0\n        self._last_cmd_time = time.monotonic()\n"
+                "        status, values = self.cmd_rx.check(msg, expected_sync=self.last_sync)\n",
+            )
+        ],
+    ),
+    "8-realtime-watchdog-fed-by-any-frame": (
+        "firmware_sim/node.py",
+        [
+            (
+                "    def handle(self, msg: can.Message) -> None:\n",
+                "    def handle(self, msg: can.Message) -> None:\n"
+                "        self._last_cmd_time = time.monotonic()\n",
+            )
+        ],
+    ),
+    "9-enable-0-clears-the-fault-latch": (
+        "firmware_sim/node.py",
+        [
+            (
+                "if self.state != NodeState.FAULT:  # latched",
+                'if self.state != NodeState.FAULT or not values.get("enable"):  # latched',
+            )
+        ],
+    ),
+    "10-stale-answers-not-counted": (
+        "hil/loop/controller.py",
+        [
+            (
+                "if status in (E2EStatus.BAD_CRC, E2EStatus.WRONG_SYNC, E2EStatus.WRONG_LENGTH):",
+                "if status in (E2EStatus.BAD_CRC, E2EStatus.WRONG_LENGTH):",
+            )
+        ],
+    ),
+    "11-unreadable-lines-not-counted": (
+        "hil/loop/controller.py",
+        [
+            (
+                "        self.stats.garbage_lines += 1\n        self.rules.frame_error()\n",
+                "        self.stats.garbage_lines += 1\n",
+            )
+        ],
+    ),
+    "12-policy-error-only-logged": (
+        "hil/loop/controller.py",
+        [('self._fault(f"policy: {exc}")', 'self.log(f"policy: {exc}")')],
+    ),
+    "13-learn-on-a-network-transport-allowed": (
+        "hil/cli.py",
+        [
+            (
+                'if args.command in ("run", "collect", "learn"):',
+                'if args.command in ("run", "collect"):',
+            )
+        ],
+    ),
+    "14-enable-0-applies-the-actuator-values": (
+        "firmware_sim/plants/base.py",
+        [
+            (
+                '        if not signals.get("enable"):\n            self.zero()',
+                "        if False:\n            pass",
+            )
+        ],
+    ),
+    "15-sync-check-skipped-for-counter-0": (
+        "hil/protocol/codec.py",
+        [
+            (
+                'if expected_sync is not None and int(values["sync_counter"])',
+                'if expected_sync and int(values["sync_counter"])',
+            )
+        ],
+    ),
+    "16-atomic-write-in-place": (
+        "crpi/_io.py",
+        [
+            (
+                'fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=folder)',
+                "fd, tmp = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644), "
+                "str(target)",
+            ),
+            ("        os.replace(tmp, target)\n", "        pass\n"),
+        ],
+    ),
 }
 
 SAFETY_TESTS = [
@@ -72,11 +164,20 @@ SAFETY_TESTS = [
     "tests/hil/test_loop.py",
     "tests/hil/test_properties.py",
     "tests/hil/test_faults.py",
+    "tests/firmware_sim/test_node_misbehaving_host.py",
+    "tests/hil/test_protocol.py",
+    "tests/hil/test_crash.py",
+    "tests/test_bad_input.py",
 ]
 ALL_TESTS = ["tests/hil", "tests/firmware_sim", "tests/test_bad_input.py"]
 
 
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt  # SIGTERM undoes the breakage in progress, as Ctrl-C does
+
+
 def main(argv: list[str]) -> int:
+    signal.signal(signal.SIGTERM, _interrupt)
     tests = ALL_TESTS if "--all" in argv else SAFETY_TESTS
     chosen = [a for a in argv if not a.startswith("--")] or list(BREAKAGES)
     unknown = [c for c in chosen if c not in BREAKAGES]

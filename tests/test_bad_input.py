@@ -432,6 +432,12 @@ ROWS: list[tuple[str, str, list[str], str]] = [
         "--allow-network",
     ),
     (
+        "learn-udp-multicast",
+        "hil",
+        ["learn", "--task", "cartpole", "--out", "out.npz", "--interface", "udp_multicast"],
+        "--allow-network",
+    ),
+    (
         "serve-udp-multicast",
         "firmware-sim",
         ["serve", "--plant", "cartpole", "--interface", "udp_multicast"],

@@ -142,6 +142,7 @@ class SlcanPtyBus(can.BusABC):
         self._closed = False
         self._noise = 0.0
         self._noise_rng = random.Random(0)
+        self._noise_kinds: tuple[str, ...] = GARBLE_KINDS
         self._thread: threading.Thread | None = None
         fds: list[int] = []
         try:
@@ -208,7 +209,7 @@ class SlcanPtyBus(can.BusABC):
         with self._tx_lock:
             line = self.device.forward(msg)
             if line is not None and self._noise > 0 and self._noise_rng.random() < self._noise:
-                line = garble_line(line, self._noise_rng.choice(GARBLE_KINDS), self._noise_rng)
+                line = garble_line(line, self._noise_rng.choice(self._noise_kinds), self._noise_rng)
                 self.stats["garbled_lines"] += 1
             if self._held:
                 if line is not None and self._write_after_held_locked(line):
@@ -220,15 +221,22 @@ class SlcanPtyBus(can.BusABC):
                 self.stats["dropped_out"] += 1
                 self.device.raise_flags(FLAG_RX_FIFO_FULL | FLAG_DATA_OVERRUN)
 
-    def set_line_noise(self, fraction: float, seed: int = 0) -> None:
+    def set_line_noise(
+        self, fraction: float, seed: int = 0, kinds: tuple[str, ...] = GARBLE_KINDS
+    ) -> None:
         """Garble ``fraction`` (0..1) of the frame lines sent to the host from now on, each
-        as one of GARBLE_KINDS picked by a generator seeded with ``seed``; 0 stops it.
-        Replies are never garbled. Counted in ``stats["garbled_lines"]``."""
+        as one of ``kinds`` (default every one of GARBLE_KINDS) picked by a generator seeded
+        with ``seed``; 0 stops it. Replies are never garbled. Counted in
+        ``stats["garbled_lines"]``."""
         if not 0.0 <= fraction <= 1.0:
             raise ValueError(f"fraction must be in [0, 1], got {fraction}")
+        unknown = [k for k in kinds if k not in GARBLE_KINDS]
+        if unknown or not kinds:
+            raise ValueError(f"kinds must be some of {', '.join(GARBLE_KINDS)}, got {kinds}")
         with self._tx_lock:
             self._noise = float(fraction)
             self._noise_rng = random.Random(seed)
+            self._noise_kinds = tuple(kinds)
 
     def shutdown(self) -> None:
         """Stop the I/O thread (or wake a ``recv()`` in progress) and close the pty. Safe to

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import shutil
 import signal
 import subprocess
@@ -279,132 +278,158 @@ def test_emulator_killed_mid_run_faults_and_exits_link_lost(
 
 
 # ---------------------------------------------------------------- atomic writes
-WRITER = r"""
-import sys, time
-import numpy as np
+# A process that forks writer children and SIGKILLs each at a random moment, checking what is
+# on disk after every kill. Forking (no new interpreter per kill) makes a kill cost some 40
+# ms, so that enough of them land inside a write: the slow writer's file (atomic_write with
+# a content written in 64 flushed pieces, about 20 ms) is in mid-write most of its time, and
+# a writer that wrote the target in place would leave it torn in most of the kills.
+KILLER = r"""
+import json, os, random, signal, sys, time
+from pathlib import Path
 from crpi import load_policy
+from crpi._io import atomic_write
 from hil.recording import write_json_atomic
 
-folder, policy_path = sys.argv[1], sys.argv[2]
+folder, policy_path = Path(sys.argv[1]), sys.argv[2]
+kills, seed = int(sys.argv[3]), int(sys.argv[4])
 policy = load_policy(policy_path)
-rng = np.random.default_rng(int(sys.argv[3]))
-print("ready", flush=True)
-base = int(sys.argv[3]) * 1_000_000  # generations rise across the killed children
-for gen in range(base, base + 100_000):  # bounded; the parent kills it long before
-    summary = {"generation": gen, "values": rng.random(60_000), "end": "complete"}
-    write_json_atomic(f"{folder}/summary.json", summary)
-    print("summary", gen, flush=True)
-    policy.training = {**(policy.training or {}), "generation": gen}
-    policy.save(f"{folder}/policy.npz")
-    print("policy", gen, flush=True)
+PIECES = 64
+
+def write_slowly(fh, gen):
+    line = f"{gen:012d}".encode() * 80 + b"\n"
+    for _ in range(PIECES):
+        fh.write(line)
+        fh.flush()
+        time.sleep(0.0002)
+    fh.write(b"end\n")
+
+def write(kind, gen):
+    if kind == "slow":
+        atomic_write(folder / "slow.txt", lambda fh: write_slowly(fh, gen))
+    elif kind == "summary":
+        write_json_atomic(folder / "summary.json", {"generation": gen, "end": "complete"})
+    else:
+        policy.training = {**(policy.training or {}), "generation": gen}
+        policy.save(folder / "policy.npz")
+
+KINDS = ("slow", "summary", "policy")
+
+def child(base, w, first):
+    # each child starts with another of the three writers, so that kills land in each
+    order = KINDS[first:] + KINDS[:first]
+    for gen in range(base, base + 100_000):  # bounded; killed long before
+        for kind in order:
+            write(kind, gen)
+            os.write(w, f"{kind} {gen}\n".encode())
+
+def read(kind):
+    path = folder / {"slow": "slow.txt", "summary": "summary.json", "policy": "policy.npz"}[kind]
+    if not path.exists():
+        return None
+    if kind == "slow":
+        lines = path.read_bytes().split(b"\n")
+        gens = {ln[:12] for ln in lines[:PIECES]}
+        if len(lines) != PIECES + 2 or lines[PIECES] != b"end" or len(gens) != 1:
+            raise ValueError(f"torn: {len(lines)} lines")
+        return int(gens.pop())
+    if kind == "summary":
+        data = json.loads(path.read_text())
+        if data["end"] != "complete":
+            raise ValueError("incomplete")
+        return data["generation"]
+    return load_policy(path).training["generation"]
+
+rng = random.Random(seed)
+before, problems, mid_write, temps, seen = {}, [], 0, 0, set()
+for i in range(kills):
+    base = (i + 1) * 1_000_000
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        os.close(r)
+        try:
+            child(base, w, i % 3)
+        finally:
+            os._exit(0)
+    os.close(w)
+    time.sleep(rng.uniform(0.0, 0.04))
+    os.kill(pid, signal.SIGKILL)
+    os.waitpid(pid, 0)
+    with os.fdopen(r) as fh:
+        reported = [ln.split() for ln in fh.read().splitlines() if ln]
+    last = {kind: int(gen) for kind, gen in reported}
+    now = {}
+    for kind in ("slow", "summary", "policy"):
+        if kind in last:
+            allowed = {last[kind], last[kind] + 1}
+        else:
+            allowed = {before[kind], base} if kind in before else {base}
+        try:
+            gen = read(kind)
+        except Exception as exc:
+            problems.append(f"kill {i}: {kind}: {type(exc).__name__}: {exc}")
+            continue
+        if gen is None:
+            if kind in last or kind in before:
+                problems.append(f"kill {i}: {kind} vanished")
+        elif gen not in allowed:
+            problems.append(f"kill {i}: {kind} holds generation {gen}, not one of {allowed}")
+        else:
+            now[kind] = gen
+            seen.add(kind)
+    before = now
+    names = sorted(p.name for p in folder.iterdir())
+    for name in names:
+        if name not in ("slow.txt", "summary.json", "policy.npz"):
+            if not (name.startswith(".") and name.endswith(".tmp")):
+                problems.append(f"kill {i}: a leftover named like an output: {name}")
+    n = sum(name.endswith(".tmp") for name in names)
+    mid_write += n > temps  # this kill left a temporary: it landed inside a write
+    temps = n
+print(json.dumps({"kills": kills, "mid_write": mid_write, "leftover_temporaries": temps,
+                  "written": sorted(seen), "problems": problems}))
 """
-
-
-def _kill_writer_once(folder: Path, seed: int, env: dict[str, str]) -> dict[str, int]:
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-c",
-            WRITER,
-            str(folder),
-            str(shipped_policy_path("cartpole")),
-            str(seed),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-    )
-    assert proc.stdout is not None
-    try:
-        line = proc.stdout.readline()
-        assert line.strip() == "ready", proc.stderr.read() if proc.stderr else line
-        time.sleep(random.Random(seed).uniform(0.0, 0.6))
-        os.kill(proc.pid, signal.SIGKILL)
-        printed, _ = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    last: dict[str, int] = {}
-    for entry in printed.split("\n"):
-        kind, _, gen = entry.partition(" ")
-        if gen:
-            last[kind] = int(gen)
-    return last
-
-
-def _allowed(kind: str, base: int, before: dict[str, int], last: dict[str, int]) -> set[int]:
-    """The generations the file may hold: the last write the child reported done, or the
-    one after it (done, killed before it said so); with none reported, the old file or the
-    child's first write."""
-    if kind in last:
-        return {last[kind], last[kind] + 1}
-    return {before[kind], base} if kind in before else {base}
-
-
-def check_written(folder: Path, base: int, before: dict[str, int], last: dict[str, int]) -> None:
-    """Each target is absent (never written), or old, or new and complete."""
-    from crpi import load_policy
-
-    summary = folder / "summary.json"
-    if summary.exists():
-        data = json.loads(summary.read_text())  # complete JSON, or this raises
-        assert data["end"] == "complete" and len(data["values"]) == 60_000
-        assert data["generation"] in _allowed("summary", base, before, last)
-    else:
-        assert "summary" not in last and "summary" not in before
-    policy = folder / "policy.npz"
-    if policy.exists():
-        gen = load_policy(policy).training["generation"]  # loadable, or PolicyFileError
-        assert gen in _allowed("policy", base, before, last)
-    else:
-        assert "policy" not in last and "policy" not in before
-    # Leftover temporaries (a kill between mkstemp and rename) are hidden and never named
-    # like an output: no reader that looks for *.json or *.npz picks one up.
-    for p in folder.iterdir():
-        if p.name not in ("summary.json", "policy.npz"):
-            assert p.name.startswith(".") and p.name.endswith(".tmp"), p.name
-    assert sorted(p.name for p in folder.glob("*.json")) in ([], ["summary.json"])
-    assert sorted(p.name for p in folder.glob("*.npz")) in ([], ["policy.npz"])
-
-
-def on_disk(folder: Path) -> dict[str, int]:
-    from crpi import load_policy
-
-    out = {}
-    if (folder / "summary.json").exists():
-        out["summary"] = json.loads((folder / "summary.json").read_text())["generation"]
-    if (folder / "policy.npz").exists():
-        out["policy"] = load_policy(folder / "policy.npz").training["generation"]
-    return out
 
 
 def _kill_writers(tmp_path: Path, env: dict[str, str], n: int) -> dict[str, Any]:
     folder = tmp_path / "out"
     folder.mkdir()
-    done: dict[str, int] = {}
-    temps = mid_write = 0
-    for i in range(n):
-        last = _kill_writer_once(folder, i, env)
-        check_written(folder, i * 1_000_000, done, last)
-        done = on_disk(folder)
-        now = sum(1 for p in folder.iterdir() if p.name.endswith(".tmp"))
-        mid_write += now > temps  # this kill left a temporary: it landed inside a write
-        temps = now
-    return {"kills": n, "mid_write": mid_write, "last": done, "leftover_temporaries": temps}
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            KILLER,
+            str(folder),
+            str(shipped_policy_path("cartpole")),
+            str(n),
+            "0",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    assert run.returncode == 0, run.stderr
+    return json.loads(run.stdout.strip().splitlines()[-1])
 
 
 def test_writers_killed_mid_write_leave_old_or_complete_files(
     tmp_path: Path, env: dict[str, str]
 ) -> None:
-    print(_kill_writers(tmp_path, env, 3))
+    """30 writers killed at random moments: after each kill every file is absent (never
+    written), the old one or the new one complete, and leftovers are hidden temporaries."""
+    result = _kill_writers(tmp_path, env, 30)
+    print({k: v for k, v in result.items() if k != "problems"})
+    assert result["problems"] == [], "\n".join(result["problems"][:20])
+    assert result["mid_write"] >= 5  # else too few kills tested the interesting moment
+    assert result["written"] == ["policy", "slow", "summary"]
 
 
 @pytest.mark.slow
 def test_writers_killed_mid_write_leave_old_or_complete_files_many_times(
     tmp_path: Path, env: dict[str, str]
 ) -> None:
-    result = _kill_writers(tmp_path, env, 30)
-    print(result)
-    assert result["mid_write"] >= 1  # else no kill tested the interesting moment
+    result = _kill_writers(tmp_path, env, 1000)
+    print({k: v for k, v in result.items() if k != "problems"})
+    assert result["problems"] == [], "\n".join(result["problems"][:20])
+    assert result["mid_write"] >= 200

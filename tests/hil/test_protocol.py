@@ -126,6 +126,21 @@ def test_e2e_sender_and_receiver_agree_and_count_every_error():
     assert rx.counts == {"ok": 2, "repeated": 1, "wrong_sync": 1, "bad_crc": 1, "wrong_length": 0}
 
 
+@pytest.mark.parametrize("sent", [1, 255, 128])
+def test_the_sync_check_holds_when_the_expected_counter_is_0(sent: int):
+    """Sync counter 0 comes every 256 cycles: a check written ``if expected_sync and ...``
+    would let any answer through then. Only a frame for Sync 0 is fresh for Sync 0, and a
+    frame for Sync 0 is stale for any other."""
+    tx = E2ESender(CODEC, "CartPoleEncoders")
+    rx = E2EReceiver(CODEC, "CartPoleEncoders")
+    signals = {"pole_angle": 0.0, "cart_position": 0.0}
+    assert rx.check(tx.frame(signals, sent), expected_sync=0)[0] is E2EStatus.WRONG_SYNC
+    status, values = rx.check(tx.frame(signals, 0), expected_sync=0)
+    assert status is E2EStatus.OK and values is not None and values["sync_counter"] == 0
+    assert rx.check(tx.frame(signals, 0), expected_sync=sent)[0] is E2EStatus.WRONG_SYNC
+    assert rx.check(tx.frame(signals, 256), expected_sync=0)[0] is E2EStatus.OK  # wraps
+
+
 def test_alive_counter_wraps_at_256():
     tx = E2ESender(CODEC, "P3atCommand")
     rx = E2EReceiver(CODEC, "P3atCommand")

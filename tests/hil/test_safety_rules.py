@@ -11,7 +11,11 @@ the breakages):
 - more than 10 crc/sync errors in the last 100 cycles are a FAULT even when no three answers in
   a row are missing;
 - measurement frames longer than 8 bytes (9 bytes, CAN FD 12 and 64) are counted as malformed,
-  never used, never a traceback.
+  never used, never a traceback;
+- the error-rate rule counts stale answers (a late answer to an earlier Sync) and unreadable
+  SLCAN lines as well as crc errors;
+- a policy that raises ValueError, RuntimeError or IndexError (the errors a policy may raise
+  on a state it cannot take) is a FAULT "policy: ...", with the stop command sent.
 """
 
 from __future__ import annotations
@@ -33,11 +37,14 @@ from test_faults import (  # rig: the fixture of the in-process fault rig
     TASK,
     PathPolicy,
     check_acted_only_on_fresh_valid_data,
+    cycles_of,
     rig,  # noqa: F401
+    slcan_controller,
 )
 
 from firmware_sim.faults import FaultSettings
 from firmware_sim.node import NodeFirmware
+from firmware_sim.slcan import SlcanPtyBus
 from hil.loop import ExitCode, LoopConfig
 from hil.protocol import E2ESender, NodeState
 from hil.recording import RunRecorder
@@ -245,3 +252,95 @@ def test_frames_longer_than_8_bytes_are_malformed_never_used_never_a_traceback(r
     seen = [m for c in cycles for m in c.rx if len(m.data) > 8]
     assert sorted(len(m.data) for m in seen) == [9, 9, 9, 12, 12, 12, 64, 64, 64]
     check_acted_only_on_fresh_valid_data(cycles, r.proxy)  # used only 8-byte node frames
+
+
+def test_more_than_10_stale_answers_in_100_cycles_fault_without_3_missing_in_a_row(rig):  # noqa: F811
+    """Every third answer comes late (0.15 s, past the 0.1 s the lockstep loop waits): its
+    cycle runs on the prediction and the answer arrives in a later cycle, with the old
+    ``sync_counter``. Never two cycles missing in a row, so only the error-rate rule can stop
+    the run, at the 11th stale answer."""
+    late = FaultSettings(latency=0.15, delay_every=3, ids=frozenset({MEAS}), skip=30)
+    r = rig(a_to_b=late, cycles=300)
+    s = r.run()
+    assert s["state"] == "fault" and s["exit_code"] == ExitCode.FAULT
+    assert s["fault_reason"].startswith("11 crc/sync errors in the last"), s["fault_reason"]
+    assert s["sync_errors"] == 11 and s["crc_errors"] == 0
+    assert r.proxy is not None and r.proxy.counters["a_to_b"]["delayed"] >= 11
+    cycles, after = r.cycles()
+    check_acted_only_on_fresh_valid_data(cycles, r.proxy)
+    missing = [c.measured is None for c in cycles]
+    assert not any(missing[i] and missing[i + 1] for i in range(len(missing) - 1))
+    assert 11 <= sum(missing) <= 12  # the 12th late cycle may be the one that faults
+    assert after and after[-1]["enable"] == 0
+
+
+def test_more_than_10_unreadable_slcan_lines_in_100_cycles_fault(tmp_path):
+    """Over the SLCAN pty, a line of noise before every frame line the adapter sends (the
+    frame itself intact): every answer arrives and is used, no cycle is missing, and the
+    unreadable lines alone fault the run at the 11th (or 12th, when that cycle brought two)."""
+    adapter = SlcanPtyBus(io_thread=False)
+    node = NodeFirmware(adapter, TASK.name, seed=0)
+    t = threading.Thread(target=node.serve, kwargs={"max_seconds": 60})
+    t.start()
+    bus = can.Bus(interface="fast_slcan", channel=adapter.slave_path, sleep_after_open=0)
+    try:
+        c, rec = slcan_controller(bus, tmp_path / "run", cycles=300)
+        noise_from: list[int] = []
+
+        def noise_on() -> None:
+            while c.stats.active_cycles < 20 and c.state.value != "fault":
+                time.sleep(0.001)
+            noise_from.append(c.stats.cycles)
+            adapter.set_line_noise(1.0, seed=0, kinds=("noise_line",))
+
+        noise = threading.Thread(target=noise_on)
+        noise.start()
+        rec.close(c.run())
+        noise.join(10)
+    finally:
+        bus.shutdown()
+        node.stop()
+        t.join(5)
+        adapter.shutdown()
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s["state"] == "fault" and s["exit_code"] == ExitCode.FAULT
+    # the rule is checked once a cycle, and a cycle may bring two lines of noise
+    n = s["garbage_lines"]
+    assert n in (11, 12) and s["crc_errors"] == 0 and s["sync_errors"] == 0, s
+    assert s["fault_reason"].startswith(f"{n} crc/sync errors in the last"), s["fault_reason"]
+    assert s["stale_cycles"] == 0  # every answer came, intact, and was used
+    assert adapter.stats["garbled_lines"] >= 11
+    cycles, after = cycles_of(rec.events)
+    check_acted_only_on_fresh_valid_data(cycles)
+    assert s["cycles"] - noise_from[0] <= 10  # 1-2 lines of noise a cycle (answer, heartbeat)
+    assert after and after[-1]["enable"] == 0
+
+
+class OnceRaisingPolicy(PathPolicy):
+    """Drives the robot like PathPolicy, but raises ``error`` once, at its ``at``-th call:
+    a policy that only logged it would run on."""
+
+    def __init__(self, error: type[Exception], at: int) -> None:
+        self.error, self.at, self.calls = error, at, 0
+
+    def act(self, state: np.ndarray) -> int:
+        self.calls += 1
+        if self.calls == self.at:
+            raise self.error("the state has 2 dimensions, the policy takes 4")
+        return super().act(state)
+
+
+@pytest.mark.parametrize("error", [ValueError, RuntimeError, IndexError])
+def test_a_policy_that_raises_an_expected_error_faults_the_run(tmp_path, node, error):
+    """The errors a policy may raise on a state it cannot take are a FAULT of the loop (not an
+    unexpected error, and not a log line): the zero command goes out at once, the run stays
+    stopped, and summary.json names the policy."""
+    folder = tmp_path / "run"
+    summary = run_execute(node, folder, OnceRaisingPolicy(error, at=25))
+    on_disk = json.loads((folder / "summary.json").read_text())
+    assert summary["state"] == on_disk["state"] == "fault", on_disk
+    assert on_disk["exit_code"] == ExitCode.FAULT and on_disk["stop_sent"] is True
+    assert on_disk["fault_reason"] == "policy: the state has 2 dimensions, the policy takes 4"
+    assert 15 <= on_disk["active_cycles"] < 25 and on_disk["cycles"] < 400
+    assert wait_for(lambda: node.state is NodeState.READY), node.state
+    assert node.adapter.command == (0.0, 0.0)

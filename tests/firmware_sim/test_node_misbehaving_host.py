@@ -1,0 +1,159 @@
+"""The node against a host that misbehaves, over the emulated SLCAN adapter on a pty.
+
+The node's promises (docs/safety.md, "The node against a misbehaving host"): only a valid
+command (good crc, the last Sync's counter, a new alive counter) feeds its watchdog, so a host
+that re-sends an old frame, sends bad-crc, stale or repeated commands, only Syncs, or only
+foreign traffic has the actuator at zero more than 3 periods after its last valid command, with
+FAULT latched; a valid command with ``enable = 0`` zeroes the actuator at once, whatever its
+actuator values, and does not clear a latched FAULT (only SimControl does).
+
+The host is a python-can ``fast_slcan`` bus on the pty's slave, the node serves in a thread
+behind :class:`firmware_sim.slcan.SlcanPtyBus` (as ``firmware-sim serve --slcan-pty`` runs it).
+The scenarios are ``benchmarks.node_watchdog``'s, which measures the same over repeated runs.
+"""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from benchmarks.node_watchdog import (
+    GOOD_PERIODS,
+    SCENARIOS,
+    WATCH_PERIODS,
+    Outcome,
+    _active_values,
+    _Host,
+    run_scenario,
+)
+from hil.protocol import FaultBits, NodeState, signal_scale
+
+WATCHDOG = [name for name, (rule, _) in SCENARIOS.items() if rule == "watchdog"]
+
+
+def check_counted(o: Outcome) -> None:
+    """The node counted each misbehaving frame as what it is, and took no command of them."""
+    n = o.node
+    sent = WATCH_PERIODS
+    expected_ok = GOOD_PERIODS + (sent if o.scenario == "disable" else 0)
+    assert n["commands_ok"] == expected_ok, n
+    if o.scenario == "bad-crc":
+        assert n["bad_crc"] == sent, n
+    elif o.scenario == "stale":
+        assert n["stale_sync"] == sent, n
+    elif o.scenario == "repeated-alive":
+        assert n["repeated"] == sent, n
+    elif o.scenario == "resends-last-command":
+        assert n["repeated"] + n["stale_sync"] == sent, n
+    elif o.scenario == "syncs-and-foreign":
+        assert n["other_frames"] + n["unknown_frames"] == 4 * sent, n
+
+
+@pytest.mark.parametrize("plant", ["cartpole", "p3at"])
+@pytest.mark.parametrize("scenario", [s for s in SCENARIOS if s != "silent"])
+def test_lockstep_node_zeroes_the_actuator_against_a_misbehaving_host(scenario: str, plant: str):
+    """Lockstep: the watchdog counts Syncs; the 4th Sync with no valid command since the last
+    one trips it (the plant is integrated 3 periods on the last command, then at zero).
+    ``enable = 0`` is zero from the first such command."""
+    o = run_scenario(scenario, plant, "lockstep")
+    check_counted(o)
+    if SCENARIOS[scenario][0] == "watchdog":
+        assert o.zero_after_syncs == 4, o
+        assert o.state == "FAULT" and o.fault_heartbeat, o
+        assert o.node["watchdog_trips"] == 1
+    else:
+        assert o.zero_after_syncs == 1, o  # the first enable = 0 command
+        assert o.state == "READY" and not o.fault_heartbeat, o
+        assert o.node["watchdog_trips"] == 0
+
+
+@pytest.mark.parametrize(
+    "scenario", ["syncs-only", "syncs-and-foreign", "resends-last-command", "stale", "disable"]
+)
+def test_realtime_node_zeroes_the_actuator_against_a_misbehaving_host(scenario: str):
+    """Realtime, on the node's wall clock: FAULT and a zero actuator between 3 periods (less
+    5 ms: the host's clock reads the command's send, the node its arrival) and 4 periods after
+    the last valid command, also while Syncs and foreign frames keep coming; ``enable = 0``
+    zero within a tick of its arrival (the node's loop wakes at least every 1 ms)."""
+    o = run_scenario(scenario, "cartpole", "realtime")
+    check_counted(o)
+    if SCENARIOS[scenario][0] == "watchdog":
+        assert o.zero_after_s is not None, f"no zero actuator within {WATCH_PERIODS} periods"
+        assert 3 * o.period - 0.005 <= o.zero_after_s <= 4 * o.period, o
+        assert o.state == "FAULT" and o.fault_heartbeat, o
+    else:
+        assert o.zero_after_first_s is not None and o.zero_after_first_s < 0.5 * o.period, o
+        assert o.state == "READY" and not o.fault_heartbeat, o
+
+
+def _settle(host: _Host, syncs: int = 1) -> None:
+    for _ in range(syncs):
+        host.sync(timeout=1.0)
+    host.read(time.monotonic() + 0.03)
+
+
+def test_an_enable_0_command_does_not_clear_a_latched_fault():
+    """The watchdog trips; a valid ``enable = 0`` command (what the controller's stop command
+    is) leaves the node in FAULT, so the next enabled command still gets a zero actuator. Only
+    SimControl 1 (clear) makes it READY; after that, enabled commands drive again."""
+    host = _Host("cartpole", "lockstep", seed=0)
+    try:
+        values = {**_active_values("cartpole"), "enable": 1}
+        for _ in range(3):
+            s = host.sync(timeout=1.0)
+            host.bus.send(host.cmd.frame(values, s))
+        _settle(host)
+        assert host.node.state is NodeState.ACTIVE and not host.zero()
+        _settle(host, 4)  # no command for 4 Syncs: the watchdog trips
+        assert host.node.state is NodeState.FAULT and host.zero()
+        s = host.sync(timeout=1.0)
+        host.bus.send(host.cmd.frame({**values, "enable": 0}, s))  # the stop command
+        _settle(host, 2)
+        assert host.node.stats.commands_ok == 4  # it was valid, and taken as valid
+        assert host.node.state is NodeState.FAULT, "enable = 0 cleared the latched FAULT"
+        s = host.sync(timeout=1.0)
+        host.bus.send(host.cmd.frame(values, s))
+        _settle(host, 2)
+        assert host.node.state is NodeState.FAULT and host.zero()
+        assert host.heartbeats[-1]["state"] == NodeState.FAULT
+        assert host.heartbeats[-1]["faults"] & FaultBits.WATCHDOG
+        host.sim_control(command=1, target_node=host.node.node_id)
+        assert host.node.state is NodeState.READY
+        s = host.sync(timeout=1.0)
+        host.bus.send(host.cmd.frame(values, s))
+        _settle(host)
+        assert host.node.state is NodeState.ACTIVE and not host.zero()
+    finally:
+        host.close()
+
+
+@pytest.mark.parametrize(
+    ("plant", "signal", "position"),
+    [("cartpole", "force", "cart_position"), ("p3at", "v", "x")],
+)
+def test_enable_0_applies_no_actuator_value(plant: str, signal: str, position: str):
+    """Commands with ``enable = 0`` and a non-zero actuator value, 20 periods from rest: the
+    plant does not move (measured through the wire, within one encoder quantum). The same
+    commands with ``enable = 1`` then move it, so the measurement can see the difference."""
+    host = _Host(plant, "lockstep", seed=0)
+    quantum = signal_scale(host.task.measurement_message, position)
+    try:
+        values = {**_active_values(plant), "enable": 0}
+        assert values[signal] != 0.0
+        seen = []
+        for enable in (0, 1):
+            host.reset_at_rest()
+            xs = []
+            for _ in range(20):
+                s = host.sync(timeout=1.0)
+                xs.append(host.last_values[position])
+                host.bus.send(host.cmd.frame({**values, "enable": enable}, s))
+                if enable == 0:
+                    assert host.zero(), host.node.adapter.command
+            seen.append(max(abs(x - xs[0]) for x in xs))
+        assert host.node.state is NodeState.ACTIVE
+    finally:
+        host.close()
+    assert seen[0] <= quantum, f"moved {seen[0]} with enable = 0"
+    assert seen[1] > 10 * quantum, f"moved only {seen[1]} with enable = 1"
