@@ -94,11 +94,14 @@ class SimRig:
         est = CartPoleEstimator(period)  # nominal constants: the loop does not know the plant
         cart, pole = plant.measure()
         est.reset({"cart_position": cart, "pole_angle": pole})
+        readings, forces = [(cart, pole)], []
         cycles = 1
         force = 0.0
         for _ in range(WARMUP_CYCLES):  # read at rest, zero force
             plant.step(0.0, period)
+            forces.append(0.0)
             cart, pole = plant.measure()
+            readings.append((cart, pole))
             est.step({"cart_position": cart, "pole_angle": pole}, command={"force": 0.0})
             cycles += 1
         rows: list[tuple[Any, ...]] = []
@@ -112,13 +115,17 @@ class SimRig:
                 cycles=cycles,
                 rig_seconds=cycles * period,
                 start=[float(v) for v in start],
-                outcome={"cycles_balanced": 0, "longest_balanced_run": 0},
+                outcome={"cycles_balanced": 0, "longest_balanced_run": 0, "fell": True},
+                readings=np.array(readings),
+                commands=np.array([*forces, 0.0])[:, None],
             )
         while steps < request.max_steps:
             a = int(request.policy.act(s))
             force = task.command(a, s)["force"]
             plant.step(force, period)
+            forces.append(force)
             cart, pole = plant.measure()
+            readings.append((cart, pole))
             nxt = est.step({"cart_position": cart, "pole_angle": pole}, command={"force": force})
             nxt = est.policy_state()
             cycles += 1
@@ -146,8 +153,11 @@ class SimRig:
             outcome={
                 "cycles_balanced": int(longest),
                 "longest_balanced_run": int(longest),
+                "fell": bool(rows and rows[-1][4]),
                 "true_balanced": int(balanced),
             },
+            readings=np.array(readings),
+            commands=np.array([*forces, 0.0])[:, None],
         )
 
 

@@ -40,6 +40,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from hil.learning import Budget, EpisodeRequest, EpisodeResult, RecordedEpisode
+from hil.learning.api import WARMUP_CYCLES
 from hil.protocol.transport import add_bus_options
 from hil.tasks import TASKS, Task, get_task
 
@@ -192,6 +193,7 @@ class CanRig:
             reason = summary.get("fault_reason") or f"the episode ended with exit code {code}"
             raise Stopped(code if code else 3, str(reason))
         samples = episode_samples(self.task, folder)
+        readings, commands = episode_trace(self.task, folder)
         return EpisodeResult(
             samples=samples,
             steps=hook.steps,
@@ -199,6 +201,8 @@ class CanRig:
             rig_seconds=float(summary["cycles"]) * self.task.period,
             start=None if start is None else [float(v) for v in start],
             outcome=self.task.episode_outcome(hook.steps, hook.absorbed),
+            readings=readings,
+            commands=commands,
         )
 
     def _execute(
@@ -242,9 +246,6 @@ class CanRig:
         )
 
 
-# After a reset the loop reads this many frames at rest (enable 0) before its first action:
-# the rig has stood still for 3 periods and the filter has its velocities.
-WARMUP_CYCLES = 3
 LOCKSTEP_TIMEOUT = 5.0  # s
 
 SAMPLE_KEYS = ("states", "actions", "rewards", "next_states", "absorbing")
@@ -268,6 +269,22 @@ def episode_samples(task: Task, folder: Path) -> dict[str, np.ndarray]:
             "absorbing": np.empty(0, dtype=bool),
         }
     return {k: arrays[k] for k in SAMPLE_KEYS}
+
+
+def episode_trace(task: Task, folder: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The raw encoder readings and the commands of one episode, cycle by cycle, replayed from
+    its CAN log (:attr:`hil.learning.api.EpisodeResult.readings` and ``commands``): the cycles
+    of the log's last episode (after the staged reset)."""
+    from hil.logs import LogError, command_resolution, load_cycles
+    from hil.logs import _episode_of as episode_of
+
+    try:
+        _, cycles, _ = load_cycles(folder, task.name)
+    except LogError:
+        cycles = []
+    last = cycles[-1].episode if cycles else 0
+    ep = episode_of(task, [c for c in cycles if c.episode == last], command_resolution(task))
+    return ep.readings, ep.commands
 
 
 # --------------------------------------------------------------------------- the run folder

@@ -50,11 +50,13 @@ from hil.tasks import TASKS, Task, get_task
 __all__ = [
     "LOG_SUFFIXES",
     "LogError",
+    "LoggedEpisode",
     "ReplayCycle",
     "action_of",
     "extract",
     "load_cycles",
     "log_files",
+    "logged_episodes",
     "replay_frames",
 ]
 
@@ -468,3 +470,85 @@ def extract(
     samples = {n: np.array(col) for n, col in zip(names, cols, strict=True)}
     report["episodes"] = len(np.unique(samples["episode"]))
     return samples, report
+
+
+@dataclass
+class LoggedEpisode:
+    """One episode of a log, for a learner (``hil.learning.api.EpisodeResult``'s arrays).
+
+    samples : the episode's transitions, as :func:`extract` makes them
+    readings : (C, m) the raw encoder readings of every cycle of the episode, the task's
+        ``measured_signals`` in order, NaN where no valid answer came
+    commands : (C, k) the actuator values sent in each cycle (the keys of the task's
+        ``zero_command``), 0 while not enabled
+    steps : the cycles that sent an enabled command
+    """
+
+    samples: dict[str, np.ndarray]
+    readings: np.ndarray
+    commands: np.ndarray
+    steps: int
+    source: str = ""
+
+
+def _episode_of(
+    task: Task, cycles: Sequence[ReplayCycle], resolution: dict[str, float]
+) -> LoggedEpisode:
+    names = tuple(task.measured_signals)
+    actuators = tuple(task.zero_command())
+    readings = np.full((len(cycles), len(names)), np.nan)
+    commands = np.zeros((len(cycles), len(actuators)))
+    for i, c in enumerate(cycles):
+        if c.measured is not None:
+            readings[i] = [c.measured.get(n, np.nan) for n in names]
+        if c.enabled and c.command is not None:
+            commands[i] = [c.command.get(n, 0.0) for n in actuators]
+    rows = []
+    for a, b in itertools.pairwise(cycles):
+        if not a.enabled or a.command is None or a.measured is None or b.measured is None:
+            continue
+        if a.policy_state is None or b.policy_state is None:
+            continue
+        acts = _actions(task, a, resolution)
+        if acts:
+            s2 = b.policy_state
+            rows.append((a.policy_state, acts[0], task.reward(s2), s2, task.absorbing(s2)))
+    d = task.state_dim
+    keys = ("states", "actions", "rewards", "next_states", "absorbing")
+    if rows:
+        samples = {k: np.array(col) for k, col in zip(keys, zip(*rows, strict=True), strict=True)}
+    else:
+        samples = {
+            "states": np.empty((0, d)), "actions": np.empty(0, dtype=np.int64),
+            "rewards": np.empty(0), "next_states": np.empty((0, d)),
+            "absorbing": np.empty(0, dtype=bool),
+        }  # fmt: skip
+    steps = sum(1 for c in cycles if c.enabled)
+    return LoggedEpisode(samples, readings, commands, steps)
+
+
+def logged_episodes(
+    paths: Sequence[str | os.PathLike[str]], task_name: str | None = None
+) -> tuple[Task, list[LoggedEpisode]]:
+    """Every episode of the logs (episodes end at resets, node faults and Sync gaps, as in
+    :func:`extract`), with its raw readings and commands: what a model-based learner fits
+    its model to. Episodes that never sent an enabled command are left out."""
+    files = log_files(paths)
+    if not files:
+        raise LogError("no log given")
+    out: list[LoggedEpisode] = []
+    task: Task | None = None
+    for f in files:
+        t, cycles, _ = load_cycles(f, task_name)
+        if task is not None and t.name != task.name:
+            raise LogError(f"the logs mix tasks ({task.name}, {t.name}); give one task's logs")
+        task, task_name = t, t.name
+        resolution = command_resolution(t)
+        for _, group in itertools.groupby(cycles, key=lambda c: c.episode):
+            ep = _episode_of(t, list(group), resolution)
+            if ep.steps:
+                ep.source = str(f)
+                out.append(ep)
+    if task is None or not out:
+        raise LogError(f"no episode that acted in {', '.join(map(str, files))}")
+    return task, out

@@ -15,7 +15,12 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Budget", "EpisodeRequest", "EpisodeResult", "PolicyLike", "Rig"]
+__all__ = ["WARMUP_CYCLES", "Budget", "EpisodeRequest", "EpisodeResult", "PolicyLike", "Rig"]
+
+# After a reset the loop reads this many frames at rest (enable 0) before its first action:
+# the rig has stood still for 3 periods and the filter has its velocities. A model's
+# synthetic episodes wait as long.
+WARMUP_CYCLES = 3
 
 
 class PolicyLike(Protocol):
@@ -56,6 +61,12 @@ class EpisodeResult:
     start : the start that was set (requested, drawn, or None if unknown: a manual reset)
     outcome : the task's outcome (cart-pole: cycles_balanced, longest_balanced_run;
         P3-AT: cycles_to_path when it reached the path)
+    readings : (C, m) what the encoders said, every cycle of the episode from its start (the
+        warm-up at rest included), the task's ``measured_signals`` in order; NaN where no
+        valid frame came. The raw readings, not the filter's estimates: what a model of the
+        plant is fitted to
+    commands : (C, k) the actuator values sent in each cycle (the keys of the task's
+        ``zero_command`` in order; 0 while not enabled), held until the next cycle's reading
     """
 
     samples: dict[str, NDArray[Any]]
@@ -64,6 +75,8 @@ class EpisodeResult:
     rig_seconds: float
     start: list[float] | None = None
     outcome: dict[str, Any] = field(default_factory=dict)
+    readings: NDArray[np.float64] | None = None
+    commands: NDArray[np.float64] | None = None
 
 
 class Rig(Protocol):

@@ -1,14 +1,24 @@
 """The cart-pole's learning strategy on a rig with a few dozen hand resets.
 
-Every episode starts where a person can put the rig (the rig's person-like start: cart near
-the centre, pole near upright, at rest). Random-action episodes from there last ~10-20 steps
-and never see the track limits, so the policy is not learned from them directly: they fit a
-dynamics model (:mod:`hil.learning.model`, ``s' = A s + B u + c`` on the filtered states),
-and CRPI learns from thousands of synthetic random episodes through that model from the
-task's wide exploration box (Dyna-style), together with every real transition. Several CRPI
-candidates (seeds) are trained each iteration and ranked by a rollout in the fitted model
-from person-like starts; only the best is evaluated on the rig. The evaluation episodes are
-data too; later iterations explore with the best policy so far plus random actions.
+Every episode starts where a person can put the rig (cart near the centre, pole near
+upright, at rest). Random-action episodes from there last ~10-20 steps and never see the
+track limits, so the policy is not learned from them directly. They fit a **model of the
+rig** from its raw encoder readings and the commanded forces: by default the cart-pole's own
+equations with their five constants fitted by least squares
+(:mod:`hil.learning.cartpole_model`), several times over episodes drawn with replacement (a
+bootstrap ensemble: the constants the data allows). CRPI learns from thousands of synthetic
+random episodes through the ensemble from the task's wide exploration box, seen through the
+encoders' rounding and the loop's own Kalman filter with its nominal constants (what the
+policy will see on the rig), together with every real transition.
+
+Several CRPI candidates (seeds) are trained each iteration. Each, and the **champion** (the
+policy whose rig evaluations were the best so far), is rolled out in every model of the
+ensemble from person-like starts for ``select_steps`` (10,000) steps, and scored by a graded
+score (the share of the steps it stays inside, less a margin term for how near the track
+limit the cart comes); a candidate's score is its worst over the models. A new candidate goes
+to the rig only where it ranks above the champion; otherwise the champion is evaluated again
+from a new start. A policy that runs out an evaluation is confirmed from new starts
+(``confirm``); the written policy is the best confirmed one, or the best evaluated one.
 
 Every decision is a function of (seed, iteration, episodes): the generators are seeded from
 ``(seed, iteration, purpose)``, so a resumed run replays the same fits.
@@ -23,15 +33,21 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hil.learning.api import EpisodeRequest, EpisodeResult
+from hil.learning.api import WARMUP_CYCLES, EpisodeRequest, EpisodeResult
+from hil.learning.cartpole_model import (
+    CartPoleConstants,
+    GreyBoxPlant,
+    Trace,
+    bootstrap_constants,
+)
 from hil.learning.loop import RecordedEpisode
 from hil.learning.model import (
     ArxModel,
+    ArxPlant,
     BatchFilter,
     filtered_episodes,
     fit_arx_model,
     fit_linear_model,
-    model_rollout,
     synthetic_episodes,
 )
 from hil.learning.policies import EpsilonPolicy, RandomPolicy
@@ -39,57 +55,59 @@ from hil.learning.policies import EpsilonPolicy, RandomPolicy
 __all__ = ["DEFAULTS", "CartPoleLearner", "EpsilonPolicy", "RandomPolicy"]
 
 # Purposes of the seeded generators (the third entry of the seed sequence).
-_EXPLORE, _DYNA, _SELECT, _TRAIN = 1, 2, 3, 4
+_EXPLORE, _DYNA, _SELECT, _TRAIN, _MODELS = 1, 2, 3, 4, 5
 
 DEFAULTS: dict[str, Any] = {
     # the policy learner
     "method": "crpi-kmeans",
-    "train": None,  # crpi.train overrides; None: the task's train_settings
+    # crpi.train settings: the task's train_settings with 200 PVFs instead of 100 (with the
+    # true constants as the model, 10 of 10 variants balanced 10,000 steps from 20 of 20
+    # person-like starts, against 9 of 10 with 100; docs/RESULTS.md)
+    "train": {"n_subset": 600, "n_neighbors": 20, "n_features": 200},
     "gamma": None,  # None: the task's gamma (0.95)
     # "paper": 0 inside, -1 on leaving (the task's); "quadratic": also -w ((x/x_lim)^2 +
-    # (theta/theta_lim)^2) / 2 inside, w = reward_weight * (1 - gamma), so that staying inside
-    # forever always beats leaving
-    # The default, measured (docs/RESULTS.md, "Learning on the rig"; python -m
-    # benchmarks.learn_sim --variants 1-10 --option eval_steps=2000 ...): with the paper's
-    # reward 4 of the first 9 variants passed the 10,000-cycle check, with "quadratic" at
-    # weight 4 5 of the first 6 (the paper's reward saw 3 of those 6). The 0/-1 reward with
-    # gamma 0.95 looks about one second ahead; the cart's slow drift to the track's end is
-    # what the policies of the paper's reward failed on after thousands of cycles.
+    # (theta/theta_lim)^2) / 2 inside, w = reward_weight * (1 - gamma). At weight 1 or less
+    # staying inside forever is worth at least leaving (-w / (1 - gamma) >= -1) wherever
+    # the state is; at a larger weight, near the edge of the region leaving pays.
     "reward": "quadratic",
-    "reward_weight": 4.0,
+    "reward_weight": 1.0,
     "warm_start": False,  # carry each candidate's K-means / FCM subsampler across iterations
     # exploration on the rig
     "first_explore": 8,  # random-action episodes in iteration 0
-    "explore": 1,  # episodes per later iteration: best policy so far + random actions
+    "explore": 1,  # episodes per later iteration: the champion + random actions
     "epsilon": 0.3,  # their share of random actions
     "explore_steps": 200,  # cap of an exploration episode
     "eval_steps": 1000,  # cap of an evaluation episode; the goal is to run it out
     # the model and its synthetic data
-    # "arx": an input-output model of the positions, seen through the loop's own filter;
-    # "linear": s' = A s + B u + c on the filtered states; "none": the rig's data only
-    "model": "arx",
+    # "greybox": the cart-pole's equations, constants fitted to the encoder readings;
+    # "arx": an input-output model of the encoder readings; "linear": s' = A s + B u + c on
+    # the filtered states; "none": the rig's data only
+    "model": "greybox",
+    "models": 5,  # the bootstrap ensemble (the first is the fit on every episode)
+    "model_refine": False,  # refine the grey-box fit on short simulations of the readings
     "dyna_episodes": 3000,
     "dyna_steps": 200,
-    "dyna_box": None,  # None: the task's start_spread
+    # the synthetic episodes' starts: the task's exploration box with its velocities widened
+    # from 0.3 to 0.8 (m/s, rad/s). A balancing policy kicks the cart by 0.45 m/s a period
+    # (8 N on about 0.9 kg): the data must hold such velocities (docs/RESULTS.md)
+    "dyna_box": (0.35, 0.8, 0.15, 0.8),
     "model_ridge": 1e-6,
-    # model-based policy iteration: rounds of synthetic episodes with the chosen policy
-    # (plus random actions) through the model, then CRPI again on everything
-    "dyna_rounds": 0,
-    "dyna_policy_episodes": 500,
-    "dyna_policy_steps": 400,
-    "dyna_epsilon": 0.2,
-    # choosing among candidates in the model before a reset is spent
+    # choosing among candidates in the models before a reset is spent
     "candidates": 4,
-    "select_starts": 8,
-    "select_steps": 2000,
-    "select_noise": 1.0,  # the model's residual noise times this in the ranking rollouts
-    "keep_best": False,  # the best policy evaluated so far competes in the ranking too
+    "select_starts": 4,  # person-like starts per model
+    "select_steps": 10_000,
+    "select_noise": 1.0,  # the models' force error times this in the ranking rollouts
+    "margin_weight": 0.25,  # the score's margin term: max |x| / x_lim times this
+    "champion": True,  # the best evaluated policy competes in the ranking
+    "n_jobs": 2,  # candidates trained in parallel processes (1: in this process)
     # A policy whose evaluation runs out is evaluated again from new starts, this many times,
     # without retraining, before the goal counts: one run from one start says little about
-    # 10,000 cycles from another (docs/RESULTS.md, "Learning on the rig").
+    # 10,000 cycles from another.
     "confirm": 1,
     "person_box": (0.1, 0.0, 0.05, 0.0),  # |x|, |x_dot|, |theta|, |theta_dot| of a person's start
 }
+
+_MODELS_KINDS = ("greybox", "arx", "linear", "none")
 
 
 def _samples_of(episodes: Sequence[RecordedEpisode]) -> dict[str, NDArray[Any]]:
@@ -113,6 +131,28 @@ def _samples_of(episodes: Sequence[RecordedEpisode]) -> dict[str, NDArray[Any]]:
     return out
 
 
+def _traces(task: Any, episodes: Sequence[RecordedEpisode]) -> list[Trace]:
+    """Each episode's encoder readings (cart, pole) and the forces sent between them, split
+    where a reading is missing."""
+    names = list(task.measured_signals)
+    ix, it = names.index("cart_position"), names.index("pole_angle")
+    out: list[Trace] = []
+    for e in episodes:
+        r, c = e.result.readings, e.result.commands
+        if r is None or c is None or len(r) < 3:
+            continue
+        q = np.asarray(r, dtype=np.float64)[:, [ix, it]]
+        u = np.asarray(c, dtype=np.float64)[:-1, 0]
+        ok = np.all(np.isfinite(q), axis=1)
+        start = 0
+        for k in range(len(q) + 1):
+            if k == len(q) or not ok[k]:
+                if k - start >= 3:
+                    out.append(Trace(q[start:k], u[start : k - 1]))
+                start = k + 1
+    return out
+
+
 class CartPoleLearner:
     """The :class:`hil.learning.loop.Learner` of the cart-pole (see the module docstring).
 
@@ -129,13 +169,14 @@ class CartPoleLearner:
         o = self.options
         if o["reward"] not in ("paper", "quadratic"):
             raise ValueError(f"reward must be 'paper' or 'quadratic', got {o['reward']!r}")
-        if o["model"] not in ("arx", "linear", "none"):
-            raise ValueError(f"model must be 'arx', 'linear' or 'none', got {o['model']!r}")
+        if o["model"] not in _MODELS_KINDS:
+            raise ValueError(f"model must be one of {', '.join(_MODELS_KINDS)}, got {o['model']!r}")
         self.method = str(o["method"])
         self.action_input = np.array([task.forces[a] for a in range(task.n_actions)], float)
-        self._policies: dict[int, Any] = {}
+        self._policies: dict[int, Any] = {}  # iteration -> the policy it evaluated
+        self._origin: dict[int, int] = {}  # iteration -> the iteration that trained it
         self._subsamplers: dict[int, Any] = {}
-        self.model: Any = None
+        self.models: list[Any] = []
         self._filter: Any = None
 
     # -- helpers ---------------------------------------------------------------------------
@@ -150,73 +191,94 @@ class CartPoleLearner:
     def _absorbing(self, s: NDArray[np.float64]) -> NDArray[np.bool_]:
         return ~self._inside(s)
 
+    def _gamma(self) -> float:
+        g = self.options["gamma"]
+        return float(self.task.gamma if g is None else g)
+
     def _reward(self, s: NDArray[np.float64]) -> NDArray[np.float64]:
         inside = self._inside(s)
         if self.options["reward"] == "paper":
             return np.where(inside, 0.0, -1.0)
         t = self.task
-        gamma = t.gamma if self.options["gamma"] is None else float(self.options["gamma"])
-        w = float(self.options["reward_weight"]) * (1.0 - gamma)
+        w = float(self.options["reward_weight"]) * (1.0 - self._gamma())
         cost = 0.5 * ((s[:, 0] / t.position_limit) ** 2 + (s[:, 2] / t.angle_limit) ** 2)
         return np.where(inside, -w * np.minimum(cost, 1.0), -1.0)
 
-    def _box_starts(self, box: Sequence[float]) -> Any:
+    def _draw(self, box: Sequence[float], rng: np.random.Generator, n: int) -> NDArray[np.float64]:
         spread = np.asarray(box, dtype=np.float64)
-
-        def draw(rng: np.random.Generator, n: int) -> NDArray[np.float64]:
-            return rng.uniform(-spread, spread, size=(n, spread.size))
-
-        return draw
-
-    def _scores(self, episodes: Sequence[RecordedEpisode], before: int) -> dict[int, float]:
-        return {
-            e.iteration: self.score(e.result)
-            for e in episodes
-            if e.kind == "evaluate" and e.iteration < before
-        }
+        return rng.uniform(-spread, spread, size=(n, spread.size))
 
     def _train_kw(self) -> dict[str, Any]:
         o = self.options
         kw = dict(self.task.train_settings if o["train"] is None else o["train"])
         if self.method == "lspi-rbf":
             kw = {k: v for k, v in kw.items() if k not in ("n_subset", "n_neighbors", "n_features")}
-        kw["gamma"] = self.task.gamma if o["gamma"] is None else float(o["gamma"])
+        kw["gamma"] = self._gamma()
         return kw
 
-    # -- the Learner protocol --------------------------------------------------------------
+    # -- the rig's verdicts ----------------------------------------------------------------
 
     def _passed(self, result: EpisodeResult) -> bool:
-        """An evaluation that ran out its cap without leaving the region."""
+        """An evaluation that ran out its cap inside the region (it did not fall)."""
         return bool(
             result.steps >= int(self.options["eval_steps"])
+            and not result.outcome.get("fell", False)
             and result.outcome.get("longest_balanced_run", 0) >= result.steps
         )
 
-    def _streak(self, iteration: int, episodes: Sequence[RecordedEpisode]) -> int:
-        """Consecutive passed evaluations of one policy, ending with iteration's (0 if it
-        failed): the iterations after a pass re-evaluate the same policy (``confirm``)."""
-        evals = {e.iteration: e.result for e in episodes if e.kind == "evaluate"}
-        n, it = 0, iteration
-        while it in evals and self._passed(evals[it]):
-            n += 1
-            if n > int(self.options["confirm"]) or not self._confirming(it, episodes):
-                break
-            it -= 1
-        return n
+    def _evaluations(
+        self, episodes: Sequence[RecordedEpisode], before: int
+    ) -> dict[int, list[EpisodeResult]]:
+        """The evaluations of each trained policy (by the iteration that trained it) in the
+        iterations before ``before``."""
+        out: dict[int, list[EpisodeResult]] = {}
+        for e in episodes:
+            if e.kind == "evaluate" and e.iteration < before and e.iteration in self._origin:
+                out.setdefault(self._origin[e.iteration], []).append(e.result)
+        return out
 
-    def _confirming(self, iteration: int, episodes: Sequence[RecordedEpisode]) -> bool:
-        """Whether ``iteration`` re-evaluates the previous iteration's policy."""
-        if iteration == 0 or int(self.options["confirm"]) <= 0:
-            return False
-        streak = self._streak(iteration - 1, episodes)
-        return 0 < streak <= int(self.options["confirm"])
+    def _rig_score(self, results: Sequence[EpisodeResult]) -> float:
+        """A policy's worst evaluation (steps inside, capped at the goal)."""
+        return float(min(self.score(r) for r in results))
+
+    def _champion(self, episodes: Sequence[RecordedEpisode], before: int) -> int | None:
+        """The trained policy (its training iteration) with the best worst evaluation so far;
+        the later one on a tie (it was ranked above the other in the models)."""
+        evals = self._evaluations(episodes, before)
+        if not evals:
+            return None
+        return max(evals, key=lambda k: (self._rig_score(evals[k]), k))
+
+    def _pending_confirmation(self, episodes: Sequence[RecordedEpisode], before: int) -> int | None:
+        """A policy that passed every evaluation so far but fewer than ``1 + confirm``."""
+        need = 1 + int(self.options["confirm"])
+        for origin, results in self._evaluations(episodes, before).items():
+            if len(results) < need and all(self._passed(r) for r in results):
+                return origin
+        return None
+
+    def best(self, episodes: Sequence[RecordedEpisode]) -> tuple[Any, int] | None:
+        """The policy to write and the iteration that trained it: a confirmed one (every
+        evaluation passed, at least ``1 + confirm`` of them) if there is one, else the
+        champion."""
+        before = 1 + max((e.iteration for e in episodes), default=-1)
+        evals = self._evaluations(episodes, before)
+        need = 1 + int(self.options["confirm"])
+        confirmed = [
+            k for k, rs in evals.items() if len(rs) >= need and all(self._passed(r) for r in rs)
+        ]
+        if confirmed:
+            k = confirmed[0]
+            return self._policies[k], k
+        champ = self._champion(episodes, before)
+        return None if champ is None else (self._policies[champ], champ)
+
+    # -- the Learner protocol --------------------------------------------------------------
 
     def explore_requests(
         self, iteration: int, episodes: Sequence[RecordedEpisode]
     ) -> list[EpisodeRequest]:
         o, n_a = self.options, self.task.n_actions
-        if self._confirming(iteration, episodes):
-            return []  # the same policy again, from a new start
         if iteration == 0:
             return [
                 EpisodeRequest(
@@ -227,15 +289,17 @@ class CartPoleLearner:
                 )
                 for i in range(int(o["first_explore"]))
             ]
-        scores = self._scores(episodes, iteration)
+        if self._pending_confirmation(episodes, iteration) is not None:
+            return []  # the same policy again, from a new start
+        champ = self._champion(episodes, iteration)
         out = []
         for i in range(int(o["explore"])):
             seed = (self.seed, iteration, _EXPLORE, i)
-            if scores:
-                best = max(scores, key=lambda k: (scores[k], k))
-                policy: Any = EpsilonPolicy(self._policies[best], n_a, o["epsilon"], seed)
-            else:
-                policy = RandomPolicy(n_a, seed)
+            policy: Any = (
+                RandomPolicy(n_a, seed)
+                if champ is None
+                else EpsilonPolicy(self._policies[champ], n_a, o["epsilon"], seed)
+            )
             out.append(
                 EpisodeRequest(
                     "explore", policy, int(o["explore_steps"]), label=f"explore {iteration}.{i}"
@@ -246,26 +310,26 @@ class CartPoleLearner:
     def fit(
         self, iteration: int, episodes: Sequence[RecordedEpisode]
     ) -> tuple[Any, dict[str, Any]]:
-        if self._confirming(iteration, episodes):
-            self._streak_before = self._streak(iteration - 1, episodes)
-            policy = self._policies[iteration - 1]
-            self._policies[iteration] = policy
-            return policy, {"confirmation": self._streak_before, "of_iteration": iteration - 1}
-        self._streak_before = 0
-
+        pending = self._pending_confirmation(episodes, iteration)
+        if pending is not None:
+            n = len(self._evaluations(episodes, iteration)[pending])
+            self._keep(iteration, pending)
+            return self._policies[iteration], {"confirmation": n, "of_iteration": pending}
         o, task = self.options, self.task
         real = _samples_of(episodes)
         if real:
             real["rewards"] = self._reward(real["next_states"])
         info: dict[str, Any] = {"real_samples": len(real.get("actions", ()))}
         data = dict(real)
-        model = self._fit_model(episodes, real) if real else None
-        if model is not None:
-            info["model_noise_std"] = np.round(np.sqrt(np.diag(model.noise_cov)), 6).tolist()
+        self.models = self._fit_models(iteration, episodes, real) if real else []
+        if self.models:
+            info["models"] = [m.describe() for m in self.models[:1]]
+            if len(self.models) > 1:
+                info["model_spread"] = self._spread()
             if int(o["dyna_episodes"]) > 0:
                 box = task.start_spread if o["dyna_box"] is None else o["dyna_box"]
                 syn = self._simulate(
-                    model, int(o["dyna_episodes"]), box, self._rng(iteration, _DYNA),
+                    self.models, int(o["dyna_episodes"]), box, self._rng(iteration, _DYNA),
                     int(o["dyna_steps"]),
                 )  # fmt: skip
                 info["synthetic_samples"] = len(syn["actions"])
@@ -274,106 +338,181 @@ class CartPoleLearner:
                     k: np.concatenate([real[k], syn[k] + (base if k == "episode" else 0)])
                     for k in real
                 }
-        rounds = int(o["dyna_rounds"]) if model is not None else 0
-        champion = None
-        scores = self._scores(episodes, iteration)
-        if o["keep_best"] and scores:
-            champion = self._policies[max(scores, key=lambda k: (scores[k], k))]
-        chosen, policy, tinfo, tseed, sel = self._train_select(
-            iteration, 0, data, model, champion if rounds == 0 else None
-        )
-        box = task.start_spread if o["dyna_box"] is None else o["dyna_box"]
-        for rnd in range(1, rounds + 1):
-            assert model is not None
-            syn = self._simulate(
-                model, int(o["dyna_policy_episodes"]), box, self._rng(iteration, _DYNA, rnd),
-                int(o["dyna_policy_steps"]), policy, float(o["dyna_epsilon"]),
-            )  # fmt: skip
-            base = int(data["episode"].max()) + 1
-            data = {
-                k: np.concatenate([data[k], syn[k] + (base if k == "episode" else 0)]) for k in data
-            }
-            chosen, policy, tinfo, tseed, sel = self._train_select(
-                iteration, rnd, data, model, champion if rnd == rounds else None
-            )
+        champ = self._champion(episodes, iteration) if o["champion"] else None
+        chosen, policy, tinfo, tseed, scores = self._train_select(iteration, data, champ)
+        if chosen == "champion":
+            assert champ is not None
+            self._keep(iteration, champ)
+        else:
+            self._policies[iteration] = policy
+            self._origin[iteration] = iteration
         info.update(
             {
                 "samples": len(data["actions"]),
                 "candidate": chosen,
-                "champion_kept": bool(tinfo.get("champion", False)),
+                "champion": champ,
                 "train_seed": tseed,
-                "model_scores": sel,
+                "model_scores": scores,
                 "lspi_iterations": tinfo.get("lspi_iterations"),
                 "train_seconds": tinfo.get("seconds"),
             }
         )
-        self._policies[iteration] = policy
-        return policy, info
+        return self._policies[iteration], info
 
-    def _fit_model(self, episodes: Sequence[RecordedEpisode], real: dict[str, NDArray[Any]]) -> Any:
-        o = self.options
+    def _keep(self, iteration: int, origin: int) -> None:
+        self._policies[iteration] = self._policies[origin]
+        self._origin[iteration] = origin
+
+    # -- the models ------------------------------------------------------------------------
+
+    def _fit_models(
+        self, iteration: int, episodes: Sequence[RecordedEpisode], real: dict[str, NDArray[Any]]
+    ) -> list[Any]:
+        o, task = self.options, self.task
+        if o["model"] == "greybox":
+            traces = _traces(task, episodes)
+            return list(
+                bootstrap_constants(
+                    traces, task.period, int(o["models"]), self._rng(iteration, _MODELS),
+                    refine=bool(o["model_refine"]),
+                )
+            )  # fmt: skip
+        if o["model"] == "arx":
+            traces = _traces(task, episodes)
+            m = fit_arx_model(
+                [t.q for t in traces], [t.u for t in traces], ridge=float(o["model_ridge"])
+            )
+            return [] if m is None else [m]
         if o["model"] == "linear":
             u = self.action_input[real["actions"]]
-            self.model = fit_linear_model(
-                real["states"], u, real["next_states"], ridge=float(o["model_ridge"])
-            )
-            return self.model
-        if o["model"] == "arx":
-            positions, inputs = [], []
-            for e in episodes:
-                smp = e.result.samples
-                if len(smp.get("actions", ())) == 0:
-                    continue
-                st = np.asarray(smp["states"], dtype=np.float64)
-                last = np.asarray(smp["next_states"], dtype=np.float64)[-1:]
-                positions.append(np.vstack([st, last])[:, [0, 2]])
-                inputs.append(self.action_input[np.asarray(smp["actions"])])
-            self.model = fit_arx_model(positions, inputs, ridge=float(o["model_ridge"]))
-            return self.model
-        return None
+            return [
+                fit_linear_model(
+                    real["states"], u, real["next_states"], ridge=float(o["model_ridge"])
+                )
+            ]
+        return []
+
+    def _spread(self) -> dict[str, list[float]]:
+        arr = np.array([m.as_array() for m in self.models])
+        names = ("total_mass", "pole_moment", "pole_inertia", "cart_friction", "pivot_friction")
+        return {
+            n: [round(float(arr[:, i].min()), 5), round(float(arr[:, i].max()), 5)]
+            for i, n in enumerate(names)
+        }
+
+    def _rollable(self) -> bool:
+        """Whether the models run the rig's episodes (readings through the loop's filter):
+        the grey-box and ARX models; the linear model of the filtered states does not."""
+        return bool(self.models) and isinstance(self.models[0], CartPoleConstants | ArxModel)
+
+    def _batch_filter(self) -> BatchFilter:
+        if self._filter is None:
+            from hil.estimation import CartPoleEstimator
+
+            self._filter = BatchFilter(CartPoleEstimator(self.task.period))
+        return self._filter
+
+    def _plant(self, models: Sequence[Any], which: NDArray[np.int64], noise_scale: float) -> Any:
+        """One batch plant whose row i follows ``models[which[i]]``."""
+        m0 = models[0]
+        if isinstance(m0, CartPoleConstants):
+            rows = np.array([m.as_array() for m in models])[which]
+            return GreyBoxPlant(rows, period=self.task.period, noise_scale=noise_scale, substeps=2)
+        return ArxPlant(m0, period=self.task.period, noise_scale=noise_scale)
 
     def _simulate(
         self,
-        model: Any,
+        models: Sequence[Any],
         n: int,
         box: Sequence[float],
         rng: np.random.Generator,
         steps: int,
         policy: Any = None,
         epsilon: float = 1.0,
-        balanced_only: bool = False,
-        noise_scale: float = 1.0,
-    ) -> Any:
-        """Episodes through the fitted model: Samples arrays, or the steps balanced."""
-        starts = self._box_starts(box)
-        if isinstance(model, ArxModel):
-            if self._filter is None:
-                from hil.estimation import CartPoleEstimator
-
-                self._filter = BatchFilter(CartPoleEstimator(self.task.period))
-            return filtered_episodes(
-                model, self._filter, n_episodes=n, starts=starts,
-                action_input=self.action_input, reward=self._reward, absorbing=self._absorbing,
-                rng=rng, max_steps=steps, period=self.task.period, act_batch=policy,
-                epsilon=epsilon, balanced_only=balanced_only, noise_scale=noise_scale,
+    ) -> dict[str, NDArray[Any]]:
+        """Synthetic episodes through the models (each episode through one of them, drawn at
+        random): ``crpi.Samples`` arrays."""
+        s0 = self._draw(box, rng, n)
+        if not self._rollable():
+            return synthetic_episodes(  # the linear model of the filtered states
+                models[0], n_episodes=n, starts=lambda r, k: s0, action_input=self.action_input,
+                reward=self._reward, absorbing=self._absorbing, rng=rng, max_steps=steps,
+                act_batch=policy, epsilon=epsilon,
             )  # fmt: skip
-        if balanced_only:
-            return model_rollout(
-                model, policy, starts(rng, n), action_input=self.action_input,
-                absorbing=self._absorbing, steps=steps, rng=rng,
-            )  # fmt: skip
-        return synthetic_episodes(
-            model, n_episodes=n, starts=starts, action_input=self.action_input,
+        which = rng.integers(len(models), size=n)
+        plant = self._plant(models, which, 1.0)
+        out: dict[str, NDArray[Any]] = filtered_episodes(
+            plant, self._batch_filter(), s0, action_input=self.action_input,
             reward=self._reward, absorbing=self._absorbing, rng=rng, max_steps=steps,
-            act_batch=policy, epsilon=epsilon,
+            warmup=WARMUP_CYCLES, act_batch=policy, epsilon=epsilon,
         )  # fmt: skip
+        return out
+
+    def rank(self, policies: Sequence[Any], rng: np.random.Generator) -> list[dict[str, Any]]:
+        """Each policy's score in every model: rolled out from ``select_starts`` person-like
+        starts (the same for every policy and model) for ``select_steps`` steps, all in one
+        batch. Per model, the mean over the starts of (steps inside / select_steps -
+        margin_weight * max |x| / x_lim); ``score`` is the worst model's."""
+        o, task = self.options, self.task
+        models, n_m = self.models, len(self.models)
+        n_s, steps, n_p = int(o["select_starts"]), int(o["select_steps"]), len(policies)
+        starts = self._draw(o["person_box"], rng, n_s)
+        per = n_m * n_s  # rows per policy: model-major, then start
+        which = np.tile(np.repeat(np.arange(n_m), n_s), n_p)
+        owner = np.repeat(np.arange(n_p), per)
+        plant = self._plant(models, which, float(o["select_noise"]))
+        s0 = np.tile(starts, (n_m * n_p, 1))
+        prng = np.random.default_rng(rng.integers(2**63))
+        filt = self._batch_filter()
+        q = plant.reset(s0)
+        x = filt.reset(filt.measure(q))
+        zeros = np.zeros(len(s0))
+        t = 0
+        for _ in range(WARMUP_CYCLES):
+            t += 1
+            x = filt.step(x, filt.measure(plant.advance(zeros, None, prng)), zeros, t)
+        alive = ~self._absorbing(x)
+        balanced = np.zeros(len(s0), dtype=np.int64)
+        reach = np.abs(x[:, 0])
+        rows = np.arange(len(s0))
+        for _ in range(steps):
+            idx = rows[alive]
+            if idx.size == 0:
+                break
+            a = np.empty(idx.size, dtype=np.int64)
+            own = owner[idx]
+            for p in np.unique(own):
+                mine = own == p
+                a[mine] = policies[p](x[idx[mine]])
+            t += 1
+            u = self.action_input[a]
+            nxt = filt.step(x[idx], filt.measure(plant.advance(u, idx, prng)), u, t)
+            x[idx] = nxt
+            done = self._absorbing(nxt)
+            balanced[idx[~done]] += 1
+            alive[idx[done]] = False
+            np.maximum.at(reach, idx, np.abs(nxt[:, 0]))
+        share = balanced / steps - float(o["margin_weight"]) * reach / task.position_limit
+        out = []
+        for p in range(n_p):
+            mine = slice(p * per, (p + 1) * per)
+            per_model = share[mine].reshape(n_m, n_s).mean(axis=1)
+            out.append(
+                {
+                    "score": round(float(per_model.min()), 5),
+                    "per_model": np.round(per_model, 4).tolist(),
+                    "survived": int((balanced[mine] >= steps).sum()),
+                    "rollouts": per,
+                }
+            )
+        return out
 
     def _train_select(
-        self, iteration: int, rnd: int, data: dict[str, Any], model: Any, champion: Any = None
-    ) -> tuple[int, Any, dict[str, Any], int, list[float] | None]:
-        """Train the CRPI candidates on ``data``; the one that balances longest in the model
-        from person-like starts (the first when there is no model or one candidate)."""
-        from crpi import Samples, train
+        self, iteration: int, data: dict[str, Any], champion: int | None
+    ) -> tuple[int | str, Any, dict[str, Any], int, list[dict[str, Any]] | None]:
+        """Train the CRPI candidates on ``data``; the one the models rank best, or the
+        champion when none ranks above it (the first candidate when there is no model)."""
+        from crpi import Samples
         from crpi.subsampling import make_subsampler
         from crpi.train import METHODS
 
@@ -385,54 +524,77 @@ class CartPoleLearner:
             kw["n_neighbors"] = max(1, min(int(kw.get("n_neighbors", 20)), kw["n_subset"] - 1))
         n_cand = max(1, int(o["candidates"]))
         sub_name = METHODS[self.method]
-        cands = []
+        jobs = []
         for c in range(n_cand):
             tseed = (
                 self.seed * 1000 + c
                 if o["warm_start"]
-                else int(self._rng(iteration, _TRAIN, c, rnd).integers(2**31))
+                else int(self._rng(iteration, _TRAIN, c).integers(2**31))
             )
             sub = None
             if o["warm_start"] and sub_name in ("kmeans", "fcm"):
                 sub = self._subsamplers.get(c)
-                if sub is None:
-                    sub = make_subsampler(sub_name, n_clusters=kw.get("n_subset", 100), seed=tseed)
+                k = kw.get("n_subset", 100)
+                if sub is None or sub.get_params().get("n_clusters") != k:
+                    sub = make_subsampler(sub_name, n_clusters=k, seed=tseed)
                     self._subsamplers[c] = sub
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                policy, tinfo = train(
-                    samples, self.method, seed=tseed, subsampler=sub, task=task.name, **kw
-                )
-            cands.append((policy, tinfo, tseed))
-        if champion is not None:
-            cands.append((champion, {"champion": True}, -1))
-        chosen, sel = 0, None
-        if len(cands) > 1 and model is not None:
-            sel = []
-            for c, (policy, _, _) in enumerate(cands):
-                bal = self._simulate(
-                    model, int(o["select_starts"]), o["person_box"],
-                    self._rng(iteration, _SELECT, c + 1, rnd), int(o["select_steps"]),
-                    policy, 0.0, balanced_only=True, noise_scale=float(o["select_noise"]),
-                )  # fmt: skip
-                sel.append(float(bal.mean()))
-            chosen = int(np.argmax(sel))
-        policy, tinfo, tseed = cands[chosen]
-        return chosen, policy, tinfo, tseed, sel
+            jobs.append((tseed, sub))
+        n_jobs = max(1, min(int(o["n_jobs"]), n_cand))
+        if n_jobs > 1 and not o["warm_start"]:
+            from joblib import Parallel, delayed
+
+            fits = Parallel(n_jobs=n_jobs)(
+                delayed(_train_one)(samples, self.method, tseed, None, task.name, kw)
+                for tseed, _ in jobs
+            )
+        else:
+            fits = [
+                _train_one(samples, self.method, tseed, sub, task.name, kw) for tseed, sub in jobs
+            ]
+        cands = [
+            (policy, tinfo, tseed) for (policy, tinfo), (tseed, _) in zip(fits, jobs, strict=True)
+        ]
+        if not self._rollable():
+            policy, tinfo, tseed = cands[0]
+            return 0, policy, tinfo, tseed, None
+        pool = [c[0] for c in cands] + ([self._policies[champion]] if champion is not None else [])
+        scores = self.rank(pool, self._rng(iteration, _SELECT))
+        values = [s["score"] for s in scores]
+        best = int(np.argmax(values[:n_cand]))
+        if champion is not None and values[-1] >= values[best]:
+            return "champion", self._policies[champion], {}, -1, scores
+        policy, tinfo, tseed = cands[best]
+        return best, policy, tinfo, tseed, scores
 
     def evaluate_request(self, iteration: int, policy: Any) -> EpisodeRequest:
         return EpisodeRequest(
             "evaluate", policy, int(self.options["eval_steps"]), label=f"evaluate {iteration}"
         )
 
-    def goal_reached(self, result: EpisodeResult) -> bool:
-        """This evaluation ran out, and so did the ``confirm`` ones of the same policy
-        before it."""
-        before = getattr(self, "_streak_before", 0)
-        return self._passed(result) and before + 1 >= 1 + int(self.options["confirm"])
+    def goal_reached(self, result: EpisodeResult, episodes: Sequence[RecordedEpisode] = ()) -> bool:
+        """This evaluation (the last of ``episodes``) ran out, and its policy's earlier ones
+        did too, at least ``1 + confirm`` in all: its policy is confirmed."""
+        if not self._passed(result) or not episodes:
+            return False
+        origin = self._origin.get(episodes[-1].iteration)
+        before = episodes[-1].iteration + 1
+        results = self._evaluations(episodes, before).get(origin, []) if origin is not None else []
+        need = 1 + int(self.options["confirm"])
+        return len(results) >= need and all(self._passed(r) for r in results)
 
     def score(self, result: EpisodeResult) -> float:
-        return float(result.outcome.get("longest_balanced_run", result.steps))
+        return float(min(result.outcome.get("longest_balanced_run", result.steps), result.steps))
+
+
+def _train_one(
+    samples: Any, method: str, seed: int, sub: Any, task_name: str, kw: dict[str, Any]
+) -> tuple[Any, dict[str, Any]]:
+    """One CRPI candidate (a function of its arguments only, so that it runs in a worker)."""
+    from crpi import train
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return train(samples, method, seed=seed, subsampler=sub, task=task_name, **kw)
 
 
 def for_task(

@@ -51,10 +51,14 @@ class Learner(Protocol):
         """The evaluation episode of the greedy ``policy``."""
         ...
 
-    def goal_reached(self, result: EpisodeResult) -> bool: ...
+    def goal_reached(self, result: EpisodeResult, episodes: Sequence[RecordedEpisode]) -> bool:
+        """Whether this evaluation (the last of ``episodes``) meets the goal."""
+        ...
 
     def score(self, result: EpisodeResult) -> float:
-        """How good an evaluation was (higher is better): picks the best policy so far."""
+        """How good an evaluation was (higher is better): picks the best policy so far,
+        unless the learner has a ``best(episodes) -> (policy, iteration) | None`` of its own
+        (the cart-pole's: its best confirmed policy)."""
         ...
 
 
@@ -118,6 +122,14 @@ def _row(
     }
 
 
+def _evaluation_end(episodes: Sequence[RecordedEpisode], iteration: int) -> int:
+    """How many episodes there are up to and with iteration's evaluation."""
+    for i, e in enumerate(episodes):
+        if e.iteration == iteration and e.kind == "evaluate":
+            return i + 1
+    return len(episodes)
+
+
 def learn(
     rig: Rig,
     learner: Learner,
@@ -137,13 +149,28 @@ def learn(
         rows.pop()  # a fit the budget left unevaluated: this run evaluates it
     out = LearnResult(episodes=episodes, rows=rows)
     best = -float("inf")
+    chooser = getattr(learner, "best", None)
+
+    def keep_best(policy: Any, it: int, score: float | None, goal: bool, upto: int) -> None:
+        """The policy to write: the learner's choice, else the one that reached the goal, else
+        the best score so far."""
+        nonlocal best
+        if goal or (score is not None and score > best):
+            best = best if score is None else max(best, score)
+            out.policy, out.best_iteration = policy, it
+        if chooser is not None:
+            picked = chooser(episodes[:upto])
+            if picked is not None:
+                out.policy, out.best_iteration = picked
+
     # Replay the completed iterations: the fits carry their warm start in order.
     for row in out.rows:
         it = int(row["iteration"])
         prefix = episodes[: int(row["episodes_for_fit"])]
         policy, _ = learner.fit(it, prefix)
-        if row.get("score") is not None and float(row["score"]) > best:
-            best, out.policy, out.best_iteration = float(row["score"]), policy, it
+        upto = _evaluation_end(episodes, it)
+        score = None if row.get("score") is None else float(row["score"])
+        keep_best(policy, it, score, bool(row.get("goal")), upto)
         if row.get("goal"):
             out.goal_reached, out.stopped = True, "goal"
             return out
@@ -189,10 +216,10 @@ def learn(
             episodes.append(rec)
             if on_episode is not None:
                 on_episode(rec)
+        upto = episodes.index(rec) + 1
         score = float(learner.score(rec.result))
-        goal = bool(learner.goal_reached(rec.result))
-        if score > best:
-            best, out.policy, out.best_iteration = score, policy, iteration
+        goal = bool(learner.goal_reached(rec.result, episodes[:upto]))
+        keep_best(policy, iteration, score, goal, upto)
         row = _row(iteration, episodes, n_fit, train_s, info, rec.result, score, goal)
         row["best_iteration"] = out.best_iteration
         out.rows.append(row)

@@ -16,7 +16,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["LinearModel", "fit_linear_model", "model_rollout", "synthetic_episodes"]
+__all__ = [
+    "ArxModel",
+    "ArxPlant",
+    "BatchFilter",
+    "LinearModel",
+    "filtered_episodes",
+    "fit_arx_model",
+    "fit_linear_model",
+    "model_rollout",
+    "synthetic_episodes",
+]
 
 
 @dataclass
@@ -289,70 +299,98 @@ class BatchFilter:
         return out
 
 
+class ArxPlant:
+    """:class:`ArxModel` run on many episodes at once, as a plant of
+    :func:`filtered_episodes`: ``reset(s0)`` from states (x, x_dot, theta, theta_dot) (the
+    previous positions one period back along the velocities), ``advance(u, idx, rng)`` one
+    period for the rows ``idx`` with the residual noise times ``noise_scale``."""
+
+    def __init__(self, model: ArxModel, *, period: float, noise_scale: float = 1.0) -> None:
+        self.model = model
+        self.period = period
+        self.chol = np.linalg.cholesky(model.noise_cov) * float(noise_scale)
+
+    def reset(self, s0: NDArray[np.float64]) -> NDArray[np.float64]:
+        self.q = s0[:, [0, 2]].copy()
+        self.q_prev = self.q - s0[:, [1, 3]] * self.period
+        self.u_prev = np.zeros(s0.shape[0])
+        return self.q.copy()
+
+    def advance(
+        self, u: NDArray[np.float64], idx: Any, rng: np.random.Generator | None
+    ) -> NDArray[np.float64]:
+        sel = slice(None) if idx is None else idx
+        nq = self.model.predict(self.q[sel], self.q_prev[sel], u, self.u_prev[sel])
+        if rng is not None:
+            nq += rng.standard_normal(nq.shape) @ self.chol.T
+        self.q_prev[sel], self.q[sel], self.u_prev[sel] = self.q[sel], nq, u
+        out: NDArray[np.float64] = np.array(nq)
+        return out
+
+
 def filtered_episodes(
-    model: ArxModel,
+    plant: Any,
     filt: BatchFilter,
+    s0: NDArray[np.float64],
     *,
-    n_episodes: int,
-    starts: Callable[[np.random.Generator, int], NDArray[np.float64]],
     action_input: NDArray[np.float64],
     reward: Callable[[NDArray[np.float64]], NDArray[np.float64]],
     absorbing: Callable[[NDArray[np.float64]], NDArray[np.bool_]],
     rng: np.random.Generator,
     max_steps: int = 200,
-    warmup: int = 2,
-    period: float = 0.05,
+    warmup: int = 3,
     act_batch: Callable[[NDArray[np.float64]], NDArray[np.int64]] | None = None,
     epsilon: float = 1.0,
     balanced_only: bool = False,
-    noise_scale: float = 1.0,
+    noise: bool = True,
 ) -> Any:
-    """Episodes as the rig runs them, through the ARX model: start (x, x_dot, theta,
-    theta_dot) -> the filter starts on the first reading -> ``warmup`` cycles at zero input
-    -> acting on the filtered state; the residual noise times ``noise_scale``. Returns
-    ``crpi.Samples`` arrays in episode order, or, with ``balanced_only``, the steps each
-    episode stayed non-absorbing."""
+    """Episodes as the rig runs them, through a model ``plant`` (:class:`ArxPlant`,
+    :class:`hil.learning.cartpole_model.GreyBoxPlant`): from the starts ``s0`` (n, 4) (x,
+    x_dot, theta, theta_dot) -> the filter starts on the first reading -> ``warmup`` cycles
+    at zero input (the rig's 3 periods at rest) -> acting on the filtered state, each
+    reading rounded to the encoders' quanta. ``noise``: the plant's noise drawn from ``rng``.
+    Returns ``crpi.Samples`` arrays in episode order, or, with ``balanced_only``, the steps
+    each episode stayed non-absorbing and the largest |x| of its filtered states."""
     n_actions = len(action_input)
-    s0 = starts(rng, n_episodes)
-    q = s0[:, [0, 2]].copy()
-    q_prev = q - s0[:, [1, 3]] * period
-    u_prev = np.zeros(n_episodes)
+    n_episodes = s0.shape[0]
+    q = plant.reset(np.asarray(s0, dtype=np.float64))
     x = filt.reset(filt.measure(q))
     t = 0
-    chol = np.linalg.cholesky(model.noise_cov) * float(noise_scale)
-
-    def advance(u: NDArray[np.float64], idx: NDArray[np.int64]) -> None:
-        nonlocal x
-        nq = model.predict(q[idx], q_prev[idx], u, u_prev[idx])
-        nq += rng.standard_normal(nq.shape) @ chol.T
-        q_prev[idx], q[idx], u_prev[idx] = q[idx], nq, u
-        x[idx] = filt.step(x[idx], filt.measure(nq), u, t)
-
+    noise_rng = rng if noise else None
     all_idx = np.arange(n_episodes)
     for _ in range(warmup):
         t += 1
-        advance(np.zeros(n_episodes), all_idx)
+        nq = plant.advance(np.zeros(n_episodes), None, noise_rng)
+        x = filt.step(x, filt.measure(nq), np.zeros(n_episodes), t)
     alive = ~absorbing(x)
     balanced = np.zeros(n_episodes, dtype=np.int64)
+    reach = np.abs(x[:, 0])
     keys = ("states", "actions", "rewards", "next_states", "absorbing", "episode")
     out: dict[str, list[NDArray[Any]]] = {k: [] for k in keys}
     for _ in range(max_steps):
-        idx = np.flatnonzero(alive)
+        idx = all_idx[alive]
         if idx.size == 0:
             break
-        s = x[idx].copy()
-        a = rng.integers(n_actions, size=idx.size)
-        if act_batch is not None:
-            greedy = rng.random(idx.size) >= epsilon
-            if greedy.any():
-                a[greedy] = np.asarray(act_batch(s[greedy]), dtype=np.int64)
+        s = x[idx]
+        if act_batch is not None and epsilon <= 0.0:
+            a = np.asarray(act_batch(s), dtype=np.int64)
+        else:
+            a = rng.integers(n_actions, size=idx.size)
+            if act_batch is not None:
+                greedy = rng.random(idx.size) >= epsilon
+                if greedy.any():
+                    a[greedy] = np.asarray(act_batch(s[greedy]), dtype=np.int64)
         t += 1
-        advance(action_input[a], idx)
-        nxt = x[idx].copy()
+        u = action_input[a]
+        nq = plant.advance(u, idx, noise_rng)
+        nxt = filt.step(s, filt.measure(nq), u, t)
+        x[idx] = nxt
         done = absorbing(nxt)
         balanced[idx[~done]] += 1
         alive[idx[done]] = False
-        if not balanced_only:
+        if balanced_only:
+            np.maximum.at(reach, idx, np.abs(nxt[:, 0]))
+        else:
             out["states"].append(s)
             out["actions"].append(a)
             out["rewards"].append(reward(nxt))
@@ -360,7 +398,9 @@ def filtered_episodes(
             out["absorbing"].append(done)
             out["episode"].append(idx)
     if balanced_only:
-        return balanced
+        return balanced, reach
+    if not out["states"]:
+        return {k: np.empty((0, 4)) if "states" in k else np.empty(0) for k in keys}
     cat = {k: np.concatenate(v) for k, v in out.items()}
     order = np.argsort(cat["episode"], kind="stable")
     return {k: v[order] for k, v in cat.items()}

@@ -404,7 +404,7 @@ class P3atLearner:
             "evaluate", policy, o.max_steps, np.asarray(o.eval_pose, float), f"evaluate {iteration}"
         )
 
-    def goal_reached(self, result: EpisodeResult) -> bool:
+    def goal_reached(self, result: EpisodeResult, episodes: Sequence[RecordedEpisode] = ()) -> bool:
         steps = result.outcome.get("cycles_to_path")
         return steps is not None and self._target is not None and int(steps) < self._target
 

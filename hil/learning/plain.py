@@ -117,7 +117,7 @@ class PlainLearner:
         steps, start = self.task.evaluation_episode(self.goal_cycles, self.eval_cap)
         return EpisodeRequest("evaluate", policy, steps, start, f"evaluate {iteration}")
 
-    def goal_reached(self, result: EpisodeResult) -> bool:
+    def goal_reached(self, result: EpisodeResult, episodes: Sequence[RecordedEpisode] = ()) -> bool:
         return bool(self.task.learn_goal_reached(result.steps, result.outcome, self.goal_cycles))
 
     def score(self, result: EpisodeResult) -> float:

@@ -1,0 +1,360 @@
+"""A grey-box model of the cart-pole: its equations, with every constant fitted from the logs.
+
+A person knows the rig is a cart on a track carrying a free pole, driven by a horizontal
+force; nobody knows its constants. The equations of such a rig (Lagrange, viscous friction at
+the cart and at the pivot; the same as ``firmware_sim.plants.cartpole`` but written here again,
+since the controller never imports the emulator) are
+
+    Mt x''          + ml cos(theta) theta'' = F - bc x' + ml sin(theta) theta'^2
+    ml cos(theta) x'' + I theta''           = ml g sin(theta) - bp theta'
+
+with ``Mt`` everything that translates (cart, rotor, pole), ``ml`` the pole's mass times the
+distance of its centre of gravity from the pivot, ``I`` its inertia about the pivot, ``bc`` and
+``bp`` the frictions and ``g`` = 9.81 m/s^2. Both equations are linear in the five constants,
+so they are fitted by least squares from the encoder readings (not from the filter's estimates,
+which carry the filter's nominal model): the velocities and accelerations are central
+differences of the positions, and the force is the commanded one (the forces of the two periods
+a second difference spans, averaged). The force scale fixes the scale of the constants. The
+fit is then refined on the positions themselves: short simulations from each reading, compared
+with the readings that followed (:func:`fit_constants`, ``refine``).
+
+:class:`GreyBoxPlant` integrates many copies at once (RK4, per-row constants, the force held
+over each period plus a Gaussian force error redrawn each period), for the synthetic episodes
+and the candidates' rollouts (:func:`hil.learning.model.filtered_episodes`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "CartPoleConstants",
+    "GreyBoxPlant",
+    "Trace",
+    "bootstrap_constants",
+    "fit_constants",
+]
+
+G = 9.81
+
+
+@dataclass(frozen=True)
+class Trace:
+    """One episode's encoder readings and the forces commanded between them.
+
+    q : (T + 1, 2) cart position (m) and pole angle (rad) read at consecutive cycles
+    u : (T,) the force (N) commanded after reading ``q[t]``, held until ``q[t + 1]``
+    """
+
+    q: NDArray[np.float64]
+    u: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        if self.q.ndim != 2 or self.q.shape[1] != 2 or self.u.shape != (self.q.shape[0] - 1,):
+            raise ValueError(
+                f"a trace needs q (T + 1, 2) and u (T,), got {self.q.shape}, {self.u.shape}"
+            )
+
+
+@dataclass(frozen=True)
+class CartPoleConstants:
+    """The five constants of the equations above, and the force error's std (N)."""
+
+    total_mass: float  # Mt, kg
+    pole_moment: float  # ml, kg m
+    pole_inertia: float  # I about the pivot, kg m^2
+    cart_friction: float  # bc, N s/m
+    pivot_friction: float  # bp, N m s/rad
+    force_noise_std: float = 0.0  # N
+
+    def as_array(self) -> NDArray[np.float64]:
+        return np.array([getattr(self, f.name) for f in fields(self)], dtype=np.float64)
+
+    def describe(self) -> dict[str, float]:
+        return {f.name: round(float(getattr(self, f.name)), 6) for f in fields(self)}
+
+    @classmethod
+    def of_params(cls, params: Any) -> CartPoleConstants:
+        """From a ``CartPoleParams`` (tests and benchmarks compare the fit with the truth)."""
+        return cls(
+            total_mass=params.total_cart_mass + params.pole_mass,
+            pole_moment=params.pole_mass * params.pole_com,
+            pole_inertia=params.pole_inertia + params.pole_mass * params.pole_com**2,
+            cart_friction=params.cart_friction,
+            pivot_friction=params.pivot_friction,
+            force_noise_std=params.force_noise_std,
+        )
+
+
+# ---------------------------------------------------------------------------------- fitting
+def _rows(traces: Sequence[Trace], period: float) -> tuple[NDArray[np.float64], ...]:
+    """Central differences at every interior reading: (theta, v_x, omega, a_x, a_theta, F)."""
+    cols: list[list[NDArray[np.float64]]] = [[] for _ in range(6)]
+    for tr in traces:
+        q, u = tr.q, tr.u
+        if q.shape[0] < 3:
+            continue
+        ok = np.all(np.isfinite(q[:-2]) & np.isfinite(q[1:-1]) & np.isfinite(q[2:]), axis=1)
+        ok &= np.isfinite(u[:-1]) & np.isfinite(u[1:])
+        v = (q[2:] - q[:-2]) / (2 * period)
+        a = (q[2:] - 2 * q[1:-1] + q[:-2]) / period**2
+        f = 0.5 * (u[:-1] + u[1:])
+        for c, col in zip(cols, (q[1:-1, 1], v[:, 0], v[:, 1], a[:, 0], a[:, 1], f), strict=True):
+            c.append(col[ok])
+    if not cols[0]:
+        return tuple(np.empty(0) for _ in range(6))
+    return tuple(np.concatenate(c) for c in cols)
+
+
+def _equation_fit(
+    th: NDArray[np.float64],
+    vx: NDArray[np.float64],
+    om: NDArray[np.float64],
+    ax: NDArray[np.float64],
+    at: NDArray[np.float64],
+    f: NDArray[np.float64],
+    g: float,
+) -> tuple[NDArray[np.float64], float]:
+    """Least squares of both equations in (Mt, ml, I, bc, bp), in two stages so that the
+    noisiest quantity, the pole's second difference, is only ever the regressand:
+
+    1. the pole's equation divided by ml, ``a_theta = (g sin(theta) - cos(theta) a_x) / L -
+       (bp / ml) omega / L`` with L = I / ml, regressed on its clean terms (the cart's
+       readings are 70 times finer than the pole's);
+    2. the cart's equation, ``F = Mt a_x + ml (cos(theta) a_theta - sin(theta) omega^2) +
+       bc v_x``, with ``a_theta`` predicted by stage 1.
+
+    Returns the constants and the cart equation's residual std (N)."""
+    s, c = np.sin(th), np.cos(th)
+    X2 = np.column_stack([g * s - c * ax, om])
+    (k1, k2), *_ = np.linalg.lstsq(X2, at, rcond=None)
+    at_hat = X2 @ np.array([k1, k2])
+    X1 = np.column_stack([ax, c * at_hat - s * om**2, vx])
+    (mt, ml, bc), *_ = np.linalg.lstsq(X1, f, rcond=None)
+    length = 1.0 / k1 if k1 > 0 else np.nan
+    inertia = ml * length
+    bp = -k2 * length * ml
+    p = np.array([mt, ml, inertia, bc, bp], dtype=np.float64)
+    return p, float(np.std(X1 @ np.array([mt, ml, bc]) - f))
+
+
+def fit_constants(
+    traces: Sequence[Trace],
+    period: float,
+    *,
+    g: float = G,
+    refine: bool = True,
+    horizon: int = 6,
+) -> CartPoleConstants | None:
+    """The constants that fit ``traces`` best; None when there are too few readings or the
+    fit is not physical (a non-positive mass, inertia or determinant).
+
+    ``refine``: starting from the equation fit, minimise the position errors of
+    ``horizon``-step simulations from every reading (its velocity from the central difference)
+    with the forces that were commanded; this removes most of the bias the noisy second
+    differences give the equation fit. The force error's std is the first equation's residual
+    after the fit (the force errors of the two periods averaged, times sqrt 2)."""
+    th, vx, om, ax, at, f = _rows(traces, period)
+    if th.size < 12:
+        return None
+    p, r1 = _equation_fit(th, vx, om, ax, at, f, g)
+    if not _physical(p):
+        return None
+    if refine:
+        q = _refine(traces, period, p, g, horizon)
+        if q is not None and _physical(q):
+            p = q
+            _, r1 = _residual_std(th, vx, om, ax, at, f, p, g)
+    mt, ml, inertia, bc, bp = (float(v) for v in p)
+    return CartPoleConstants(mt, ml, inertia, bc, bp, force_noise_std=math.sqrt(2.0) * r1)
+
+
+def _residual_std(
+    th: NDArray[np.float64],
+    vx: NDArray[np.float64],
+    om: NDArray[np.float64],
+    ax: NDArray[np.float64],
+    at: NDArray[np.float64],
+    f: NDArray[np.float64],
+    p: NDArray[np.float64],
+    g: float,
+) -> tuple[float, float]:
+    s, c = np.sin(th), np.cos(th)
+    mt, ml, inertia, bc, bp = p
+    r1 = mt * ax + ml * (c * at - s * om**2) + bc * vx - f
+    r2 = ml * (c * ax - g * s) + inertia * at + bp * om
+    return float(np.std(r1)), float(np.std(r2))
+
+
+def _physical(p: NDArray[np.float64]) -> bool:
+    mt, ml, inertia, _, _ = (float(v) for v in p)
+    return bool(
+        np.all(np.isfinite(p)) and mt > 0 and ml > 0 and inertia > 0 and mt * inertia > ml * ml
+    )
+
+
+def _windows(
+    traces: Sequence[Trace], period: float, horizon: int
+) -> tuple[NDArray[np.float64], ...]:
+    """Simulation windows: the reading at t and the one before it (n, 2, 2), the force
+    before t and the ``horizon`` forces from t (n, H + 1), the readings after t (n, H, 2)."""
+    prev, forces, targets = [], [], []
+    for tr in traces:
+        q, u = tr.q, tr.u
+        n = q.shape[0]
+        for t in range(1, n - horizon):
+            seg = q[t - 1 : t + horizon + 1]
+            if not np.all(np.isfinite(seg)) or not np.all(np.isfinite(u[t - 1 : t + horizon])):
+                continue
+            prev.append(q[t - 1 : t + 1])
+            forces.append(u[t - 1 : t + horizon])
+            targets.append(q[t + 1 : t + horizon + 1])
+    if not prev:
+        return np.empty((0, 2, 2)), np.empty((0, horizon + 1)), np.empty((0, horizon, 2))
+    return np.array(prev), np.array(forces), np.array(targets)
+
+
+def _refine(
+    traces: Sequence[Trace], period: float, p0: NDArray[np.float64], g: float, horizon: int
+) -> NDArray[np.float64] | None:
+    from scipy.optimize import least_squares
+
+    prev, u, target = _windows(traces, period, horizon)
+    n = prev.shape[0]
+    if n < 4:
+        return None
+    scale = np.array([1e-3, 2e-3])  # m, rad: about a few encoder counts
+    # The velocity at t: the backward difference is the mean velocity over the period before
+    # t; the model's acceleration over that period (its force held) brings it to t.
+    vb = (prev[:, 1] - prev[:, 0]) / period
+
+    def residuals(logp: NDArray[np.float64]) -> NDArray[np.float64]:
+        p = np.exp(logp)
+        plant = GreyBoxPlant(_constant_rows(p, n), g=g, substeps=5, period=period)
+        s0 = np.column_stack([prev[:, 1, 0], vb[:, 0], prev[:, 1, 1], vb[:, 1]])
+        ax, at = plant._accel(s0, u[:, 0], slice(None))
+        s0[:, 1] += 0.5 * period * ax
+        s0[:, 3] += 0.5 * period * at
+        plant.reset(s0)
+        out = np.empty_like(target)
+        for k in range(horizon):
+            out[:, k] = plant.advance(u[:, k + 1], None, None)
+        r: NDArray[np.float64] = ((out - target) / scale).ravel()
+        return np.nan_to_num(r, nan=1e6, posinf=1e6, neginf=-1e6)
+
+    # frictions may be (near) zero: in the log domain, floored
+    p_start = np.maximum(p0, [1e-3, 1e-4, 1e-5, 1e-3, 1e-6])
+    try:
+        with np.errstate(all="ignore"):
+            res = least_squares(residuals, np.log(p_start), method="trf", max_nfev=100)
+    except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+        return None
+    if not np.all(np.isfinite(res.x)):
+        return None
+    out: NDArray[np.float64] = np.exp(res.x)
+    return out
+
+
+def _constant_rows(p: NDArray[np.float64], n: int) -> NDArray[np.float64]:
+    return np.broadcast_to(np.append(p, 0.0)[:6], (n, 6)).copy()
+
+
+def bootstrap_constants(
+    traces: Sequence[Trace],
+    period: float,
+    n_models: int,
+    rng: np.random.Generator,
+    *,
+    refine: bool = True,
+) -> list[CartPoleConstants]:
+    """``n_models`` fits on episodes drawn with replacement from ``traces`` (the first is the
+    fit on all of them): the spread of the constants the data allows."""
+    out: list[CartPoleConstants] = []
+    full = fit_constants(traces, period, refine=refine)
+    if full is None:
+        return out
+    out.append(full)
+    tries = 0
+    while len(out) < n_models and tries < 4 * n_models:
+        tries += 1
+        pick = rng.integers(len(traces), size=len(traces))
+        fit = fit_constants([traces[i] for i in pick], period, refine=refine)
+        if fit is not None:
+            out.append(fit)
+    return out
+
+
+# ------------------------------------------------------------------------------- simulation
+class GreyBoxPlant:
+    """Many cart-poles at once, each with its own constants: ``constants`` (n, 6) rows of
+    :meth:`CartPoleConstants.as_array`. ``reset(s0)`` sets the states (n, 4) and returns the
+    positions; ``advance(u, idx, rng)`` integrates one period for the rows ``idx`` (None: all)
+    with the forces ``u`` plus each row's force error drawn from ``rng`` (None: no error), and
+    returns their new positions (x, theta)."""
+
+    def __init__(
+        self,
+        constants: NDArray[np.float64],
+        *,
+        g: float = G,
+        period: float = 0.05,
+        substeps: int = 5,
+        noise_scale: float = 1.0,
+        max_force: float = 10.0,
+    ) -> None:
+        c = np.atleast_2d(np.asarray(constants, dtype=np.float64))
+        self.mt, self.ml, self.inertia, self.bc, self.bp, self.noise = c.T
+        self.g = g
+        self.period = period
+        self.substeps = int(substeps)
+        self.noise_scale = float(noise_scale)
+        self.max_force = max_force
+        self.s = np.zeros((c.shape[0], 4))
+
+    def reset(self, s0: NDArray[np.float64]) -> NDArray[np.float64]:
+        self.s = np.array(s0, dtype=np.float64)
+        return self.s[:, [0, 2]].copy()
+
+    def _accel(
+        self, s: NDArray[np.float64], f: NDArray[np.float64], idx: Any
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        xd, th, thd = s[:, 1], s[:, 2], s[:, 3]
+        sn, cs = np.sin(th), np.cos(th)
+        ml, inertia, mt = self.ml[idx], self.inertia[idx], self.mt[idx]
+        mlc = ml * cs
+        rx = f - self.bc[idx] * xd + ml * sn * thd * thd
+        rt = ml * self.g * sn - self.bp[idx] * thd
+        det = mt * inertia - mlc * mlc
+        return (inertia * rx - mlc * rt) / det, (mt * rt - mlc * rx) / det
+
+    def _deriv(
+        self, s: NDArray[np.float64], f: NDArray[np.float64], idx: Any
+    ) -> NDArray[np.float64]:
+        a, b = self._accel(s, f, idx)
+        return np.column_stack([s[:, 1], a, s[:, 3], b])
+
+    def advance(
+        self, u: NDArray[np.float64], idx: Any, rng: np.random.Generator | None
+    ) -> NDArray[np.float64]:
+        sel = slice(None) if idx is None else idx
+        s = self.s[sel]
+        f = np.asarray(u, dtype=np.float64).reshape(-1)
+        if rng is not None and self.noise_scale > 0:
+            f = f + rng.standard_normal(f.shape) * self.noise[sel] * self.noise_scale
+        f = np.clip(f, -self.max_force, self.max_force)
+        h = self.period / self.substeps
+        for _ in range(self.substeps):
+            k1 = self._deriv(s, f, sel)
+            k2 = self._deriv(s + 0.5 * h * k1, f, sel)
+            k3 = self._deriv(s + 0.5 * h * k2, f, sel)
+            k4 = self._deriv(s + h * k3, f, sel)
+            s = s + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        self.s[sel] = s
+        out: NDArray[np.float64] = s[:, [0, 2]].copy()
+        return out
