@@ -93,6 +93,15 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--seed", type=int, help="seed of the plant noise and exploration starts")
     serve.add_argument("--no-noise", action="store_true", help="switch the plant noise off")
     serve.add_argument(
+        "--hands",
+        action="store_true",
+        help="play the person at the rig (cart-pole, pendulum): one period after the host's "
+        "stop command (enable 0 after enabled commands), and at power-up, put the plant at a "
+        "person-like start drawn from --seed (cart-pole |x| <= 0.1 m, |theta| <= 0.05 rad; "
+        "pendulum |theta| <= 0.1 rad; every velocity within +-0.02), as an operator does for "
+        "hil learn --manual-reset; in realtime held there until the host's next Sync",
+    )
+    serve.add_argument(
         "--variant",
         type=int,
         default=0,
@@ -269,6 +278,14 @@ def _serve(args: argparse.Namespace) -> int:
         raise ValueError(f"--bus-load must be in (0, 20000] frames/s, got {args.bus_load:g}")
     if args.variant < 0:
         raise ValueError(f"--variant must be >= 0, got {args.variant}")
+    if args.hands:
+        from firmware_sim.hands import hands_plants, serves
+
+        if not serves(args.plant):
+            raise ValueError(
+                f"--hands: the {args.plant} plant has no person-like start (--hands serves "
+                f"{', '.join(hands_plants())})"
+            )
     params = plant_params(args.plant, args.variant, _overrides(args.plant_param))
     bus: can.BusABC
     ready: dict[str, Any] = {
@@ -278,6 +295,7 @@ def _serve(args: argparse.Namespace) -> int:
         "pid": os.getpid(),
         "variant": args.variant,
         "plant_params": params_dict(params),
+        "hands": bool(args.hands),
     }
     if args.interface is None:
         from firmware_sim.slcan import SlcanPtyBus
@@ -299,6 +317,7 @@ def _serve(args: argparse.Namespace) -> int:
             seed=args.seed,
             noise=not args.no_noise,
             params=params,
+            hands=args.hands,
         )
         ready["node_id"] = node.node_id
 

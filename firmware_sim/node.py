@@ -23,6 +23,10 @@ The node follows the wire contract (``hil/protocol``, DESIGN.md section 3):
 * A ``Sync`` with the same counter as the previous one, less than half a period after it
   (a duplicated frame), is ignored and counted (``repeated_syncs``): the plant does not
   advance twice.
+* **Hands** (``hands=True``, ``firmware-sim serve --hands``; :mod:`firmware_sim.hands`): the
+  person at the rig. After the host's stop command and a period at rest, the plant is put at a
+  person-like start drawn from the seed. :meth:`NodeFirmware.set_by_hand` is the same for a
+  test's scripted operator: a state set by hand, with no frame on the bus.
 
 Answer first. A Sync is answered before any other work: in realtime mode the plant is kept
 integrated to within ``REALTIME_TICK`` (1 ms) of the wall clock while the node idles, so that
@@ -44,6 +48,7 @@ from __future__ import annotations
 import collections
 import copy
 import math
+import queue
 import threading
 import time
 from collections.abc import Mapping
@@ -53,6 +58,7 @@ from typing import Any, Literal
 import can
 import numpy as np
 
+from firmware_sim.hands import KEPT_STARTS, Hands, hands_plants, serves
 from firmware_sim.plants import get_plant
 from hil.protocol import (
     Codec,
@@ -210,6 +216,10 @@ class NodeStats:
     advanced_at_command: int = 0
     advanced_at_sync: int = 0
     ahead_undone: int = 0
+    # Starts set by hand (the hands of ``--hands`` or :meth:`NodeFirmware.set_by_hand`), not
+    # by SimControl: how many, and the latest ones (plant states, oldest first).
+    by_hand: int = 0
+    by_hand_starts: list[list[float]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self._answer_us: collections.deque[float] = collections.deque(maxlen=ANSWER_SAMPLES)
@@ -257,6 +267,9 @@ class NodeFirmware:
         The plant's constants (for instance ``CartPoleParams.variant(3)``); its defaults when
         omitted. Every plant the node builds uses them, also after a SimControl reseed.
         ``self.params`` is the constants in use.
+    hands : bool
+        Play the person at the rig (:mod:`firmware_sim.hands`); a ValueError for a plant
+        that has no person-like start.
     """
 
     def __init__(
@@ -269,8 +282,14 @@ class NodeFirmware:
         noise: bool = True,
         period: float | None = None,
         params: Any = None,
+        hands: bool = False,
     ) -> None:
         spec = get_plant(plant)
+        if hands and not serves(plant):
+            raise ValueError(
+                f"--hands plays the person who sets a pole upright between episodes; the "
+                f"{plant} plant has none (--hands serves {', '.join(hands_plants())})"
+            )
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
         self.bus = bus
@@ -303,6 +322,10 @@ class NodeFirmware:
         self._plant_time = time.monotonic()
         self._next_heartbeat = time.monotonic()
         self._staged: dict[str, float] = {}
+        self.hands = (
+            Hands(self.task, seed, self.period, realtime=mode == "realtime") if hands else None
+        )
+        self._by_hand: queue.SimpleQueue[np.ndarray] = queue.SimpleQueue()
         self._stop = threading.Event()
         self._ids = {
             self.codec.frame_id(n): n for n in ("Sync", "SimControl", self.task.command_message)
@@ -364,7 +387,9 @@ class NodeFirmware:
             self.handle(msg)
 
     def _tick(self) -> None:
-        """Wall-clock duties: realtime integration, watchdog and heartbeat."""
+        """Wall-clock duties: starts set by hand, realtime integration, watchdog and
+        heartbeat."""
+        self._hands_tick()
         if self.mode != "realtime":
             return
         now = time.monotonic()
@@ -380,7 +405,11 @@ class NodeFirmware:
             self._send_heartbeat()
 
     def _integrate(self, now: float) -> float:
-        """Realtime: integrate the plant up to ``now`` (monotonic); the plant time done."""
+        """Realtime: integrate the plant up to ``now`` (monotonic); the plant time done. While
+        the hands hold the plant it stands still."""
+        if self.hands is not None and self.hands.holding:
+            self._plant_time = max(self._plant_time, now)
+            return 0.0
         dt = now - self._plant_time
         if dt > 0:
             self.adapter.advance(dt)
@@ -448,6 +477,8 @@ class NodeFirmware:
         else:
             # the remainder since the last tick, up to the Sync's arrival
             integrated = self._integrate(self._arrival(msg, now))
+        if self.hands is not None:
+            self._hands_at_sync(now)
         self._answer(msg.timestamp, integrated)
         if self.mode == "lockstep" and self.stats.syncs % 2 == 0:
             self._send_heartbeat()
@@ -514,8 +545,14 @@ class NodeFirmware:
         self._missed = 0
         self._last_cmd_time = time.monotonic()
         if self.state != NodeState.FAULT:  # latched: the actuator stays at zero
+            was_active = self.state == NodeState.ACTIVE
             self.adapter.apply(values)
             self.state = NodeState.ACTIVE if values.get("enable") else NodeState.READY
+            if self.hands is not None:
+                if values.get("enable"):
+                    self.hands.let_go()
+                elif was_active:
+                    self.hands.stopped(self._last_cmd_time)  # the host's stop
         if self.mode == "lockstep" and not self._fresh:
             self._advance_ahead()
 
@@ -541,6 +578,8 @@ class NodeFirmware:
         self.stats.ahead_undone += 1
 
     def _trip_watchdog(self) -> None:
+        if self.hands is not None:
+            self.hands.let_go()
         self.adapter.zero()
         self.faults |= FaultBits.WATCHDOG
         self.state = NodeState.FAULT
@@ -558,6 +597,8 @@ class NodeFirmware:
         self.stats.sim_controls += 1
         self._undo_ahead()  # as if the period were still to be integrated at the next Sync
         cmd = int(v["command"])
+        if self.hands is not None and cmd in (0, 3):
+            self.hands.let_go()  # the test or trainer sets the plant, not the person
         if cmd == 0:
             self._reset(self.task.initial_state(self.rng))
         elif cmd == 1:
@@ -577,6 +618,8 @@ class NodeFirmware:
             self.rng = np.random.default_rng(int(v["seed"]))
             self.adapter.rng = self.rng
             self.adapter.make()
+            if self.hands is not None:
+                self.hands.reseed(int(v["seed"]))
         elif cmd == 5:
             self.injection = Injection(
                 drop=float(v["drop_percent"]) / 100.0,
@@ -618,6 +661,65 @@ class NodeFirmware:
         self._send_heartbeat()
         self.state = NodeState.READY
         self._send_heartbeat()
+
+    # ------------------------------------------------------------------ by hand
+    def set_by_hand(self, state: Any) -> None:
+        """Put the plant at ``state`` (the plant's state, ``Task.plant_state_names``) by
+        hand, as a person at the rig does: no frame on the bus, no fault cleared. Safe from
+        another thread (a test's scripted operator): the serve loop applies it at its next
+        tick (within ``IDLE_WAIT``); ``stats.by_hand`` counts it then. In lockstep the next
+        Sync samples that state."""
+        s = np.asarray(state, dtype=np.float64).reshape(-1)
+        n = len(self.task.plant_state_names)
+        if s.shape != (n,) or not np.all(np.isfinite(s)):
+            raise ValueError(
+                f"a {self.kind} state is {n} finite numbers "
+                f"({', '.join(self.task.plant_state_names)}), got {state!r}"
+            )
+        self._by_hand.put(s)
+
+    def _hands_tick(self) -> None:
+        """Between frames: a state a scripted operator set, or (realtime) the hands' start
+        once the plant has been at rest for their moment."""
+        while True:
+            try:
+                state = self._by_hand.get_nowait()
+            except queue.Empty:
+                break
+            if self.hands is not None:
+                self.hands.let_go()  # someone else set the rig
+            self._place(state)
+        if self.hands is not None and self.hands.due_at_tick(time.monotonic()):
+            self._place(self.hands.start())
+
+    def _hands_at_sync(self, now: float) -> None:
+        """At a Sync, before its answer: the host's loop runs, so the hands let go of a plant
+        they hold; in lockstep, the start is set here when the period at rest has passed."""
+        assert self.hands is not None
+        if self.hands.holding:
+            self.hands.release()
+        elif self.hands.due_at_sync(now):
+            self._place(self.hands.start(), at_sync=True)
+            self.hands.release()
+
+    def _place(self, state: np.ndarray, *, at_sync: bool = False) -> None:
+        """Set the plant's state by hand. Between Syncs (``at_sync`` False) this is what a
+        SimControl reset does to the plant (the period integrated early is undone first, and
+        in lockstep the next Sync samples the state); at a Sync the Sync's period is already
+        done and its answer samples the state. The actuator stays at zero; faults, the
+        watchdog and the lifecycle state are the firmware's and stay as they are."""
+        if not at_sync:
+            self._undo_ahead()
+            self._fresh = True
+        try:
+            self.adapter.reset(state)
+        except ValueError:  # a state the plant cannot take (a cart beyond the track ends)
+            self.stats.extra["by_hand_refused"] = self.stats.extra.get("by_hand_refused", 0) + 1
+            return
+        self._plant_time = time.monotonic()
+        self.stats.by_hand += 1
+        self.stats.by_hand_starts.append([float(v) for v in state])
+        del self.stats.by_hand_starts[:-KEPT_STARTS]
 
     def _reset(self, state: np.ndarray) -> None:
         self.adapter.reset(state)

@@ -86,15 +86,18 @@ class ServeProcess:
         variant: int | None = None,
         plant_params: Mapping[str, object] | None = None,
         noise: bool = True,
+        hands: bool = False,
         **kw: Any,
     ) -> ServeProcess:
         """The usual case: one node behind an emulated SLCAN adapter on a pty; ``bus_load``
         adds that many frames/s of unrelated traffic (``--bus-load``); ``variant`` and
         ``plant_params`` choose the plant (``--variant``, ``--plant-param``); ``noise=False``
-        is ``--no-noise``."""
+        is ``--no-noise``; ``hands=True`` is ``--hands`` (the person at the rig)."""
         args = ["--plant", plant, "--slcan-pty", "--mode", mode, "--seed", str(seed)]
         if not noise:
             args.append("--no-noise")
+        if hands:
+            args.append("--hands")
         if bus_load is not None:
             args += ["--bus-load", f"{bus_load:g}"]
         return cls(args, variant=variant, plant_params=plant_params, **kw)
