@@ -15,6 +15,12 @@ The replay rebuilds the controller's cycles from the frames, in log order:
 * the command frame with this Sync's counter is the cycle's command (``enable`` and actuator);
 * a ``SimControl`` reset (commands 0 and 3) and a ``Heartbeat`` FAULT from the node end the
   episode; the filter starts again at the next measurement, as ``hil collect`` does;
+* so does a stop command between cycles: a second command frame for a Sync already commanded,
+  with ``enable = 0`` (not a copy of one already seen). The loop sends it before it asks an
+  operator to set the rig (``hil collect --manual-reset``; ``hil learn --manual-reset``, also
+  when its start check refused the start), and starts its filter again there, so the replay
+  does too (``operator_resets`` counts those a cycle follows: the run's final stop command is
+  one as well, with no cycle after it);
 * the same frame twice (a bus that echoes its own frames, as ``udp_multicast`` does, or a
   duplicating proxy) is counted in ``duplicate_frames`` / ``repeated`` and used once.
 
@@ -109,6 +115,7 @@ class ReplayCycle:
 @dataclass
 class _Counts:
     frames: int = 0
+    operator_resets: int = 0
     unknown_ids: int = 0
     undecodable: int = 0
     bad_crc: int = 0
@@ -226,6 +233,8 @@ def replay_frames(
     last_reset: bytes | None = None
     measured_since_reset = False
     cur: ReplayCycle | None = None
+    commands_seen: list[bytes] = []  # the current cycle's command frames
+    stopped_between = False  # a stop command between cycles since the last Sync
     for msg in frames:
         c.frames += 1
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
@@ -245,6 +254,9 @@ def replay_frames(
             if cur is not None and counter != (cur.sync + 1) & 0xFF:
                 c.sync_gaps += 1
                 new_episode = True
+            if stopped_between:
+                c.operator_resets += 1
+                stopped_between = False
             if new_episode and cycles:
                 episode += 1
             cur = ReplayCycle(
@@ -252,6 +264,7 @@ def replay_frames(
             )
             new_episode = False
             cycles.append(cur)
+            commands_seen.clear()
         elif fid == meas_id:
             if cur is None:
                 c.late_answers += 1
@@ -278,9 +291,15 @@ def replay_frames(
                 c.undecodable += 1
                 continue
             if cur is not None and int(values["sync_counter"]) == cur.sync:
+                data = bytes(msg.data)
                 if cur.command is not None:
-                    c.duplicate_frames += 1
+                    if data not in commands_seen and not values["enable"]:
+                        stopped_between = new_episode = True  # the stop between cycles
+                    else:
+                        c.duplicate_frames += 1
+                    commands_seen.append(data)
                     continue
+                commands_seen.append(data)
                 cur.command = signals_of(values)
                 cur.enabled = bool(values["enable"])
         elif name == "SimControl":

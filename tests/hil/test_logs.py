@@ -398,3 +398,6 @@ def test_manual_reset_waits_for_the_operator_between_episodes(
     assert stats["resets"] == 0  # nothing reset the plant but the operator
     _, report = extract([tmp_path / "run"])
     assert report["samples"] >= 30 and report["resets"] == 0
+    # The stop command before each later prompt is an episode boundary of the replay, where
+    # the loop started its filter again (the run's final stop has no cycle after it).
+    assert report["operator_resets"] == 2 and report["episodes"] == 3
