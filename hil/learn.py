@@ -7,7 +7,9 @@ policy (hil.learning.learn), until an evaluation meets the task's goal or the bu
 * --manual-reset (a real rig): before each episode the stop command goes out (enable 0),
   one line on stderr says what to set and ends with "press Enter", one line is read from
   stdin, then the loop reads 3 frames at rest (3 periods; the filter's warm-up) and acts on
-  the 4th;
+  the 4th. The start is checked first: outside the task's person-like box where it was left,
+  or still moving at the end of the warm-up, one line says why and asks again (nothing
+  enabled goes out; not an episode, not a reset; the 20th refusal in a row stops the run);
 * otherwise (the emulator): the start is staged through SimControl (commands 2 and 3) and
   set; a start the learner does not ask for is drawn from Task.person_start, what a person
   could set by hand, never from the wide exploration box.
@@ -21,8 +23,9 @@ episode; best.npz is the best policy so far. --resume DIR continues a stopped ru
 recorded settings (docs/learn.md).
 
 Exit codes: 0 the goal was reached, 1 the budget ran out first (the best policy so far is
-written all the same), 2 bad input, 3 a safety check stopped an episode, 4 no bus, 5 the bus
-was lost, 130 SIGINT, 143 SIGTERM (the stop command was sent, the folder is consistent).
+written all the same), 2 bad input, 3 a safety check stopped an episode (or the operator's
+start was refused 20 times in a row), 4 no bus, 5 the bus was lost, 130 SIGINT, 143 SIGTERM
+(the stop command was sent, the folder is consistent).
 """
 
 from __future__ import annotations
@@ -63,8 +66,20 @@ class Stopped(BaseException):
         self.exit_code = exit_code
 
 
+# --manual-reset: the most starts the check refuses in a row before hil learn gives up.
+MAX_START_REFUSALS = 20
+
+
 class _OneEpisode:
-    """The episode hook of :class:`hil.loop.Controller` for one episode of ``hil learn``."""
+    """The episode hook of :class:`hil.loop.Controller` for one episode of ``hil learn``.
+
+    With ``manual``, the start the operator set is checked (``check_start``, the task's
+    ``start_problems``); a refused start is asked for again within the same controller run
+    (``begin`` is called again), so the episode's CAN log holds the refused warm-ups too,
+    every command of them with enable = 0: they give no sample (``hil.logs`` pairs cycles
+    only after an enabled command, and starts its filter again at the stop command sent
+    before each prompt, as the loop does). ``cycles_refused`` is how many cycles of the run
+    came before the accepted start: they are not rig time of the episode."""
 
     def __init__(
         self,
@@ -88,30 +103,59 @@ class _OneEpisode:
         self.steps = 0
         self.absorbed = False
         self.ended = False
+        self.refusals = 0  # starts the check refused
+        self.cycles_refused = 0  # cycles of the run before the accepted start's warm-up
+        self._refused: str | None = None  # why the last start was refused, until re-asked
 
     def begin(self, controller: Any) -> bool:
+        if self._refused is not None:  # the start check refused: the operator sets it again
+            why, self._refused = self._refused, None
+            if self.refusals >= MAX_START_REFUSALS:
+                raise Stopped(
+                    3,
+                    f"the start was refused {self.refusals} times in a row (the last time: {why})",
+                )
+            self.cycles_refused = int(controller.stats.cycles)
+            self._ask_operator(controller, f"{self.header}: {why}: set it again, then press Enter")
+            return True
         if self.started:
             return False  # one episode per run
         self.started = True
         if self.signals is not None:
             self.signals.controller = controller
         if self.manual:
-            controller.send_stop()
-            text = f"{self.header}: {self.task.reset_instructions(self.start)}, then press Enter"
-            if self.signals is not None:
-                self.signals.check()  # a signal before the prompt: no prompt
-                self.signals.prompting = True
-            try:
-                self.prompt(text)
-            finally:
-                if self.signals is not None:
-                    self.signals.prompting = False
+            instructions = self.task.reset_instructions(self.start)
+            self._ask_operator(controller, f"{self.header}: {instructions}, then press Enter")
         else:
             assert self.start is not None
             from hil.run import stage_start
 
             stage_start(controller, self.start)
         return True
+
+    def _ask_operator(self, controller: Any, text: str) -> None:
+        """The stop command, then the prompt (a signal meanwhile stops at once)."""
+        controller.send_stop()
+        if self.signals is not None:
+            self.signals.check()  # a signal before the prompt: no prompt
+            self.signals.prompting = True
+        try:
+            self.prompt(text)
+        finally:
+            if self.signals is not None:
+                self.signals.prompting = False
+
+    def check_start(self, first: np.ndarray, state: np.ndarray) -> bool:
+        """The start the operator set, at the end of the warm-up (see the class doc): the
+        emulator's staged starts are not checked."""
+        if not self.manual:
+            return True
+        problems = self.task.start_problems(first, state)
+        if not problems:
+            return True
+        self.refusals += 1
+        self._refused = "; ".join(problems)
+        return False
 
     def done(self, state: np.ndarray, steps: int) -> bool:
         absorbed = bool(self.task.absorbing(state))
@@ -121,8 +165,17 @@ class _OneEpisode:
         return False
 
 
+def say(text: str) -> None:
+    """One line on stderr, on a line of its own: the progress bar (tqdm, on stderr too) is
+    cleared for it and drawn again below it."""
+    from tqdm import tqdm
+
+    tqdm.write(text, file=sys.stderr)
+    sys.stderr.flush()
+
+
 def _ask(text: str, stdin: TextIO) -> None:
-    print(text, file=sys.stderr, flush=True)
+    say(text)
     line = stdin.readline()
     if line == "":
         raise Stopped(2, "stdin closed while waiting for the operator (--manual-reset)")
@@ -155,6 +208,7 @@ class CanRig:
         self.index = first_index
         self.stdin = stdin if stdin is not None else sys.stdin
         self.signals = signals
+        self.last_refusals = 0  # starts refused before the last episode's (--manual-reset)
 
     def episode_folder(self, index: int, kind: str) -> Path:
         return self.folder / "episodes" / f"{index:04d}-{kind}"
@@ -192,11 +246,13 @@ class CanRig:
             reason = summary.get("fault_reason") or f"the episode ended with exit code {code}"
             raise Stopped(code if code else 3, str(reason))
         samples = episode_samples(self.task, folder)
+        self.last_refusals = hook.refusals
+        cycles = int(summary["cycles"]) - hook.cycles_refused  # the refused starts' are not
         return EpisodeResult(
             samples=samples,
             steps=hook.steps,
-            cycles=int(summary["cycles"]),
-            rig_seconds=float(summary["cycles"]) * self.task.period,
+            cycles=cycles,
+            rig_seconds=cycles * self.task.period,
             start=None if start is None else [float(v) for v in start],
             outcome=self.task.episode_outcome(hook.steps, hook.absorbed),
         )
@@ -237,7 +293,7 @@ class CanRig:
                 "max_steps": request.max_steps,
             },
             episodes=hook,
-            log=lambda text: print(text, file=sys.stderr, flush=True),
+            log=say,
             signals=self.signals is None,  # hil learn's own handler forwards them
         )
 
@@ -283,7 +339,9 @@ def emulator_command(
     ]  # fmt: skip
 
 
-def _episode_row(index: int, rec: RecordedEpisode, folder: Path, root: Path) -> dict[str, Any]:
+def _episode_row(
+    index: int, rec: RecordedEpisode, folder: Path, root: Path, refused_starts: int = 0
+) -> dict[str, Any]:
     r = rec.result
     return {
         "index": index,
@@ -297,6 +355,7 @@ def _episode_row(index: int, rec: RecordedEpisode, folder: Path, root: Path) -> 
         "rig_seconds": round(r.rig_seconds, 3),
         "samples": len(r.samples["actions"]),
         "outcome": r.outcome,
+        "refused_starts": int(refused_starts),
     }
 
 
@@ -616,8 +675,11 @@ def learn_command(args: argparse.Namespace) -> int:
     root.mkdir(parents=True, exist_ok=True)
     moved = _set_aside_cut_episodes(root, len(history)) if args.resume is not None else []
     if moved:
-        print(
-            f"hil learn: set aside {len(moved)} cut episode(s): {', '.join(moved)}", file=sys.stderr
+        say(f"hil learn: set aside {len(moved)} cut episode(s): {', '.join(moved)}")
+    if args.resume is not None:
+        say(
+            f"hil learn: resuming {root}: replaying {len(history)} episode(s) from their CAN "
+            f"logs and the learner's fits of {len(lf.iterations)} iteration(s)"
         )
     write_json_atomic(root / "run.json", {"command": "hil learn", **settings})
     lf.status = "running"
@@ -651,7 +713,7 @@ def learn_command(args: argparse.Namespace) -> int:
         with signals.bookkeeping():
             index = len(lf.episodes)
             folder = rig.episode_folder(index, rec.kind)
-            lf.episodes.append(_episode_row(index, rec, folder, root))
+            lf.episodes.append(_episode_row(index, rec, folder, root, rig.last_refusals))
             lf.write()
         bar.update(1)
         bar.set_postfix(
@@ -689,7 +751,7 @@ def learn_command(args: argparse.Namespace) -> int:
             lf.status = "interrupted" if exc.exit_code in (130, 143) else "stopped"
             lf.write(stop_reason=str(exc))
         exit_code = exc.exit_code
-        print(f"hil learn: {exc}; the run folder {root} can be resumed", file=sys.stderr)
+        say(f"hil learn: {exc}; the run folder {root} can be resumed")
     except Exception as exc:  # the rig may have moved: say what was done, then the error
         error = exc
         lf.status = "error"
@@ -749,7 +811,8 @@ def add_parser(sub: Any) -> None:
         "--manual-reset",
         action="store_true",
         help="a real rig: before each episode send the stop command and wait for the "
-        "operator to set the start and press Enter",
+        "operator to set the start and press Enter; a start outside the task's person-like "
+        "box, or still moving, is refused and asked for again (docs/learn.md)",
     )
     p.add_argument(
         "--max-resets",

@@ -41,6 +41,7 @@ from hil.loop.config import (
     LoopStats,
     PolicyLike,
     RecorderLike,
+    StartCheck,
 )
 from hil.loop.controller import Controller, install_signal_handlers
 
@@ -54,5 +55,6 @@ __all__ = [
     "LoopStats",
     "PolicyLike",
     "RecorderLike",
+    "StartCheck",
     "install_signal_handlers",
 ]

@@ -21,6 +21,7 @@ __all__ = [
     "LoopStats",
     "PolicyLike",
     "RecorderLike",
+    "StartCheck",
     "percentiles",
 ]
 
@@ -60,11 +61,24 @@ class EstimatorLike(Protocol):
 class EpisodeHook(Protocol):
     """Episodes within one run (``hil collect``): ``begin`` starts the next one (a SimControl
     reset, or the operator's confirmation) and returns False when there is none left;
-    ``done`` says whether the episode is over at this state, after ``steps`` actions."""
+    ``done`` says whether the episode is over at this state, after ``steps`` actions.
+
+    A hook may also check the start (``hil learn --manual-reset``), with a method
+    ``check_start(first, state) -> bool`` (:class:`StartCheck`): called once per episode when
+    the warm-up is over, before the first action, with the filtered policy state of the
+    warm-up's first frame and of its last. False refuses the start: nothing enabled goes
+    out, the filter starts again, and after this cycle the loop calls ``begin`` again (the
+    hook asks the operator to set the rig again) and warms up anew."""
 
     def begin(self, controller: Any) -> bool: ...  # a hil.loop.Controller
 
     def done(self, state: np.ndarray, steps: int) -> bool: ...
+
+
+class StartCheck(Protocol):
+    """The optional start check of an :class:`EpisodeHook`."""
+
+    def check_start(self, first: np.ndarray, state: np.ndarray) -> bool: ...
 
 
 class PolicyLike(Protocol):
@@ -125,6 +139,7 @@ class LoopStats:
     drained_at_start: int = 0  # frames queued before the first Sync, consumed, never used
     idle_frames: int = 0  # frames read while waiting for a cycle's start (realtime)
     warm_ups: int = 0  # cycles whose work ran first on the estimator's twin (warm_before)
+    refused_starts: int = 0  # starts the episode hook's check refused (the rig set again)
     # array("d"): 8 bytes a value, not a 32-byte float object and pointer (a list grew the
     # controller by 4.6 MB an hour at 20 Hz; these arrays grow by 1.2 MB an hour).
     period_errors_ms: array[float] = field(default_factory=lambda: array("d"))

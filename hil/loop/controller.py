@@ -92,6 +92,12 @@ class Controller:
         self._last_measured: dict[str, float] | None = None
         self._twin: Any = None  # the estimator's twin that _warm steps
         self._answer_ended = False
+        # The episode hook's start check (StartCheck), and the policy state at the first
+        # frame of the current warm-up that it is given.
+        self._check_start: Callable[[np.ndarray, np.ndarray], bool] | None = getattr(
+            episodes, "check_start", None
+        )
+        self._first_pstate: np.ndarray | None = None
 
     # ------------------------------------------------------------------ control
     def request_stop(self, code: ExitCode = ExitCode.INTERRUPTED) -> None:
@@ -316,10 +322,14 @@ class Controller:
         action: int | None = None
         est = None
         if self.state in (LoopState.INACTIVE, LoopState.ACTIVE):
+            starting = self.filter.valid_frames == 0
             try:
                 est = self.filter.cycle(measured, self.last_command)
             except (ValueError, RuntimeError) as exc:
                 self._fault(f"estimator: {exc}")
+            else:
+                if starting and est is not None and self._check_start is not None:
+                    self._first_pstate = self._policy_state()
         if est is not None and self.state is not LoopState.FAULT and not self._episode_ends(est):
             names = getattr(self.estimator, "state_names", self.task.state_names)
             reason = self.rules.unsafe(np.asarray(est), names)
@@ -328,6 +338,7 @@ class Controller:
         if (
             self.state is LoopState.INACTIVE
             and self.filter.valid_frames > self.config.warmup_cycles
+            and self._start_accepted()
         ):
             self.state = LoopState.ACTIVE
         if self.state is LoopState.ACTIVE and est is not None:
@@ -354,6 +365,24 @@ class Controller:
         if self._episode_over:
             self._episode_over = False
             self._begin_episode()
+
+    def _policy_state(self) -> np.ndarray:
+        return np.array(self.estimator.policy_state(), dtype=np.float64)
+
+    def _start_accepted(self) -> bool:
+        """At the end of a warm-up: the episode hook's start check, if it has one. A refused
+        start restarts the filter and has the hook begin the episode again after this cycle
+        (the rig is set again); the loop stays INACTIVE, so this cycle's command, and every
+        one until a start is accepted, carries enable = 0."""
+        if self._check_start is None or self._first_pstate is None:
+            return True
+        if self._check_start(self._first_pstate, self._policy_state()):
+            return True
+        self.stats.refused_starts += 1
+        self.filter.restart()
+        self._first_pstate = None
+        self._episode_over = True  # begin again after this cycle is recorded
+        return False
 
     def _episode_ends(self, est: np.ndarray) -> bool:
         """With an episode hook, while ACTIVE: is the episode over at this (finite) state?
@@ -538,6 +567,7 @@ class Controller:
             "drained_at_start": s.drained_at_start,
             "idle_frames": s.idle_frames,
             "warm_ups": s.warm_ups,
+            "refused_starts": s.refused_starts,
             "node_faults": s.node_faults,
             "node_reboots": s.node_reboots,
             "garbage_lines": s.garbage_lines,

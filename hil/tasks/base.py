@@ -185,6 +185,15 @@ class Task:
         """What the operator is asked to do before an episode (``--manual-reset``)."""
         raise NotImplementedError
 
+    def start_problems(self, first: NDArray[np.float64], state: NDArray[np.float64]) -> list[str]:
+        """Why the start an operator set is not one to act from (``hil learn
+        --manual-reset``'s start check), one phrase each; empty when it is. ``first`` is the
+        filtered policy state at the first frame after the operator's Enter (the filter's
+        start: the encoders' readings, velocities 0), ``state`` the one at the end of the
+        warm-up, which the first action would see. A task without a person-like box takes
+        every start."""
+        return []
+
     def episode_outcome(self, steps: int, absorbed: bool) -> dict[str, Any]:
         """The task's outcome of one episode of ``steps`` actions, ``absorbed`` when it ended
         in an absorbing state (``hil learn``)."""
@@ -290,6 +299,52 @@ class BalancingTask(Task):
 
     def describe(self) -> dict[str, Any]:
         return {**super().describe(), "forces": list(self.forces)}
+
+    # ``hil learn --manual-reset``'s start check (:meth:`start_problems`). A subclass names
+    # its person-like box (policy state -> half-width, about 0), the speeds under which the
+    # rig counts as left at rest, and the words for each state.
+    #
+    # The box is checked where the person left the rig: at the first frame after Enter, the
+    # encoders' reading, with one encoder count of tolerance (rounding to the nearest count
+    # puts a pose on the edge up to half a count outside). The speeds are checked at the end
+    # of the warm-up, on the filter's velocities: a pole let go at rest leans further and
+    # faster for 3 periods before the first action, so the limits are what a start in the box
+    # with a hand's residual motion reaches by then, with a margin (docs/learn.md). A start
+    # outside the box is reported for that alone: a pole left further out falls faster, and
+    # "still moving" would blame its fall on the hand.
+    person_speeds: dict[str, float]
+    person_words: dict[str, tuple[str, str, str]]  # state -> (what, unit, measured from)
+
+    def person_box(self) -> dict[str, float]:
+        """The person-like box: policy state name -> half-width about 0."""
+        raise NotImplementedError
+
+    def person_tolerance(self, name: str) -> float:
+        """One encoder count of the measured signal behind policy state ``name``."""
+        from hil.protocol import signal_scale
+
+        return signal_scale(self.measurement_message, self.rerun_pairs[name])
+
+    def start_problems(self, first: NDArray[np.float64], state: NDArray[np.float64]) -> list[str]:
+        index = {n: i for i, n in enumerate(self.state_names)}
+        out = []
+        for name, half in self.person_box().items():
+            value = float(first[index[name]])
+            if abs(value) > half + self.person_tolerance(name):
+                what, unit, origin = self.person_words[name]
+                out.append(
+                    f"{what} is at {value:.3f} {unit}, more than {half:g} {unit} from {origin}"
+                )
+        if out:
+            return out
+        for name, limit in self.person_speeds.items():
+            value = float(state[index[name]])
+            if abs(value) > limit:
+                what, unit, _ = self.person_words[name.removesuffix("_dot")]
+                out.append(
+                    f"{what} is still moving ({value:.2f} {unit}/s, more than {limit:g} {unit}/s)"
+                )
+        return out
 
     @property
     def region_text(self) -> str:

@@ -86,6 +86,19 @@ class CartPoleTask(BalancingTask):
             f"upright (within {self.person_theta:g} rad), both at rest"
         )
 
+    def person_box(self) -> dict[str, float]:
+        return {"x": self.person_x, "theta": self.person_theta}
+
+    # A start in the box let go with |x_dot|, |theta_dot| <= 0.02 reaches, at the end of the
+    # warm-up, up to |x_dot| 0.13 m/s and |theta_dot| 0.41 rad/s (filtered; 4,200 starts as
+    # the emulator's hands draw them over variants 0-20), 0.18 and 0.55 from the box's
+    # corners: the pole falls (python -m benchmarks.person_start).
+    person_speeds = {"x_dot": 0.25, "theta_dot": 0.8}  # noqa: RUF012
+    person_words = {  # noqa: RUF012
+        "x": ("the cart", "m", "the centre"),
+        "theta": ("the pole", "rad", "upright"),
+    }
+
     estimator_entry = "hil.estimation:CartPoleEstimator"
     learner_entry = "hil.learning.cartpole:for_task"
 

@@ -66,6 +66,15 @@ class PendulumTask(BalancingTask):
     def reset_instructions(self, start: NDArray[np.float64] | None) -> str:
         return f"hold the pole upright (within {self.start_spread:g} rad), at rest"
 
+    def person_box(self) -> dict[str, float]:
+        return {"theta": self.start_spread}
+
+    # A start in the box let go with |theta_dot| <= 0.02 reaches up to 1.20 rad/s at the end
+    # of the warm-up (filtered; 4,200 starts, 1.28 from the box's edges): 3 periods of 0.1 s
+    # with the plant's +-10 N noise (python -m benchmarks.person_start).
+    person_speeds = {"theta_dot": 2.0}  # noqa: RUF012
+    person_words = {"theta": ("the pole", "rad", "upright")}  # noqa: RUF012
+
     estimator_entry = "hil.estimation:PendulumEstimator"
     learner_entry = "hil.learning.plain:for_task"
 
