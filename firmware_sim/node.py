@@ -681,7 +681,7 @@ class NodeFirmware:
     def _hands_tick(self) -> None:
         """Between frames: a state a scripted operator set, or (realtime) the hands' start
         once the plant has been at rest for their moment."""
-        while True:
+        while not self._by_hand.empty():
             try:
                 state = self._by_hand.get_nowait()
             except queue.Empty:
@@ -706,8 +706,9 @@ class NodeFirmware:
         """Set the plant's state by hand. Between Syncs (``at_sync`` False) this is what a
         SimControl reset does to the plant (the period integrated early is undone first, and
         in lockstep the next Sync samples the state); at a Sync the Sync's period is already
-        done and its answer samples the state. The actuator stays at zero; faults, the
-        watchdog and the lifecycle state are the firmware's and stay as they are."""
+        done and its answer samples the state. The actuator is at zero until the next
+        command (as the plant's reset leaves it: the hands act only while no enabled command
+        comes); faults, the watchdog and the lifecycle state are the firmware's and stay."""
         if not at_sync:
             self._undo_ahead()
             self._fresh = True
