@@ -71,7 +71,10 @@ class Episodes:
 
     @staticmethod
     def _ask(text: str) -> None:
-        print(text, file=sys.stderr, flush=True)
+        from tqdm import tqdm
+
+        tqdm.write(text, file=sys.stderr)  # on a line of its own: the bar is cleared for it
+        sys.stderr.flush()
         input()
 
     def done(self, state: np.ndarray, steps: int) -> bool:
