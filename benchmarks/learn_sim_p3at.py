@@ -134,8 +134,12 @@ class SimP3atRig:
         reached: int | None = None
         prev: tuple[np.ndarray, int] | None = None
         rows: list[tuple[np.ndarray, int, float, np.ndarray, bool]] = []
+        readings: list[list[float]] = []
+        commands: list[list[float]] = []
         while True:
-            est = filt.cycle(self._measure(plant), last)
+            measured = self._measure(plant)
+            readings.append([measured["x"], measured["y"], measured["theta"]])
+            est = filt.cycle(measured, last)
             cycles += 1
             command = dict(zero)
             if est is not None and filt.valid_frames > self.warmup_cycles:
@@ -155,8 +159,11 @@ class SimP3atRig:
                 actions.append(action)
                 prev = (pstate, action)
                 steps += 1
+            commands.append([command["v"], command["omega"]])
             plant.step(command["v"], command["omega"], P3AT.period)
             last = command
+        if len(commands) < len(readings):
+            commands.append([0.0, 0.0])  # the last reading ends the episode: not acted on
         n = len(rows)
         samples = {
             "states": np.array([r[0] for r in rows], dtype=np.float64).reshape(n, 2),
@@ -175,6 +182,8 @@ class SimP3atRig:
             rig_seconds=cycles * P3AT.period,
             start=[float(v) for v in start],
             outcome=outcome,
+            readings=np.asarray(readings, dtype=np.float64),
+            commands=np.asarray(commands, dtype=np.float64),
         )
 
 
@@ -191,71 +200,163 @@ def run_policy(rig: SimP3atRig, policy: Any, start: Any, cap: int = 3000) -> int
     return res.outcome.get("cycles_to_path")
 
 
-class _Sequence:
-    """Play ``seq``, then ``base`` for ever."""
+class Cascade:
+    """A slower gain set where set 0 would circle: set 2 while |e| > ``e2``, set 1 while
+    |e| > ``e1``, then set 0 (e = 1 - y; the thresholds where sets 0 and 1 stop being
+    saturated whatever the heading, from the task's PD law: |kp e| < kd v + omega_max)."""
 
-    def __init__(self, seq: list[int], base: int) -> None:
+    def __init__(self, e1: float = 0.9, e2: float = 2.5) -> None:
+        self.e1, self.e2 = float(e1), float(e2)
+
+    def act(self, state: Any) -> int:
+        e = abs(P3AT.y_goal - float(state[0]))
+        return 2 if e > self.e2 else 1 if e > self.e1 else 0
+
+
+class _Prefix:
+    """Play ``seq`` (-1: the base's own action there), then ``base`` for ever."""
+
+    def __init__(self, seq: list[int], base: Any) -> None:
         self.seq, self.base, self.i = seq, base, 0
 
     def act(self, state: Any) -> int:
-        a = self.seq[self.i] if self.i < len(self.seq) else self.base
+        a = self.seq[self.i] if self.i < len(self.seq) else -1
         self.i += 1
-        return a
+        return int(self.base.act(state)) if a < 0 else a
 
 
-class _Threshold:
-    """Set 1 while |e| > 0.9, then set 0."""
-
-    def act(self, state: Any) -> int:
-        return 1 if abs(P3AT.y_goal - state[0]) > 0.9 else 0
-
-
-def _steps(rig: SimP3atRig, seq: list[int], base: int, pose: Any) -> float:
-    got = run_policy(rig, _Sequence(seq, base), pose)
+def _steps(rig: SimP3atRig, policy: Any, pose: Any) -> float:
+    got = run_policy(rig, policy, pose)
     return float("inf") if got is None else float(got)
 
 
 def rollout_schedule(
-    rig: SimP3atRig, pose: Any, base: int = 0, block: int = 5, horizon: int = 200
+    rig: SimP3atRig, pose: Any, base: Any, block: int = 5, horizon: int = 100
 ) -> tuple[float, list[int]]:
-    """The rollout improvement of "always ``base``" over blocks of ``block`` steps for the
-    first ``horizon`` steps: (steps to the path, the schedule's first ``horizon`` actions)."""
+    """The rollout improvement of the policy ``base`` over blocks of ``block`` steps for the
+    first ``horizon`` steps (each block: each gain set held, then ``base``; keep the best,
+    never worse than the base's own block): (steps to the path, the prefix, -1 = base)."""
     seq: list[int] = []
-    best = _steps(rig, seq, base, pose)
+    best = _steps(rig, _Prefix(seq, base), pose)
     while len(seq) < horizon:
-        c = [_steps(rig, seq + [a] * block, base, pose) for a in range(P3AT.n_actions)]
+        c = [_steps(rig, _Prefix(seq + [a] * block, base), pose) for a in range(P3AT.n_actions)]
         a = int(np.argmin(c))
-        if c[a] > best:  # never worse than the base (ties keep the base's block)
-            a = base
+        if c[a] >= best:  # ties keep the base
+            seq += [-1] * block
+            continue
         seq += [a] * block
-        best = min(best, c[a])
+        best = c[a]
     return best, seq
 
 
-def feasibility(variants: list[int], poses: int) -> dict[str, Any]:
-    out: dict[str, Any] = {"origin": [], "poses_variant0": []}
+WINNABLE_MARGIN = 0.02  # a pose is winnable when a schedule is this much faster than every set
+
+
+def feasibility_pose(rig: SimP3atRig, pose: Any) -> dict[str, Any]:
+    """Whether any gain schedule beats the best fixed set from ``pose`` on ``rig`` (use a
+    noise-free one): the fixed sets, the :class:`Cascade`, and the rollout improvement of the
+    best of them (:func:`rollout_schedule`). ``winnable`` when the best found is more than
+    ``WINNABLE_MARGIN`` faster than the best fixed set (any finite time where none reaches)."""
+    fixed = [_steps(rig, Fixed(a), pose) for a in range(P3AT.n_actions)]
+    cascade = _steps(rig, Cascade(), pose)
+    bases: list[tuple[float, Any]] = [(fixed[a], Fixed(a)) for a in range(P3AT.n_actions)]
+    bases.append((cascade, Cascade()))
+    base_t, base = min(bases, key=lambda b: b[0])
+    search = base_t
+    if math.isfinite(base_t):
+        search, _ = rollout_schedule(rig, pose, base)
+    best_fixed = min(fixed)
+    winnable = math.isfinite(search) and search < (1.0 - WINNABLE_MARGIN) * best_fixed
+    return {
+        "pose": [round(float(p), 4) for p in pose],
+        "fixed": [None if math.isinf(f) else int(f) for f in fixed],
+        "cascade": None if math.isinf(cascade) else int(cascade),
+        "search": None if math.isinf(search) else int(search),
+        "winnable": bool(winnable),
+    }
+
+
+def feasibility(variants: list[int], poses: list[list[float]]) -> dict[str, Any]:
+    """:func:`feasibility_pose` from (0, 0, 0) and ``poses`` on each variant's noise-free
+    emulator."""
+    out: dict[str, Any] = {"variants": []}
     for n in variants:
         rig = SimP3atRig(variant_params(n), noise=False)
-        fixed = [_steps(rig, [], a, [0.0, 0.0, 0.0]) for a in range(3)]
-        best, seq = rollout_schedule(rig, [0.0, 0.0, 0.0])
-        out["origin"].append(
-            {"variant": n, "fixed": fixed, "switching": best,
-             "schedule_per_5_steps": "".join(str(a) for a in seq[::5])}
-        )  # fmt: skip
-    rig = SimP3atRig(variant_params(0), noise=False)
-    for pose in box_poses(poses):
-        fixed = [_steps(rig, [], a, pose) for a in range(3)]
-        row: dict[str, Any] = {"pose": [round(p, 3) for p in pose], "fixed": fixed}
-        if math.isfinite(fixed[0]):
-            row["switching"] = rollout_schedule(rig, pose, 0, block=10)[0]
-        else:
-            got = run_policy(rig, _Threshold(), pose)
-            row["set1_then_set0"] = float("inf") if got is None else got
-        out["poses_variant0"].append(row)
+        rows = [feasibility_pose(rig, p) for p in [[0.0, 0.0, 0.0], *poses]]
+        out["variants"].append(
+            {
+                "variant": n,
+                "origin": rows[0],
+                "poses": rows[1:],
+                "winnable": int(sum(r["winnable"] for r in rows[1:])),
+            }
+        )
     return out
 
 
-def _one_variant(n: int, args: argparse.Namespace) -> dict[str, Any]:
+def pose_table(
+    runs: dict[str, list[list[int | None]]], feasible: list[dict[str, Any]]
+) -> dict[str, Any]:
+    """The box poses' verdicts from repeated runs: ``runs[name][pose]`` the cycles of each
+    run of a policy ("learned" and the fixed sets) from each pose, ``feasible`` the
+    :func:`feasibility_pose` rows of the same poses. Medians are compared (None: never
+    reached, as infinitely many cycles). A pose is *won* when the learned median is below the
+    best fixed set's, *slower* when it is more than 2 % above it."""
+    inf = float("inf")
+
+    def med(v: list[int | None]) -> float:
+        return float(np.median([inf if c is None else float(c) for c in v])) if v else inf
+
+    fixed = [k for k in runs if k != "learned"]
+    rows = []
+    for i, f in enumerate(feasible):
+        learned = med(runs["learned"][i])
+        best = min(med(runs[k][i]) for k in fixed)
+        won = learned < best
+        slower = learned > 1.02 * best if math.isfinite(best) else False
+        if math.isinf(learned) and math.isinf(best):
+            won = slower = False
+        rows.append({"winnable": f["winnable"], "won": bool(won), "slower": bool(slower),
+                     "learned": None if math.isinf(learned) else learned,
+                     "best_fixed": None if math.isinf(best) else best})  # fmt: skip
+    win = [r for r in rows if r["winnable"]]
+    rest = [r for r in rows if not r["winnable"]]
+    return {
+        "winnable": len(win),
+        "won_of_winnable": int(sum(r["won"] for r in win)),
+        "others": len(rest),
+        "slower_of_others": int(sum(r["slower"] for r in rest)),
+        "won_of_others": int(sum(r["won"] for r in rest)),
+        "slower_of_all": int(sum(r["slower"] for r in rows)),
+        "rows": rows,
+    }
+
+
+def repeated_runs(
+    run: Any, policies: dict[str, Any], poses: list[list[float]], n_runs: int
+) -> dict[str, list[list[int | None]]]:
+    """``run(policy, pose) -> cycles | None`` ``n_runs`` times per policy and pose, except
+    that a fixed set ("fixed ..." names) whose first run from a pose missed the path or took
+    more than 1.5 times the fastest first run of the fixed sets there is run once (as
+    ``hil.learning.p3at.runs_needed`` does for the goal's number): it cannot be the best
+    median. Returns ``out[name][pose]`` the list of cycles."""
+    out: dict[str, list[list[int | None]]] = {k: [] for k in policies}
+    for pose in poses:
+        first = {k: run(p, pose) for k, p in policies.items()}
+        fixed = [v for k, v in first.items() if k.startswith("fixed") and v is not None]
+        fastest = min(fixed, default=None)
+        for k, p in policies.items():
+            got = [first[k]]
+            slow = k.startswith("fixed") and (
+                first[k] is None or (fastest is not None and first[k] > 1.5 * fastest)
+            )
+            if not slow:
+                got += [run(p, pose) for _ in range(n_runs - 1)]
+            out[k].append(got)
+    return out
+
+
+def _one_variant(n: int, args: argparse.Namespace, feasible: dict[str, Any]) -> dict[str, Any]:
     from hil.learning.p3at import make_p3at_learner
 
     params = variant_params(n)
@@ -272,34 +373,22 @@ def _one_variant(n: int, args: argparse.Namespace) -> dict[str, Any]:
             period=P3AT.period,
         )
     learn_s = time.perf_counter() - t0
-    policy = res.policy
-    # Tests on a separate rig (other noise seeds): they are not part of the learning budget.
-    # From (0, 0, 0) every policy runs test_runs times (the plant noise differs per run) and
-    # the medians are compared; from each box pose once.
+    # Checks on a separate rig (other noise seeds), not part of the learning budget: every
+    # policy from (0, 0, 0) test_runs times and from each box pose pose_runs times; the
+    # medians are compared.
     test = SimP3atRig(params, seed=10_000 + args.seed + 100 * n)
-    origin = [0.0, 0.0, 0.0]
-    runs0: dict[str, list[int | None]] = {"learned": []}
-    runs0.update({P3AT.action_names[a]: [] for a in range(3)})
-    for _ in range(args.test_runs):
-        for a in range(3):
-            runs0[P3AT.action_names[a]].append(run_policy(test, Fixed(a), origin))
-        runs0["learned"].append(run_policy(test, policy, origin) if policy is not None else None)
-    med = {k: _median(v) for k, v in runs0.items()}
-    fixed0 = {k: v for k, v in med.items() if k != "learned"}
-    learned0 = med["learned"]
+    policies: dict[str, Any] = {"learned": res.policy}
+    policies.update({f"fixed {P3AT.action_names[a]}": Fixed(a) for a in range(3)})
+
+    def run(policy: Any, pose: list[float]) -> int | None:
+        return run_policy(test, policy, pose)
+
+    origin = repeated_runs(run, policies, [[0.0, 0.0, 0.0]], args.test_runs)
+    med = {k: _median(v[0]) for k, v in origin.items()}
+    best0 = min((v for k, v in med.items() if k != "learned" and v is not None), default=None)
     poses = box_poses(args.poses)
-    wins = 0
-    reachable = 0
-    per_pose = []
-    for pose in poses:
-        fx = [run_policy(test, Fixed(a), pose) for a in range(3)]
-        best = min((f for f in fx if f is not None), default=None)
-        got = run_policy(test, policy, pose) if policy is not None else None
-        win = got is not None and (best is None or got < best)
-        wins += int(win)
-        reachable += int(best is not None or got is not None)
-        per_pose.append({"pose": [round(p, 3) for p in pose], "fixed": fx, "learned": got})
-    best0 = min((v for v in fixed0.values() if v is not None), default=None)
+    runs = repeated_runs(run, policies, poses, args.pose_runs)
+    table = pose_table(runs, feasible["poses"])
     return {
         "variant": n,
         "params": dataclasses.asdict(params),
@@ -309,21 +398,23 @@ def _one_variant(n: int, args: argparse.Namespace) -> dict[str, Any]:
         "goal_reached_in_learning": res.goal_reached,
         "best_iteration": res.best_iteration,
         "learn_seconds": round(learn_s, 1),
-        "steps_from_origin": {"learned": learned0, **fixed0},
-        "runs_from_origin": runs0,
-        "beats_every_fixed_from_origin": learned0 is not None
+        "origin_medians": med,
+        "origin_runs": {k: v[0] for k, v in origin.items()},
+        "beats_every_fixed_from_origin": med["learned"] is not None
         and best0 is not None
-        and learned0 < best0,
-        "poses_won": wins,
-        "poses": len(poses),
-        "poses_reached_by_some_policy": reachable,
-        "per_pose": per_pose,
+        and med["learned"] < best0,
+        "box": {k: v for k, v in table.items() if k != "rows"},
+        "per_pose": [
+            {"pose": [round(p, 3) for p in pose], **row, "runs": {k: runs[k][i] for k in runs}}
+            for i, (pose, row) in enumerate(zip(poses, table["rows"], strict=True))
+        ],
         "iterations": [
             {
                 "iteration": r["iteration"],
                 "resets": r["resets"],
                 "evaluation": r["evaluation"],
                 "samples": r["samples"],
+                "train_seconds": r["train_seconds"],
             }
             for r in res.rows
         ],
@@ -336,44 +427,55 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--method", default="crpi-kmeans")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--resets", type=int, default=100)
-    ap.add_argument("--rig-seconds", type=float, default=1e9)
+    ap.add_argument("--rig-seconds", type=float, default=1800.0)
     ap.add_argument("--poses", type=int, default=20)
     ap.add_argument("--test-runs", type=int, default=5, help="runs from (0, 0, 0) per policy")
+    ap.add_argument("--pose-runs", type=int, default=3, help="runs from each box pose")
     ap.add_argument("--options", default="", help="JSON of make_p3at_learner options")
     ap.add_argument("--quick", action="store_true", help="variant 0 only, 5 poses")
     ap.add_argument("--out", default="")
     ap.add_argument("--feasibility", action="store_true", help="the switching search only")
+    ap.add_argument(
+        "--feasibility-json", default="", help="reuse a --feasibility run's JSON (same poses)"
+    )
     args = ap.parse_args(argv)
-    if args.feasibility:
-        text = json.dumps(feasibility(args.variants, args.poses), indent=1).replace(
-            "Infinity", "null"
-        )
-        if args.out:
-            with open(args.out, "w") as f:
-                f.write(text + "\n")
-        print(text)
-        return 0
     if args.quick:
         args.variants, args.poses = args.variants[:1], min(args.poses, 5)
-    out: dict[str, Any] = {
-        "command": "python -m benchmarks.learn_sim_p3at " + " ".join(argv or sys.argv[1:]),
-        "variants": [_one_variant(n, args) for n in args.variants],
-    }
-    summary: list[dict[str, Any]] = [
-        {
-            k: v[k]
-            for k in ("variant", "resets", "steps_from_origin", "beats_every_fixed_from_origin",
-                      "poses_won", "poses_reached_by_some_policy", "poses")
-        }
-        for v in out["variants"]
+    command = "python -m benchmarks.learn_sim_p3at " + " ".join(argv or sys.argv[1:])
+    t0 = time.perf_counter()
+    poses = box_poses(args.poses)
+    if args.feasibility:
+        out = {"command": command, **feasibility(args.variants, poses)}
+        out["seconds"] = round(time.perf_counter() - t0, 1)
+        _write(out, args.out)
+        print(json.dumps([{"variant": v["variant"], "winnable": v["winnable"]}
+                          for v in out["variants"]]))  # fmt: skip
+        return 0
+    known: dict[int, dict[str, Any]] = {}
+    if args.feasibility_json:
+        with open(args.feasibility_json) as f:
+            doc = json.load(f)
+        known = {v["variant"]: v for v in doc["variants"] if len(v["poses"]) == len(poses)}
+    rows = []
+    for n in args.variants:
+        feas = known.get(n) or feasibility([n], poses)["variants"][0]
+        rows.append(_one_variant(n, args, feas))
+    out = {"command": command, "variants": rows}
+    out["summary"] = [
+        {"variant": v["variant"], "resets": v["resets"], "origin": v["origin_medians"],
+         "beats_every_fixed_from_origin": v["beats_every_fixed_from_origin"], **v["box"]}
+        for v in rows
     ]  # fmt: skip
-    out["summary"] = summary
-    text = json.dumps(out, indent=1)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text + "\n")
-    print(json.dumps(summary, indent=1))
+    out["seconds"] = round(time.perf_counter() - t0, 1)
+    _write(out, args.out)
+    print(json.dumps(out["summary"], indent=1))
     return 0
+
+
+def _write(doc: dict[str, Any], path: str) -> None:
+    if path:
+        with open(path, "w") as f:
+            f.write(json.dumps(doc, indent=1).replace("Infinity", "null") + "\n")
 
 
 if __name__ == "__main__":
