@@ -12,9 +12,13 @@ person-like start S: success when all 10,000 acted cycles (after the 3 at rest) 
 learner on the same recorded episodes (``hil.learn.rebuild(method=...)``) and checked the
 same way.
 
-P3-AT, per variant: ``hil learn`` (at most 100 resets), then the learned gain schedule and
-each fixed gain set driven from (0, 0, 0) and from 20 seeded poses of the paper's box
-(``hil.run.execute`` with ``--start``, the code of ``hil run``): steps to the path.
+P3-AT, per variant (``--p3at-variants``, e.g. ``1-5,11-15``; 11-20 are held out: nothing was
+tuned on them): ``hil learn`` (at most 100 resets), then the learned gain schedule and each
+fixed gain set driven from (0, 0, 0) 5 times and from 20 seeded poses of the paper's box 3
+times each (``hil.run.execute`` with ``--start``, the code of ``hil run``; a fixed set clearly
+slower than the fastest from a pose once): medians of the cycles to the path. The box poses
+that any gain schedule can win are found by the feasibility search of
+``benchmarks.learn_sim_p3at`` on the variant's noise-free emulator.
 
 Everything runs in lockstep, so rig time is cycles x 0.05 s, not the wall clock. Results go
 to ``benchmarks/results/learn.json`` (``--out``); ``docs/RESULTS.md`` reads them.
@@ -41,6 +45,10 @@ REUSE = False  # --reuse
 P3AT_POSES = 20
 P3AT_CAP = 3000
 ORIGIN_RUNS = 4  # more runs from (0, 0, 0) per policy, for the medians
+P3AT_POSE_RUNS = 3  # runs per policy from each box pose, for the medians
+# P3-AT variants nothing was tuned on (benchmarks/learn_sim_p3at.py tunes on 0-4 and other
+# poses): reported apart
+P3AT_HELD_OUT = range(11, 21)
 
 
 def _env() -> dict[str, str]:
@@ -195,6 +203,13 @@ def _path_of(folder: Path) -> list[list[float]]:
 
 
 def p3at_variant(variant: int, work: Path, *, extra: list[str], poses: int) -> dict[str, Any]:
+    """``hil learn`` on P3-AT variant ``variant``, then the learned schedule and each fixed
+    gain set driven by ``hil run``'s code: ``ORIGIN_RUNS`` + 1 times from (0, 0, 0), and
+    ``P3AT_POSE_RUNS`` times from each of ``poses`` seeded poses of the paper's box (a fixed
+    set clearly slower than the fastest there once, ``benchmarks.learn_sim_p3at.
+    repeated_runs``); the medians are compared. Which poses any schedule can win is the
+    feasibility search on the variant's noise-free emulator (in process)."""
+    from benchmarks.learn_sim_p3at import feasibility, pose_table, repeated_runs
     from crpi import load_policy
     from firmware_sim.process import ServeProcess
     from hil.learning.policies import FixedAction
@@ -221,41 +236,39 @@ def p3at_variant(variant: int, work: Path, *, extra: list[str], poses: int) -> d
             rec = work / f"p3at-v{variant}-origin-{name.replace(' ', '_').replace('=', '')}"
             steps[name] = [_p3at_steps(node.channel, pol, starts[0], rec)]
             paths[name] = _path_of(rec)
-            steps[name] += [_p3at_steps(node.channel, pol, s) for s in starts[1:]]
-        # The plant is noisy: (27, 117) alone varies by about 100 cycles from run to run. The
-        # origin is therefore driven ORIGIN_RUNS times more by every policy, and the medians
-        # are compared too.
+        # The plant is noisy: (27, 117) alone varies by about 100 cycles from run to run.
         repeats = {
             name: [_p3at_steps(node.channel, pol, starts[0]) for _ in range(ORIGIN_RUNS)]
             for name, pol in policies.items()
         }
-    out["steps"] = steps
+        box_runs = repeated_runs(
+            lambda pol, pose: _p3at_steps(node.channel, pol, pose),
+            policies,
+            starts[1:],
+            P3AT_POSE_RUNS,
+        )
     out["paths"] = paths
-    out["origin_runs"] = repeats
+    out["origin_runs"] = {k: [steps[k][0], *repeats[k]] for k in steps}
     big = 10**9
 
     def val(v: int | None) -> int:
         return big if v is None else v
 
     fixed = [k for k in steps if k.startswith("fixed")]
-    best_fixed = [min(val(steps[k][i]) for k in fixed) for i in range(len(starts))]
-    learned_steps = [val(v) for v in steps["learned"]]
-    out["origin"] = {
-        "learned": steps["learned"][0],
-        **{k: steps[k][0] for k in fixed},
-        "beats_every_fixed": learned_steps[0] < best_fixed[0],
-    }
-    med = {k: float(np.median([val(v) for v in [steps[k][0], *repeats[k]]])) for k in steps}
+    med = {k: float(np.median([val(v) for v in out["origin_runs"][k]])) for k in steps}
     out["origin_median"] = {
         **med,
         "beats_every_fixed": med["learned"] < min(med[k] for k in fixed),
         "runs": 1 + ORIGIN_RUNS,
     }
-    wins = [learned_steps[i] < best_fixed[i] for i in range(1, len(starts))]
-    ties = [learned_steps[i] == best_fixed[i] for i in range(1, len(starts))]
-    out["poses_won"] = int(sum(wins))
-    out["poses_tied"] = int(sum(ties))
-    out["poses"] = len(starts) - 1
+    out["box_runs"] = box_runs
+    t0 = time.perf_counter()
+    feas = feasibility([variant], starts[1:])["variants"][0]
+    out["feasibility"] = {**feas, "seconds": round(time.perf_counter() - t0, 1)}
+    table = pose_table(box_runs, feas["poses"])
+    out["box"] = {k: v for k, v in table.items() if k != "rows"}
+    out["box_rows"] = table["rows"]
+    out["held_out"] = variant in P3AT_HELD_OUT
     return out
 
 
@@ -297,34 +310,91 @@ def figures(result: dict[str, Any], suffix: str = "") -> list[Path]:
         made.append(path)
     rows = result.get("p3at") or []
     if rows:
-        fig, axes = plt.subplots(1, len(rows), figsize=(3.2 * len(rows), 3.4), squeeze=False)
-        for ax, r in zip(axes[0], rows, strict=True):
-            for name, pts in r["paths"].items():
-                xy = np.array(pts)
-                steps = r["steps"][name][0]
-                style = "-" if name == "learned" else "--"
-                ax.plot(xy[:, 0], xy[:, 1], style, label=f"{name} ({steps})")
-            ax.axhline(1.0, color="grey", lw=0.5)
-            ax.set_title(f"variant {r['variant']}")
-            ax.set_xlabel("x (m)")
-            ax.legend(fontsize=6, loc="lower right")
-        axes[0][0].set_ylabel("y (m)")
-        fig.suptitle("hil learn, P3-AT: paths from (0, 0, 0) (steps to the path)")
-        fig.tight_layout()
-        path = figs / f"learn-p3at{suffix}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        made.append(path)
+        made.append(_p3at_figure(rows, figs / f"learn-p3at{suffix}.png"))
     return made
 
 
-def _median_cell(r: dict[str, Any]) -> str:
-    m = r.get("origin_median")
-    if not m:
-        return "-"
-    best = min(v for k, v in m.items() if k.startswith("fixed"))
-    mark = "yes" if m["beats_every_fixed"] else "no"
-    return f"{m['learned']:.0f} / {best:.0f} ({mark})"
+def _p3at_figure(rows: list[dict[str, Any]], path: Path) -> Path:
+    """The paths from (0, 0, 0) of the learned schedule and the fixed sets, per variant."""
+    import matplotlib.pyplot as plt
+
+    cols = min(5, len(rows))
+    nrow = -(-len(rows) // cols)
+    fig, axes = plt.subplots(nrow, cols, figsize=(3.2 * cols, 3.2 * nrow), squeeze=False)
+    for ax, r in zip(axes.ravel(), rows, strict=False):
+        for name, pts in r["paths"].items():
+            xy = np.array(pts)
+            style = "-" if name == "learned" else "--"
+            ax.plot(xy[:, 0], xy[:, 1], style, label=f"{name} ({r['origin_runs'][name][0]})")
+        ax.axhline(1.0, color="grey", lw=0.5)
+        ax.set_title(f"variant {r['variant']}" + (" (held out)" if r.get("held_out") else ""))
+        ax.set_xlabel("x (m)")
+        ax.legend(fontsize=6, loc="lower right")
+    for ax in axes.ravel()[len(rows) :]:
+        ax.axis("off")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("y (m)")
+    fig.suptitle("hil learn, P3-AT: paths from (0, 0, 0) (cycles to the path)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _cyc(v: float | None) -> str:
+    return "never" if v is None or v >= 10**9 else f"{v:.0f}"
+
+
+def p3at_tables(rows: list[dict[str, Any]]) -> list[str]:
+    """The P3-AT tables of docs/RESULTS.md: the learning run and the medians from (0, 0, 0);
+    the box poses' verdicts against the feasibility search; a line per group of variants
+    (tuned-on, held-out)."""
+    fixed = [k for k in rows[0]["origin_median"] if k.startswith("fixed")]
+    names = [k.split(" ", 1)[1].replace("kp=", "").replace(" kd=", ", ") for k in fixed]
+    out = [
+        "| variant | resets | rig time (s) | goal | from (0, 0, 0), median of "
+        f"{rows[0]['origin_median']['runs']} runs: learned | "
+        + " | ".join(f"({n})" for n in names)
+        + " | learned beats every set |",
+        "|---:|---:|---:|---|---:|" + "---:|" * len(fixed) + "---|",
+    ]
+    for r in rows:
+        lr, m = r["learn"], r["origin_median"]
+        tag = " (held out)" if r.get("held_out") else ""
+        out.append(
+            f"| {r['variant']}{tag} | {lr['resets']} | {lr['rig_seconds']:.0f} | "
+            f"{'reached' if lr['goal_reached'] else 'not reached'} | {_cyc(m['learned'])} | "
+            + " | ".join(_cyc(m[k]) for k in fixed)
+            + f" | {'yes' if m['beats_every_fixed'] else 'no'} |"
+        )
+    out += [
+        "",
+        "| variant | box poses winnable (feasibility search) | won of the winnable | "
+        "slower by > 2 % of the others | won of the others |",
+        "|---:|---:|---:|---:|---:|",
+    ]
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        b = r["box"]
+        tag = " (held out)" if r.get("held_out") else ""
+        groups.setdefault("held-out" if r.get("held_out") else "tuned-on", []).append(b)
+        out.append(
+            f"| {r['variant']}{tag} | {b['winnable']} of {b['winnable'] + b['others']} | "
+            f"{b['won_of_winnable']} of {b['winnable']} | {b['slower_of_others']} of "
+            f"{b['others']} | {b['won_of_others']} |"
+        )
+    for name, bs in groups.items():
+        w = sum(b["winnable"] for b in bs)
+        won = sum(b["won_of_winnable"] for b in bs)
+        o = sum(b["others"] for b in bs)
+        pct = f" ({100 * won / w:.0f} %)" if w else ""
+        out.append(
+            f"| {name} ({len(bs)}) | {w} of {w + o} | {won} of {w}{pct} | "
+            f"{sum(b['slower_of_others'] for b in bs)} of {o} | "
+            f"{sum(b['won_of_others'] for b in bs)} |"
+        )
+    out.append("")
+    return out
 
 
 def tables(result: dict[str, Any]) -> str:
@@ -361,33 +431,21 @@ def tables(result: dict[str, Any]) -> str:
             f"{ok['rpi-random']}/{n} | {ok['lspi-rbf']}/{n} |"
         )
         out.append("")
-    rows = result.get("p3at") or []
-    if rows:
-        out += [
-            "| variant | resets | rig time (s) | from (0, 0, 0): learned | (27, 117) | "
-            "(10.8, 126) | (9, 135) | beats every fixed set | medians of 5 runs: learned / "
-            "(27, 117) | box poses won / tied |",
-            "|---:|---:|---:|---:|---:|---:|---:|---|---|---|",
-        ]
-        for r in rows:
-            o, lr = r["origin"], r["learn"]
-            fixed = [v for k, v in o.items() if k.startswith("fixed")]
-            out.append(
-                f"| {r['variant']} | {lr['resets']} | {lr['rig_seconds']:.0f} | {o['learned']} | "
-                + " | ".join(str(v) for v in fixed)
-                + f" | {'yes' if o['beats_every_fixed'] else 'no'} | "
-                + _median_cell(r)
-                + f" | {r['poses_won']} / {r['poses_tied']} of {r['poses']} |"
-            )
-        out.append("")
+    if result.get("p3at"):
+        out += p3at_tables(result["p3at"])
     return "\n".join(out)
 
 
 def _variants(text: str) -> list[int]:
-    if "-" in text:
-        a, b = text.split("-", 1)
-        return list(range(int(a), int(b) + 1))
-    return [int(v) for v in text.split(",")]
+    """ "1-10", "3,9" or both ("1-5,11-15")."""
+    out: list[int] = []
+    for part in text.split(","):
+        if "-" in part:
+            a, b = part.split("-", 1)
+            out += range(int(a), int(b) + 1)
+        else:
+            out.append(int(part))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -447,17 +505,19 @@ def main(argv: list[str] | None = None) -> int:
             result["cartpole_command"] = command
             result["cartpole_seconds"] = round(time.perf_counter() - t0, 1)
         if "p3at" in tasks:
+            t_p3at = time.perf_counter()
             rows = []
             for v in pv:
                 row = p3at_variant(v, work, extra=extra, poses=poses)
                 rows.append(row)
                 print(
-                    json.dumps({"p3at": v, "origin": row["origin"], "won": row["poses_won"]}),
+                    json.dumps({"p3at": v, "origin": row["origin_median"], "box": row["box"]}),
                     file=sys.stderr,
                     flush=True,
                 )
             result["p3at"] = rows
             result["p3at_command"] = command
+            result["p3at_seconds"] = round(time.perf_counter() - t_p3at, 1)
     result["seconds"] = round(time.perf_counter() - t0, 1)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     # The tasks not run here keep what the file had (read now: another run may have written).
