@@ -11,26 +11,32 @@ and ``warmup_cycles`` frames in all are read with a zero command (3, as ``hil le
 on the filtered (y, theta) with ``P3AT.command(action, (y, theta, y_rate estimate))``. An
 episode ends (without acting) at the first absorbing filtered state or after ``max_steps``
 acted steps.
-rig_seconds = cycles * 0.05 (the warm-up included). Every episode is one reset.
+rig_seconds = cycles * 0.05 (the warm-up included). Every episode is one reset. Like the CAN
+rig it returns the odometry readings and the commands of every cycle (``EpisodeResult.
+readings`` / ``commands``), which the learner's model is fitted to.
 
-``--feasibility`` first asks whether switching can win at all: on the noise-free plant (the
-same rig, noise off) it improves "always set 0" by a one-step lookahead over blocks of held
-actions (try each set for the next block, then set 0 to the path; keep the best; repeat), the
-rollout algorithm, whose result is never slower than its base; from (0, 0, 0) on each variant
-and, on variant 0, from the 20 box poses (with "set 1 while |e| > 0.9, then set 0" where set 0
-never reaches the path).
+``--feasibility`` asks, per pose, whether any gain schedule beats the best fixed set at all
+(:func:`feasibility_pose`): on the noise-free plant (the same rig, noise off) it drives the
+three fixed sets and a :class:`Cascade` (set 2, then 1, then 0 as |e| falls below where each
+stops circling), takes the fastest of them as the base, and improves it by the rollout
+algorithm over blocks of held gain sets (try each set for the next 5 steps, then the base to
+the path; keep the best; repeat for 100 steps), whose result is never slower than its base.
+A pose is *winnable* when the best schedule found is more than 2 % faster than the best fixed
+set (or reaches the path where no fixed set does).
 
 The CLI learns with ``hil.learning.learn`` and ``hil.learning.p3at.make_p3at_learner`` on each
-plant variant and prints JSON: per variant the resets used, the steps from (0, 0, 0) of the
-learned schedule and of each fixed gain set, and on how many of 20 seeded poses of the paper's
-box the learned schedule beats the best fixed set there.
+plant variant, then checks on a test rig with other noise seeds (not part of the budget):
+every policy (learned, and each fixed set) ``--test-runs`` times from (0, 0, 0) and
+``--pose-runs`` times from each of ``--poses`` seeded poses of the paper's box (a fixed set
+clearly slower than the fastest there once: :func:`repeated_runs`), and compares the medians
+(:func:`pose_table`: won, or slower by more than 2 %, against the feasibility verdicts).
 
     python -m benchmarks.learn_sim_p3at [--variants 0 1 2 3 4] [--quick] [--out FILE]
-        [--options JSON] [--resets 100] [--test-runs 5] [--poses 20] [--feasibility]
+        [--options JSON] [--resets 100] [--test-runs 5] [--pose-runs 3] [--poses 20]
+        [--feasibility] [--feasibility-json FILE]
 
-From (0, 0, 0) each policy (learned and fixed) runs ``--test-runs`` times on a test rig with
-other noise seeds and the medians are compared; from each box pose once. None: not within
-3,000 steps.
+The box poses here (:func:`box_poses`, seed 12345) are the ones the learner was tuned on;
+``benchmarks.learn`` checks the real ``hil learn`` from other seeded poses.
 """
 
 from __future__ import annotations
