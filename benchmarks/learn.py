@@ -3,14 +3,22 @@ against ``firmware-sim serve --variant N`` (a family of plants whose masses, pol
 friction, noise, wheel lag and slip differ from the nominal emulator), then the learned
 policy checked from new starts.
 
-    python -m benchmarks.learn [--tasks cartpole,p3at] [--variants 1-10] [--quick]
+    python -m benchmarks.learn [--tasks cartpole,p3at] [--variants 1-20] [--quick]
+        [--methods crpi-kmeans,rpi-random,lspi-rbf] [--baseline-variants 11-20]
+        [--from-logs 300]
 
-Cart-pole, per variant: ``hil learn`` (person-like resets staged through SimControl, at most
-50 resets and 10 minutes of rig time), then ``hil run --cycles 10003 --start S`` from a new
-person-like start S: success when all 10,000 acted cycles (after the 3 at rest) stay inside
-|theta| <= pi/15, |x| <= 0.4 m. RPI (rpi-random) and LSPI-RBF are then fitted by the same
-learner on the same recorded episodes (``hil.learn.rebuild(method=...)``) and checked the
-same way.
+Cart-pole, per variant: ``hil learn --method M`` (person-like resets staged through
+SimControl, at most 50 resets and 10 minutes of rig time), then ``hil run --cycles 10003
+--start S`` from 3 new person-like starts S: a variant passes when all 3 runs keep their
+10,000 acted cycles (after the 3 at rest) inside |theta| <= pi/15, |x| <= 0.4 m. Variants 1-10
+are the ones the learner was tuned on (``benchmarks.learn_sim``), 11-20 are held out: nothing
+was tuned on them. RPI (rpi-random) and LSPI-RBF run ``hil learn`` themselves, each choosing
+its own candidates on the rig with the same budget, on ``--baseline-variants``.
+
+``--from-logs N``: N exploration episodes collected by ``hil collect`` while python-can's
+``can_logger`` records the bus (udp_multicast in a loopback-only network namespace,
+``benchmarks/udp_collect.py``), ``hil train --from-logs`` on the logger's file (the task's
+learner), then the same 3 checks; on variant 0 and the first 3 held-out variants.
 
 P3-AT, per variant: ``hil learn`` (at most 100 resets), then the learned gain schedule and
 each fixed gain set driven from (0, 0, 0) and from 20 seeded poses of the paper's box
@@ -111,45 +119,110 @@ def _balanced(summary: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def cartpole_variant(variant: int, work: Path, *, extra: list[str]) -> dict[str, Any]:
-    from firmware_sim.process import ServeProcess
-    from hil.learn import rebuild
+TUNED = list(range(1, 11))
+HELD_OUT = list(range(11, 21))
+CHECK_STARTS = 3
+
+
+def check_starts(variant: int) -> list[list[float]]:
+    """The 3 person-like starts of a variant's checks (new: no learning run starts there)."""
     from hil.tasks import CARTPOLE
 
-    folder = work / f"cartpole-v{variant}"
-    start = [float(v) for v in CARTPOLE.person_start(np.random.default_rng([5000, variant]))]
-    out: dict[str, Any] = {"variant": variant, "check_start": start}
+    return [
+        [float(v) for v in CARTPOLE.person_start(np.random.default_rng([5000, variant, i]))]
+        for i in range(CHECK_STARTS)
+    ]
+
+
+def _checks(channel: str, policy: Path, variant: int) -> dict[str, Any]:
+    runs = [
+        _balanced(_hil_run("cartpole", channel, policy, start, CHECK_CYCLES + 3))
+        for start in check_starts(variant)
+    ]
+    return {"runs": runs, "success": all(r["success"] for r in runs)}
+
+
+def cartpole_variant(
+    variant: int, work: Path, *, extra: list[str], methods: list[str]
+) -> dict[str, Any]:
+    """``hil learn`` with each method on one variant, then its 3 checks."""
+    from firmware_sim.process import ServeProcess
+
+    out: dict[str, Any] = {
+        "variant": variant,
+        "set": "held-out" if variant in HELD_OUT else "tuned",
+        "check_starts": check_starts(variant),
+        "methods": {},
+    }
     with ServeProcess.slcan(
         "cartpole", mode="lockstep", seed=1000 + variant, env=_env(), variant=variant
     ) as node:
-        line, wall = _learn("cartpole", node.channel, folder, variant, extra)
-        out["learn"] = {**line, "wall_seconds": round(wall, 1)}
-        checks: dict[str, Any] = {}
-        policy = folder.with_suffix(".npz")
-        checks["crpi-kmeans"] = _balanced(
-            _hil_run("cartpole", node.channel, policy, start, CHECK_CYCLES + 3)
-        )
-        for method in ("rpi-random", "lspi-rbf"):
-            try:
-                pol, _ = rebuild(folder, method=method)
-            except Exception as exc:  # a baseline that cannot be fitted is a result too
-                checks[method] = {"success": False, "error": f"{type(exc).__name__}: {exc}"}
-                continue
-            path = folder.with_name(f"{folder.name}-{method}.npz")
-            pol.save(path)
-            checks[method] = _balanced(
-                _hil_run("cartpole", node.channel, path, start, CHECK_CYCLES + 3)
+        for method in methods:
+            suffix = "" if method == "crpi-kmeans" else f"-{method}"
+            folder = work / f"cartpole-v{variant}{suffix}"
+            line, wall = _learn(
+                "cartpole", node.channel, folder, variant, [*extra, "--method", method]
             )
-        out["checks"] = checks
-    doc = json.loads((folder / "learn.json").read_text())
-    out["curve"] = [
-        {
-            "resets": r["resets"],
-            "rig_seconds": r["rig_seconds"],
-            "eval_steps": r["evaluation"]["steps"],
-        }
-        for r in doc["iterations"]
-    ]
+            row: dict[str, Any] = {"learn": {**line, "wall_seconds": round(wall, 1)}}
+            row["check"] = _checks(node.channel, folder.with_suffix(".npz"), variant)
+            doc = json.loads((folder / "learn.json").read_text())
+            row["curve"] = [
+                {
+                    "resets": r["resets"],
+                    "rig_seconds": r["rig_seconds"],
+                    "eval_steps": r["evaluation"]["steps"] if r["evaluation"] else 0,
+                    "train_seconds": r["train_seconds"],
+                }
+                for r in doc["iterations"]
+            ]
+            out["methods"][method] = row
+            print(
+                json.dumps({"cartpole": variant, "method": method, "learn": line,
+                            "check": row["check"]["success"]}),
+                file=sys.stderr, flush=True,
+            )  # fmt: skip
+    return out
+
+
+def from_logs_variant(variant: int, episodes: int, work: Path) -> dict[str, Any]:
+    """Collect ``episodes`` with can_logger recording, train from its file, check."""
+    from firmware_sim.process import ServeProcess
+
+    folder = work / f"from-logs-v{variant}"
+    folder.mkdir(parents=True, exist_ok=True)
+    driver = ROOT / "benchmarks" / "udp_collect.py"
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        ["unshare", "-n", "sh", "-c",
+         "ip link set lo up && ip route add 224.0.0.0/4 dev lo && "
+         f"exec {sys.executable} {driver} {folder / 'result.json'} {episodes} {variant}"],
+        capture_output=True, text=True, env=_env(), timeout=3600,
+    )  # fmt: skip
+    if proc.returncode != 0:
+        raise RuntimeError(f"the collection failed: {proc.stderr[-2000:]}")
+    collect_s = time.perf_counter() - t0
+    policy = folder / "policy.npz"
+    t0 = time.perf_counter()
+    train = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "train", "--from-logs", str(folder / "logger.asc"),
+         "--out", str(policy)],
+        capture_output=True, text=True, env=_env(), timeout=3600,
+    )  # fmt: skip
+    if train.returncode != 0:
+        raise RuntimeError(f"hil train failed: {train.stderr[-2000:]}")
+    info = json.loads(train.stdout.strip().splitlines()[-1])
+    out: dict[str, Any] = {
+        "variant": variant,
+        "episodes": episodes,
+        "collect_seconds": round(collect_s, 1),
+        "train_seconds": round(time.perf_counter() - t0, 1),
+        "train": {k: info.get(k) for k in ("learner", "real_samples", "synthetic_samples",
+                                             "model", "candidate")},
+    }  # fmt: skip
+    with ServeProcess.slcan(
+        "cartpole", mode="lockstep", seed=3000 + variant, env=_env(), variant=variant
+    ) as node:
+        out["check"] = _checks(node.channel, policy, variant)
     return out
 
 
@@ -270,7 +343,8 @@ def figures(result: dict[str, Any], suffix: str = "") -> list[Path]:
 
     made = []
     figs = ROOT / "docs" / "figures"
-    rows = result.get("cartpole") or []
+    rows = [r["methods"]["crpi-kmeans"] for r in result.get("cartpole") or []
+            if "crpi-kmeans" in r.get("methods", {})]  # fmt: skip
     if rows:
         n = max(50, *(r["learn"]["resets"] for r in rows))
         grid = np.arange(1, n + 1)
@@ -332,35 +406,7 @@ def tables(result: dict[str, Any]) -> str:
     out: list[str] = []
     rows = result.get("cartpole") or []
     if rows:
-        out += [
-            "| variant | resets | rig time (s) | learning goal | 10,000-cycle check: CRPI | "
-            "RPI (random) | LSPI-RBF |",
-            "|---:|---:|---:|---|---|---|---|",
-        ]
-        for r in rows:
-            lr, c = r["learn"], r["checks"]
-
-            def cell(m: str, c: dict[str, Any] = c) -> str:
-                v = c.get(m, {})
-                if v.get("success"):
-                    return "yes"
-                return f"no ({v.get('cycles_balanced', 0):,})" if "cycles_balanced" in v else "no"
-
-            out.append(
-                f"| {r['variant']} | {lr['resets']} | {lr['rig_seconds']:.0f} | "
-                f"{'reached' if lr['goal_reached'] else 'not reached'} | {cell('crpi-kmeans')} | "
-                f"{cell('rpi-random')} | {cell('lspi-rbf')} |"
-            )
-        n = len(rows)
-        ok = {m: sum(bool(r["checks"].get(m, {}).get("success")) for r in rows)
-              for m in ("crpi-kmeans", "rpi-random", "lspi-rbf")}  # fmt: skip
-        out.append(
-            f"| all {n} | median {np.median([r['learn']['resets'] for r in rows]):.0f} | "
-            f"median {np.median([r['learn']['rig_seconds'] for r in rows]):.0f} | "
-            f"{sum(r['learn']['goal_reached'] for r in rows)}/{n} | {ok['crpi-kmeans']}/{n} | "
-            f"{ok['rpi-random']}/{n} | {ok['lspi-rbf']}/{n} |"
-        )
-        out.append("")
+        out += cartpole_tables(rows, result.get("from_logs") or [])
     rows = result.get("p3at") or []
     if rows:
         out += [
@@ -383,6 +429,73 @@ def tables(result: dict[str, Any]) -> str:
     return "\n".join(out)
 
 
+def _check_cell(check: dict[str, Any]) -> str:
+    """'yes' when all 3 runs kept 10,000 cycles, else the cycles each run kept."""
+    if check.get("success"):
+        return "yes"
+    return "no (" + ", ".join(f"{r['cycles_balanced']:,}" for r in check["runs"]) + ")"
+
+
+def _summary(rows: list[dict[str, Any]], method: str) -> dict[str, Any]:
+    got = [r["methods"][method] for r in rows if method in r["methods"]]
+    if not got:
+        return {}
+    resets = [g["learn"]["resets"] for g in got]
+    rig = [g["learn"]["rig_seconds"] for g in got]
+    return {
+        "variants": len(got),
+        "passed": sum(bool(g["check"]["success"]) for g in got),
+        "goal": sum(bool(g["learn"]["goal_reached"]) for g in got),
+        "median_resets": float(np.median(resets)),
+        "max_resets": int(max(resets)),
+        "median_rig_seconds": float(np.median(rig)),
+        "max_rig_seconds": float(max(rig)),
+    }
+
+
+def cartpole_tables(rows: list[dict[str, Any]], from_logs: list[dict[str, Any]]) -> list[str]:
+    methods = [m for m in ("crpi-kmeans", "rpi-random", "lspi-rbf")
+               if any(m in r["methods"] for r in rows)]  # fmt: skip
+    out = [
+        "| variant | set | resets | rig time (s) | learning goal | 3 x 10,000 cycles: "
+        + " | ".join(methods)
+        + " |",
+        "|---:|---|---:|---:|---|" + "---|" * len(methods),
+    ]
+    for r in rows:
+        lr = r["methods"].get("crpi-kmeans", next(iter(r["methods"].values())))["learn"]
+        cells = [
+            _check_cell(r["methods"][m]["check"]) if m in r["methods"] else "-" for m in methods
+        ]
+        out.append(
+            f"| {r['variant']} | {r['set']} | {lr['resets']} | {lr['rig_seconds']:.0f} | "
+            f"{'reached' if lr['goal_reached'] else 'not reached'} | " + " | ".join(cells) + " |"
+        )
+    out += ["", "| set | method | variants passed | learning goal | resets: median / max | "
+            "rig time (s): median / max |", "|---|---|---:|---:|---|---|"]  # fmt: skip
+    for name in ("tuned", "held-out"):
+        part = [r for r in rows if r["set"] == name]
+        for m in methods:
+            sm = _summary(part, m)
+            if sm:
+                out.append(
+                    f"| {name} | {m} | {sm['passed']}/{sm['variants']} | "
+                    f"{sm['goal']}/{sm['variants']} | {sm['median_resets']:.0f} / "
+                    f"{sm['max_resets']} | {sm['median_rig_seconds']:.0f} / "
+                    f"{sm['max_rig_seconds']:.0f} |"
+                )
+    if from_logs:
+        out += ["", "| variant | exploration episodes (can_logger) | collect (s) | "
+                "hil train (s) | 3 x 10,000 cycles |", "|---:|---:|---:|---:|---|"]  # fmt: skip
+        for f in from_logs:
+            out.append(
+                f"| {f['variant']} | {f['episodes']} | {f['collect_seconds']:.0f} | "
+                f"{f['train_seconds']:.0f} | {_check_cell(f['check'])} |"
+            )
+    out.append("")
+    return out
+
+
 def _variants(text: str) -> list[int]:
     if "-" in text:
         a, b = text.split("-", 1)
@@ -395,7 +508,25 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m benchmarks.learn", description=__doc__.split("\n\n")[0]
     )
     ap.add_argument("--tasks", default="cartpole,p3at")
-    ap.add_argument("--variants", help="cart-pole variants [1-10]; p3at uses --p3at-variants")
+    ap.add_argument(
+        "--variants",
+        help="cart-pole variants [1-20: 1-10 tuned on, 11-20 held out]; p3at uses --p3at-variants",
+    )
+    ap.add_argument(
+        "--methods",
+        default="crpi-kmeans,rpi-random,lspi-rbf",
+        help="the hil learn --method of each cart-pole learning run; the baselines (all but "
+        "crpi-kmeans) run on --baseline-variants only [crpi-kmeans,rpi-random,lspi-rbf]",
+    )
+    ap.add_argument("--baseline-variants", default="11-20", help="[11-20]")
+    ap.add_argument(
+        "--from-logs",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also: N episodes collected under can_logger, hil train --from-logs, the checks "
+        "(variant 0 and 11-13) [0: not run]",
+    )
     ap.add_argument("--p3at-variants", help="P3-AT variants [1-5]")
     ap.add_argument("--quick", action="store_true", help="2 variants each, 5 poses")
     ap.add_argument("--strategy", help="hil learn --strategy (default: hil learn's)")
@@ -415,7 +546,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     tasks = args.tasks.split(",")
-    cv = _variants(args.variants or ("1-2" if args.quick else "1-10"))
+    cv = _variants(args.variants or ("1,11" if args.quick else "1-20"))
+    methods = args.methods.split(",")
+    baseline_variants = set(_variants(args.baseline_variants))
     pv = _variants(args.p3at_variants or ("1-2" if args.quick else "1-5"))
     poses = 5 if args.quick else P3AT_POSES
     extra = ["--strategy", args.strategy] if args.strategy else []
@@ -436,16 +569,22 @@ def main(argv: list[str] | None = None) -> int:
         if "cartpole" in tasks:
             rows = []
             for v in cv:
-                row = cartpole_variant(v, work, extra=extra)
-                rows.append(row)
-                print(
-                    json.dumps({"cartpole": v, "learn": row["learn"], "checks": row["checks"]}),
-                    file=sys.stderr,
-                    flush=True,
-                )
+                ms = [m for m in methods if m == "crpi-kmeans" or v in baseline_variants]
+                rows.append(cartpole_variant(v, work, extra=extra, methods=ms))
             result["cartpole"] = rows
             result["cartpole_command"] = command
             result["cartpole_seconds"] = round(time.perf_counter() - t0, 1)
+            result["cartpole_summary"] = {
+                name: {m: _summary([r for r in rows if r["set"] == name], m) for m in methods}
+                for name in ("tuned", "held-out")
+            }
+        if args.from_logs:
+            t1 = time.perf_counter()
+            result["from_logs"] = [
+                from_logs_variant(v, args.from_logs, work) for v in (0, *HELD_OUT[:3])
+            ]
+            result["from_logs_command"] = command
+            result["from_logs_seconds"] = round(time.perf_counter() - t1, 1)
         if "p3at" in tasks:
             rows = []
             for v in pv:

@@ -52,6 +52,7 @@ PERSON_THETA = 0.05  # rad
 # ablations measured before 2026-12-16 18:10 ran with 2 (one period less at rest).
 WARMUP_CYCLES = 3
 CHECK_CYCLES = 10_000
+GOAL_CYCLES = 2000  # hil learn's default --goal-cycles: the length of an evaluation
 
 
 def cartpole_variant(n: int) -> Any:
@@ -161,13 +162,19 @@ class SimRig:
         )
 
 
+CHECK_STARTS = 3
+
+
 def check(policy: Any, params: Any, seed: int, cycles: int = CHECK_CYCLES) -> dict[str, Any]:
-    """The final test: ``policy`` from a new person-like start for ``cycles`` acted cycles;
-    success when the TRUE state stays inside the reward region throughout."""
-    rig = SimRig(params, seed=seed)
-    res = rig.run_episode(EpisodeRequest("evaluate", policy, cycles, label="check"))
-    ok = res.outcome["true_balanced"] >= cycles
-    return {"success": bool(ok), "balanced": int(res.outcome["true_balanced"])}
+    """The final test: ``policy`` from ``CHECK_STARTS`` new person-like starts for ``cycles``
+    acted cycles each; success when the TRUE state stays inside the reward region throughout,
+    from every start."""
+    runs = []
+    for i in range(CHECK_STARTS):
+        rig = SimRig(params, seed=seed * 10 + i)
+        res = rig.run_episode(EpisodeRequest("evaluate", policy, cycles, label="check"))
+        runs.append(int(res.outcome["true_balanced"]))
+    return {"success": all(r >= cycles for r in runs), "balanced": runs}
 
 
 def run_variant(
@@ -183,7 +190,7 @@ def run_variant(
 
     params = cartpole_variant(variant)
     rig = SimRig(params, seed=1_000 * variant + seed)
-    learner = make_learner(CARTPOLE, method=method, seed=seed, **options)
+    learner = make_learner(CARTPOLE, method=method, seed=seed, goal_cycles=GOAL_CYCLES, **options)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -211,7 +218,7 @@ def run_variant(
     out["compare"] = {}
     last = len(res.rows) - 1 if res.rows else 0
     for other in compare:
-        lo = make_learner(CARTPOLE, method=other, seed=seed, **options)
+        lo = make_learner(CARTPOLE, method=other, seed=seed, goal_cycles=GOAL_CYCLES, **options)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             pol, _ = lo.fit(last, res.episodes)
@@ -246,6 +253,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-rig-seconds", type=float, default=600.0)
     ap.add_argument("--out", default=None)
     ap.add_argument(
+        "--save",
+        metavar="NAME",
+        help="also write benchmarks/results/learn_sim-NAME.json (with the command and seconds)",
+    )
+    ap.add_argument(
         "--compare",
         default="",
         help="methods refitted on the same episodes, e.g. rpi-random,lspi-rbf",
@@ -266,6 +278,8 @@ def main(argv: list[str] | None = None) -> int:
     ok = [r for r in runs if r["check"]["success"]]
     goal = [r for r in runs if r["goal"]]
     summary = {
+        "command": "python -m benchmarks.learn_sim " + " ".join(argv or sys.argv[1:]),
+        "seconds": round(time.perf_counter() - t0, 1),
         "method": args.method,
         "options": options,
         "seed": args.seed,
@@ -286,6 +300,10 @@ def main(argv: list[str] | None = None) -> int:
         "runs": runs,
     }
     text = json.dumps(summary, indent=1)
+    if args.save:
+        from benchmarks._report import machine, write_json
+
+        write_json(f"learn_sim-{args.save}", {**summary, "machine": machine()})
     if args.out:
         with open(args.out, "w") as fh:
             fh.write(text + "\n")

@@ -6,6 +6,13 @@ itself is ``crpi`` (``crpi.train_options``: ``crpi train``'s settings and JSON l
 library never imports this module, and ``crpi train --from-logs`` / ``crpi extract`` are kept
 as the same commands, whose CLI imports it only when they run.
 
+By default the logs are learned from as ``hil learn`` learns from its episodes: with the
+task's own learner (``--learner task``), which for the cart-pole fits a model of the rig to the
+logs' raw encoder readings and trains CRPI on the logs' samples and on synthetic episodes
+through that model, choosing among candidates in the model. ``--learner plain`` trains
+``crpi.train`` on the logs' samples alone (the only choice for a task whose learner needs
+episodes of its own kind, such as the P3-AT's fixed gain sets first).
+
 A ``hil learn`` folder (one holding ``learn.json``) given alone to ``--from-logs`` is rebuilt
 with the settings it recorded (``hil.learn.rebuild``): the learner's fits are replayed from its
 episodes' logs, which gives the run's final policy exactly.
@@ -69,11 +76,74 @@ def _rebuild_learn_run(args: argparse.Namespace) -> int:
     return 0
 
 
+#: The crpi.train settings a task's learner takes over from the command line.
+_CRPI_KEYS = ("n_subset", "n_neighbors", "n_features", "laplacian", "extension", "delta",
+              "scale", "gamma", "ridge", "max_iter", "rbf", "sigma")  # fmt: skip
+
+
+def _learner_for(args: argparse.Namespace, task: Any) -> Any:
+    """The task's learner for logs, or None when it does not learn from any logs."""
+    from hil.learning import make_learner
+
+    train = dict(getattr(make_learner(task), "options", {}).get("train") or {})
+    train.update({k: getattr(args, k) for k in _CRPI_KEYS if getattr(args, k, None) is not None})
+    if args.no_constant:
+        train["constant"] = False
+    options: dict[str, Any] = {"train": train} if train else {}
+    learner = make_learner(task, args.method or "crpi-kmeans", seed=args.seed or 0, **options)
+    return learner if getattr(learner, "fits_logs", False) else None
+
+
+def _train_with_learner(args: argparse.Namespace) -> int | None:
+    """``--learner task``: the task's learner fitted once on every episode of the logs, as
+    ``hil learn`` fits it on its episodes. None when the task's learner does not learn from
+    arbitrary logs (then the plain method runs)."""
+    import warnings
+
+    from hil.learning import EpisodeResult, RecordedEpisode
+    from hil.logs import logged_episodes
+
+    task, episodes = logged_episodes(args.from_logs, args.task)
+    learner = _learner_for(args, task)
+    if learner is None:
+        return None
+    records = [
+        RecordedEpisode(
+            0, "explore", f"log {i}",
+            EpisodeResult(
+                e.samples, e.steps, len(e.readings), len(e.readings) * task.period,
+                readings=e.readings, commands=e.commands,
+            ),
+        )
+        for i, e in enumerate(episodes)
+    ]  # fmt: skip
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        policy, info = learner.fit(0, records)
+    for w in caught:
+        print(f"warning: {w.message}", file=sys.stderr)
+    policy.save(args.out)
+    out = {
+        "learner": "task",
+        "method": learner.method,
+        "task": task.name,
+        "episodes": len(records),
+        **{k: v for k, v in info.items() if k != "models"},
+        "model": (info.get("models") or [None])[0],
+    }
+    print(json.dumps(out, default=str))
+    return 0
+
+
 def train_from_logs(args: argparse.Namespace) -> int:
     """Train on the samples of ``args.from_logs`` (see the module doc)."""
     check_out(args.out)
     if len(args.from_logs) == 1 and (Path(args.from_logs[0]) / "learn.json").is_file():
         return _rebuild_learn_run(args)
+    if getattr(args, "learner", "task") == "task":
+        code = _train_with_learner(args)
+        if code is not None:
+            return code
     samples, report = samples_from_logs(args.from_logs, args.task, args.n_actions)
     args.task = report["task"]
     defaults = dict(get_task(args.task).train_settings)
@@ -96,14 +166,25 @@ def add_parsers(sub: Any) -> None:
         help="learn a policy from CAN logs (or rebuild a hil learn run)",
         description="Learn a policy from the CAN logs of hil run / collect / learn or "
         "can_logger (files or run folders, any can.LogReader format) and write it as a policy "
-        ".npz. The states are rebuilt with the controller's own filter; the task's "
-        "train_settings are the defaults. A hil learn folder given alone is rebuilt with the "
-        "settings it recorded (only --method may be given). Prints one JSON line: method, "
-        "samples, subset_size, features, lspi_iterations, converged, seconds, task, logs.",
+        ".npz. The states are rebuilt with the controller's own filter. By default the task's "
+        "own learner trains, as in hil learn (--learner); with --learner plain, crpi.train "
+        "on the samples alone with the task's train_settings as the defaults. A hil learn "
+        "folder given alone is rebuilt with the settings it recorded (only --method may be "
+        "given). Prints one JSON line: what was learned, from what, and how long it took.",
         epilog=METHOD_HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     tr.add_argument("--from-logs", nargs="+", type=Path, required=True, metavar="PATH")
+    tr.add_argument(
+        "--learner",
+        choices=("task", "plain"),
+        default="task",
+        help="task: the task's own learner, as hil learn trains (the cart-pole's: a model of "
+        "the rig fitted to the logs, synthetic episodes through it, candidates chosen in "
+        "it; the crpi options below override its CRPI settings); plain: crpi.train on the "
+        "logs' samples alone. A task whose learner needs episodes of its own (the P3-AT) "
+        "trains plain [task]",
+    )
     add_train_options(tr)
     tr.set_defaults(samples=None)
     ex = sub.add_parser(

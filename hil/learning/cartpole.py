@@ -159,6 +159,10 @@ class CartPoleLearner:
     ``options`` are the keys of :data:`DEFAULTS`.
     """
 
+    #: ``hil train --from-logs`` may fit it on any logs' episodes (it needs no episodes of a
+    #: kind of its own): it fits its model to their readings.
+    fits_logs = True
+
     def __init__(self, task: Any, *, seed: int = 0, **options: Any) -> None:
         unknown = set(options) - set(DEFAULTS)
         if unknown:

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
+from crpi import load_policy
 from firmware_sim.process import ServeProcess
 from hil.logs import LogError, extract, replay_frames
 from hil.policies import shipped_policy_path
@@ -313,7 +314,7 @@ def test_training_works_from_a_can_logger_recording(
     if why is not None:
         pytest.skip(why)
     result = tmp_path / "result.json"
-    driver = Path(__file__).with_name("_udp_driver.py")
+    driver = Path(__file__).resolve().parents[2] / "benchmarks" / "udp_collect.py"
     proc = subprocess.run(
         [
             "unshare", "-n", "sh", "-c",
@@ -332,11 +333,32 @@ def test_training_works_from_a_can_logger_recording(
     np.testing.assert_allclose(theirs["states"], ours["states"], atol=1e-9)
     np.testing.assert_array_equal(theirs["actions"], ours["actions"])
     train = cli(
-        "crpi.cli", "train", "--from-logs", str(tmp_path / "logger.asc"), "--out",
-        str(tmp_path / "p.npz"), "--n-subset", "100", "--n-features", "20", env=cli_env,
+        "hil.cli", "train", "--from-logs", str(tmp_path / "logger.asc"), "--out",
+        str(tmp_path / "p.npz"), "--learner", "plain", "--n-subset", "100", "--n-features",
+        "20", env=cli_env,
     )  # fmt: skip
     assert train.returncode == 0, train.stderr
     assert json.loads(train.stdout)["logs"]["samples"] == len(ours["states"])
+    # The task's learner (the default), as hil learn trains: the model of the rig fitted to
+    # the logger's encoder readings (the nominal emulator's constants), synthetic episodes
+    # through it, the candidates ranked in it.
+    learned = cli(
+        "hil.cli", "train", "--from-logs", str(tmp_path / "logger.asc"), "--out",
+        str(tmp_path / "q.npz"), env=cli_env,
+    )  # fmt: skip
+    assert learned.returncode == 0, learned.stderr
+    info = json.loads(learned.stdout)
+    assert info["learner"] == "task" and info["episodes"] == 100
+    assert info["real_samples"] == len(ours["states"]) and info["synthetic_samples"] > 1000
+    assert len(info["model_scores"]) == 4  # every candidate ranked in the models
+    from firmware_sim.plants.cartpole import CartPoleParams
+    from hil.learning.cartpole_model import CartPoleConstants
+
+    true, fit = CartPoleConstants.of_params(CartPoleParams()), info["model"]
+    assert abs(fit["total_mass"] / true.total_mass - 1) < 0.05, fit
+    length = fit["pole_inertia"] / fit["pole_moment"]
+    assert abs(length / (true.pole_inertia / true.pole_moment) - 1) < 0.05, fit
+    assert load_policy(tmp_path / "q.npz").n_actions == 3
 
 
 def test_unknown_ids_bad_crc_and_lost_syncs_are_counted(small_log: Path, tmp_path: Path) -> None:

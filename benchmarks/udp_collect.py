@@ -1,5 +1,12 @@
-"""Run inside a loopback-only network namespace by test_logs.py: the emulator, python-can's
-can_logger and hil collect on one udp_multicast bus. Writes a JSON result to argv[1]."""
+"""The emulator, python-can's can_logger and hil collect on one udp_multicast bus, inside a
+loopback-only network namespace (``tests/hil/test_logs.py`` and ``benchmarks.learn
+--from-logs`` run it so):
+
+    unshare -n sh -c "ip link set lo up && ip route add 224.0.0.0/4 dev lo && \
+        python benchmarks/udp_collect.py RESULT.json [EPISODES [VARIANT]]"
+
+can_logger records the whole bus to ``logger.asc`` next to RESULT.json, hil collect records
+its own run to ``run/``; RESULT.json says what happened."""
 
 from __future__ import annotations
 
@@ -22,10 +29,13 @@ signal.signal(signal.SIGINT, signal.default_int_handler)
 
 GROUP = "239.74.163.2"
 out = Path(sys.argv[1])
+episodes = sys.argv[2] if len(sys.argv) > 2 else "100"
+variant = sys.argv[3] if len(sys.argv) > 3 else "0"
 folder = out.parent
 bus = ["--interface", "udp_multicast", "--channel", GROUP]
 result: dict[str, object] = {}
-with ServeProcess(["--plant", "cartpole", *bus, "--mode", "lockstep", "--seed", "1"]) as node:
+serve = ["--plant", "cartpole", *bus, "--mode", "lockstep", "--seed", "1", "--variant", variant]
+with ServeProcess(serve) as node:
     logger = subprocess.Popen(
         [sys.executable, "-u", "-m", "can.logger", "-i", "udp_multicast", "-c", GROUP,
          "-f", str(folder / "logger.asc")],
@@ -42,9 +52,9 @@ with ServeProcess(["--plant", "cartpole", *bus, "--mode", "lockstep", "--seed", 
     result["logger_started"] = b"Started" in seen
     time.sleep(0.5)
     run = subprocess.run(
-        [sys.executable, "-m", "hil.cli", "collect", "--task", "cartpole", "--episodes", "100",
-         *bus, "--record", str(folder / "run"), "--seed", "1", "--quiet"],
-        capture_output=True, text=True, timeout=120,
+        [sys.executable, "-m", "hil.cli", "collect", "--task", "cartpole", "--episodes",
+         episodes, *bus, "--record", str(folder / "run"), "--seed", "1", "--quiet"],
+        capture_output=True, text=True, timeout=1200,
     )  # fmt: skip
     result["collect_rc"] = run.returncode
     result["collect_stderr"] = run.stderr[-2000:]
