@@ -438,6 +438,7 @@ class LearnFolder:
         for row in doc.get("episodes", []):
             folder = root / row["folder"]
             samples = episode_samples(task, folder)
+            readings, commands = episode_trace(task, folder)
             result = EpisodeResult(
                 samples=samples,
                 steps=int(row["steps"]),
@@ -445,6 +446,8 @@ class LearnFolder:
                 rig_seconds=float(row["rig_seconds"]),
                 start=row.get("start"),
                 outcome=dict(row.get("outcome") or {}),
+                readings=readings,
+                commands=commands,
             )
             history.append(
                 RecordedEpisode(int(row["iteration"]), row["kind"], row["label"], result)
@@ -689,6 +692,9 @@ def learn_command(args: argparse.Namespace) -> int:
         history = []
         lf = LearnFolder(root, settings)
     learner = make_learner_from(settings)  # bad settings fail here, before anything moves
+    if args.resume is None and hasattr(learner, "recorded_options"):
+        # every option, so that a rebuild or a resume uses these, not later defaults
+        settings["learner"].update(learner.recorded_options())
     root.mkdir(parents=True, exist_ok=True)
     moved = _set_aside_cut_episodes(root, len(history)) if args.resume is not None else []
     if moved:

@@ -85,13 +85,13 @@ def _learner_for(args: argparse.Namespace, task: Any) -> Any:
     """The task's learner for logs, or None when it does not learn from any logs."""
     from hil.learning import make_learner
 
-    train = dict(getattr(make_learner(task), "options", {}).get("train") or {})
+    if not getattr(make_learner(task), "fits_logs", False):
+        return None
+    train = dict(make_learner(task).options.get("train") or {})
     train.update({k: getattr(args, k) for k in _CRPI_KEYS if getattr(args, k, None) is not None})
     if args.no_constant:
         train["constant"] = False
-    options: dict[str, Any] = {"train": train} if train else {}
-    learner = make_learner(task, args.method or "crpi-kmeans", seed=args.seed or 0, **options)
-    return learner if getattr(learner, "fits_logs", False) else None
+    return make_learner(task, args.method or "crpi-kmeans", seed=args.seed or 0, train=train)
 
 
 def _train_with_learner(args: argparse.Namespace) -> int | None:

@@ -183,6 +183,19 @@ class CartPoleLearner:
         self.models: list[Any] = []
         self._filter: Any = None
 
+    def recorded_options(self) -> dict[str, Any]:
+        """The options as ``learn.json`` records them (JSON: tuples as lists), without those
+        the run's settings hold themselves (method, the evaluation's length)."""
+
+        def plain(v: Any) -> Any:
+            if isinstance(v, tuple | list):
+                return [plain(x) for x in v]
+            if isinstance(v, dict):
+                return {k: plain(x) for k, x in v.items()}
+            return v
+
+        return {k: plain(v) for k, v in self.options.items() if k not in ("method", "eval_steps")}
+
     # -- helpers ---------------------------------------------------------------------------
 
     def _rng(self, iteration: int, purpose: int, *more: int) -> np.random.Generator:

@@ -94,7 +94,8 @@ def test_collect_train_from_logs_run_balances_the_cartpole_10000_cycles(
     tmp_path: Path, cli_env: dict[str, str]
 ) -> None:
     """The whole loop of issue 5 for the cart-pole: explore on the (emulated) rig, train
-    offline from the CAN log, deploy."""
+    offline from the CAN log with the plain method (crpi.train on the logs' samples alone:
+    3,000 episodes are enough for it), deploy."""
     env = {**cli_env, "CI": "true"}
     logs = tmp_path / "explore"
     proc = collect("cartpole", 3000, logs, env)
@@ -103,8 +104,9 @@ def test_collect_train_from_logs_run_balances_the_cartpole_10000_cycles(
     assert got["collect"]["episodes"] == 3000 and got["state"] == "stopped"
     policy = tmp_path / "policy.npz"
     train = cli(
-        "crpi.cli", "train", "--from-logs", str(logs), "--out", str(policy), "--seed", "0", env=env
-    )
+        "hil.cli", "train", "--from-logs", str(logs), "--out", str(policy), "--seed", "0",
+        "--learner", "plain", env=env,
+    )  # fmt: skip
     assert train.returncode == 0, train.stderr
     info = json.loads(train.stdout)
     assert info["task"] == "cartpole" and info["logs"]["episodes"] == 3000
