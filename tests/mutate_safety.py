@@ -3,6 +3,7 @@
     python tests/mutate_safety.py            # the suites that hold the safety tests
     python tests/mutate_safety.py --all      # tests/hil, tests/firmware_sim, test_bad_input
     python tests/mutate_safety.py 3-crc-sync-rule-removed
+    python tests/mutate_safety.py --tests tests/hil/test_protocol.py 15-sync-check-skipped-for-0
 
 Each breakage is a text substitution in one source file, undone when its run ends (also on
 Ctrl-C and SIGTERM). Run it in a checkout nobody else is using: while a breakage runs, the
@@ -179,6 +180,10 @@ def _interrupt(signum: int, frame: Any) -> None:
 def main(argv: list[str]) -> int:
     signal.signal(signal.SIGTERM, _interrupt)
     tests = ALL_TESTS if "--all" in argv else SAFETY_TESTS
+    if "--tests" in argv:  # only these test files (comma-separated)
+        i = argv.index("--tests")
+        tests = argv[i + 1].split(",")
+        argv = argv[:i] + argv[i + 2 :]
     chosen = [a for a in argv if not a.startswith("--")] or list(BREAKAGES)
     unknown = [c for c in chosen if c not in BREAKAGES]
     if unknown:
