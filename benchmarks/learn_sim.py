@@ -226,6 +226,33 @@ def run_variant(
     return out
 
 
+def report() -> str:
+    """The ablation table of docs/RESULTS.md from benchmarks/results/learn_sim-*.json: one
+    row per saved run (``--save NAME``)."""
+    from benchmarks._report import RESULTS_DIR
+
+    rows = [
+        "| learner (one change from the default) | options | goal reached | 3 x 10,000-cycle "
+        "check passed | resets: median / max | rig time (s): median | seconds |",
+        "|---|---|---:|---:|---|---:|---:|",
+    ]
+    files = sorted(
+        RESULTS_DIR.glob("learn_sim-*.json"), key=lambda f: (f.stem != "learn_sim-default", f.stem)
+    )
+    for f in files:
+        d = json.loads(f.read_text())
+        runs = d["runs"]
+        resets = [r["resets"] for r in runs]
+        rig = [r["rig_seconds"] for r in runs]
+        opts = ", ".join(f"`{k}={json.dumps(v)}`" for k, v in d["options"].items()) or "-"
+        rows.append(
+            f"| {f.stem.removeprefix('learn_sim-')} | {opts} | {d['goal_reached']}/{len(runs)} | "
+            f"{d['check_success']}/{len(runs)} | {np.median(resets):.0f} / {max(resets)} | "
+            f"{np.median(rig):.0f} | {d['seconds']:.0f} |"
+        )
+    return "\n".join(rows)
+
+
 def _parse_options(items: list[str]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for item in items:
@@ -262,7 +289,11 @@ def main(argv: list[str] | None = None) -> int:
         default="",
         help="methods refitted on the same episodes, e.g. rpi-random,lspi-rbf",
     )
+    ap.add_argument("--report", action="store_true", help="print the ablation table and stop")
     args = ap.parse_args(argv)
+    if args.report:
+        print(report())
+        return 0
     variants = _variants(args.variants or ("1-3" if args.quick else "1-10"))
     options = _parse_options(args.option)
     budget = Budget(

@@ -3,7 +3,7 @@
     python tests/mutate_safety.py            # the suites that hold the safety tests
     python tests/mutate_safety.py --all      # tests/hil, tests/firmware_sim, test_bad_input
     python tests/mutate_safety.py 3-crc-sync-rule-removed
-    python tests/mutate_safety.py --tests tests/hil/test_protocol.py 15-sync-check-skipped-for-0
+    python tests/mutate_safety.py --tests tests/hil/test_crash.py 16-atomic-write-in-place
 
 Each breakage is a text substitution in one source file, undone when its run ends (also on
 Ctrl-C and SIGTERM). Run it in a checkout nobody else is using: while a breakage runs, the
