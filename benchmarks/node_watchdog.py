@@ -23,6 +23,7 @@ the zero actuator, in periods, over ``--runs`` runs of each scenario (min, media
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import threading
@@ -319,8 +320,21 @@ def main(argv: list[str] | None = None) -> int:
     chosen = args.scenario or list(SCENARIOS)
     rows: dict[str, Any] = {}
     progress: Callable[[str], None] = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    retried = 0
+
+    def one(name: str, seed: int) -> Outcome:
+        """A run; again (at most 3 times) when the host itself missed its periods before the
+        misbehaviour began (the node then faulted for a good reason)."""
+        nonlocal retried
+        for attempt in range(3):
+            try:
+                return run_scenario(name, args.plant, args.mode, seed=seed + 1000 * attempt)
+            except RuntimeError:
+                retried += 1
+        raise RuntimeError(f"{name}: the host missed its periods in 3 tries (a loaded machine)")
+
     for name in chosen:
-        outs = [run_scenario(name, args.plant, args.mode, seed=i) for i in range(args.runs)]
+        outs = [one(name, i) for i in range(args.runs)]
         periods = [o.zero_after_periods for o in outs if o.zero_after_periods is not None]
         syncs = [float(o.zero_after_syncs) for o in outs if o.zero_after_syncs is not None]
         first = [o.zero_after_first_s * 1e3 for o in outs if o.zero_after_first_s is not None]
@@ -344,6 +358,8 @@ def main(argv: list[str] | None = None) -> int:
         "mode": args.mode,
         "plant": args.plant,
         "runs": args.runs,
+        "retried": retried,
+        "load_average": list(os.getloadavg()),
         "scenarios": rows,
     }
     if not args.no_write:

@@ -107,6 +107,7 @@ def _train_with_learner(args: argparse.Namespace) -> int | None:
     learner = _learner_for(args, task)
     if learner is None:
         return None
+    _, report = samples_from_logs(args.from_logs, task.name, None)  # its warnings, its counts
     records = [
         RecordedEpisode(
             0, "explore", f"log {i}",
@@ -130,6 +131,7 @@ def _train_with_learner(args: argparse.Namespace) -> int | None:
         "episodes": len(records),
         **{k: v for k, v in info.items() if k != "models"},
         "model": (info.get("models") or [None])[0],
+        "logs": {k: v for k, v in report.items() if k != "files"},
     }
     print(json.dumps(out, default=str))
     return 0

@@ -170,12 +170,16 @@ def test_kill_9_of_hil_run_leaves_a_log_to_within_one_cycle(
 def crpi_train(
     paths: list[Path], out: Path, env: dict[str, str]
 ) -> subprocess.CompletedProcess[str]:
+    """``hil train --from-logs`` with the plain method: what is checked here is how the log
+    is read (the learner reads it the same way, and reports the same ``logs``)."""
     return subprocess.run(
         [
             sys.executable,
             "-m",
-            "crpi.cli",
+            "hil.cli",
             "train",
+            "--learner",
+            "plain",
             "--from-logs",
             *map(str, paths),
             "--out",

@@ -255,12 +255,14 @@ def test_frames_longer_than_8_bytes_are_malformed_never_used_never_a_traceback(r
 
 
 def test_more_than_10_stale_answers_in_100_cycles_fault_without_3_missing_in_a_row(rig):  # noqa: F811
-    """Every third answer comes late (0.15 s, past the 0.1 s the lockstep loop waits): its
+    """Every third answer comes late (0.45 s, past the 0.3 s the lockstep loop waits): its
     cycle runs on the prediction and the answer arrives in a later cycle, with the old
     ``sync_counter``. Never two cycles missing in a row, so only the error-rate rule can stop
     the run, at the 11th stale answer."""
-    late = FaultSettings(latency=0.15, delay_every=3, ids=frozenset({MEAS}), skip=30)
-    r = rig(a_to_b=late, cycles=300)
+    # The loop waits 0.3 s for an answer in lockstep; a late one comes 0.45 s after its Sync,
+    # inside the wait of a later cycle. Wide margins: a loaded host delays answers too.
+    late = FaultSettings(latency=0.45, delay_every=3, ids=frozenset({MEAS}), skip=30)
+    r = rig(a_to_b=late, cycles=300, lockstep_timeout=0.3)
     s = r.run()
     assert s["state"] == "fault" and s["exit_code"] == ExitCode.FAULT
     assert s["fault_reason"].startswith("11 crc/sync errors in the last"), s["fault_reason"]
