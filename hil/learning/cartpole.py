@@ -27,7 +27,8 @@ Every decision is a function of (seed, iteration, episodes): the generators are 
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -465,64 +466,36 @@ class CartPoleLearner:
         )  # fmt: skip
         return out
 
-    def rank(self, policies: Sequence[Any], rng: np.random.Generator) -> list[dict[str, Any]]:
-        """Each policy's score in every model: rolled out from ``select_starts`` person-like
-        starts (the same for every policy and model) for ``select_steps`` steps, all in one
-        batch. Per model, the mean over the starts of (steps inside / select_steps -
-        margin_weight * max |x| / x_lim); ``score`` is the worst model's."""
-        o, task = self.options, self.task
-        models, n_m = self.models, len(self.models)
-        n_s, steps, n_p = int(o["select_starts"]), int(o["select_steps"]), len(policies)
-        starts = self._draw(o["person_box"], rng, n_s)
-        per = n_m * n_s  # rows per policy: model-major, then start
-        which = np.tile(np.repeat(np.arange(n_m), n_s), n_p)
-        owner = np.repeat(np.arange(n_p), per)
-        plant = self._plant(models, which, float(o["select_noise"]))
-        s0 = np.tile(starts, (n_m * n_p, 1))
-        prng = np.random.default_rng(rng.integers(2**63))
-        filt = self._batch_filter()
-        q = plant.reset(s0)
-        x = filt.reset(filt.measure(q))
-        zeros = np.zeros(len(s0))
-        t = 0
-        for _ in range(WARMUP_CYCLES):
-            t += 1
-            x = filt.step(x, filt.measure(plant.advance(zeros, None, prng)), zeros, t)
-        alive = ~self._absorbing(x)
-        balanced = np.zeros(len(s0), dtype=np.int64)
-        reach = np.abs(x[:, 0])
-        rows = np.arange(len(s0))
-        for _ in range(steps):
-            idx = rows[alive]
-            if idx.size == 0:
-                break
-            a = np.empty(idx.size, dtype=np.int64)
-            own = owner[idx]
-            for p in np.unique(own):
-                mine = own == p
-                a[mine] = policies[p](x[idx[mine]])
-            t += 1
-            u = self.action_input[a]
-            nxt = filt.step(x[idx], filt.measure(plant.advance(u, idx, prng)), u, t)
-            x[idx] = nxt
-            done = self._absorbing(nxt)
-            balanced[idx[~done]] += 1
-            alive[idx[done]] = False
-            np.maximum.at(reach, idx, np.abs(nxt[:, 0]))
-        share = balanced / steps - float(o["margin_weight"]) * reach / task.position_limit
-        out = []
-        for p in range(n_p):
-            mine = slice(p * per, (p + 1) * per)
-            per_model = share[mine].reshape(n_m, n_s).mean(axis=1)
-            out.append(
-                {
-                    "score": round(float(per_model.min()), 5),
-                    "per_model": np.round(per_model, 4).tolist(),
-                    "survived": int((balanced[mine] >= steps).sum()),
-                    "rollouts": per,
-                }
-            )
-        return out
+    def ranker(self) -> Ranker:
+        """What scores a policy in the models (a small object a worker process can take)."""
+        o, t = self.options, self.task
+        return Ranker(
+            models=list(self.models),
+            filt=self._batch_filter(),
+            action_input=self.action_input,
+            limits=(float(t.position_limit), float(t.angle_limit)),
+            steps=int(o["select_steps"]),
+            noise_scale=float(o["select_noise"]),
+            margin_weight=float(o["margin_weight"]),
+            period=float(t.period),
+        )
+
+    def rank(self, policies: Sequence[Any], iteration: int) -> list[dict[str, Any]]:
+        """Each policy's score (:meth:`Ranker.score`) from the same ``select_starts``
+        person-like starts, policy ``i`` with its own generator (seeded from the iteration and
+        ``i``): a policy's score does not depend on the others ranked with it."""
+        starts = self._select_starts(iteration)
+        ranker = self.ranker()
+        return [
+            ranker.score(p, starts, self._select_seed(iteration, i)) for i, p in enumerate(policies)
+        ]
+
+    def _select_starts(self, iteration: int) -> NDArray[np.float64]:
+        o = self.options
+        return self._draw(o["person_box"], self._rng(iteration, _SELECT), int(o["select_starts"]))
+
+    def _select_seed(self, iteration: int, i: int) -> list[int]:
+        return [self.seed, iteration, _SELECT, i + 1]
 
     def _train_select(
         self, iteration: int, data: dict[str, Any], champion: int | None
@@ -556,27 +529,37 @@ class CartPoleLearner:
                     sub = make_subsampler(sub_name, n_clusters=k, seed=tseed)
                     self._subsamplers[c] = sub
             jobs.append((tseed, sub))
-        n_jobs = max(1, min(int(o["n_jobs"]), n_cand))
+        rollable = self._rollable()
+        ranker = self.ranker() if rollable else None
+        starts = self._select_starts(iteration) if rollable else None
+        champ_policy = self._policies[champion] if champion is not None and rollable else None
+        work: list[tuple[Callable[..., Any], tuple[Any, ...]]] = [
+            (_train_one, (samples, self.method, tseed, sub, task.name, kw, ranker, starts,
+                          self._select_seed(iteration, c)))
+            for c, (tseed, sub) in enumerate(jobs)
+        ]  # fmt: skip
+        if champ_policy is not None:
+            work.append(
+                (_score_one, (ranker, champ_policy, starts, self._select_seed(iteration, n_cand)))
+            )
+        n_jobs = max(1, min(int(o["n_jobs"]), len(work)))
         if n_jobs > 1 and not o["warm_start"]:
             from joblib import Parallel, delayed
 
-            fits = Parallel(n_jobs=n_jobs)(
-                delayed(_train_one)(samples, self.method, tseed, None, task.name, kw)
-                for tseed, _ in jobs
-            )
+            done = Parallel(n_jobs=n_jobs)(delayed(f)(*a) for f, a in work)
         else:
-            fits = [
-                _train_one(samples, self.method, tseed, sub, task.name, kw) for tseed, sub in jobs
-            ]
+            done = [f(*a) for f, a in work]
         cands = [
-            (policy, tinfo, tseed) for (policy, tinfo), (tseed, _) in zip(fits, jobs, strict=True)
+            (policy, tinfo, tseed)
+            for (policy, tinfo, _), (tseed, _) in zip(done[:n_cand], jobs, strict=True)
         ]
-        if not self._rollable():
+        if not rollable:
             policy, tinfo, tseed = cands[0]
             return 0, policy, tinfo, tseed, None
-        pool = [c[0] for c in cands] + ([self._policies[champion]] if champion is not None else [])
-        scores = self.rank(pool, self._rng(iteration, _SELECT))
-        values = [s["score"] for s in scores]
+        scores = [d[2] for d in done[:n_cand]] + (
+            [done[n_cand]] if champ_policy is not None else []
+        )
+        values = [sc["score"] for sc in scores]
         best = int(np.argmax(values[:n_cand]))
         if champion is not None and values[-1] >= values[best]:
             return "champion", self._policies[champion], {}, -1, scores
@@ -603,15 +586,72 @@ class CartPoleLearner:
         return float(min(result.outcome.get("longest_balanced_run", result.steps), result.steps))
 
 
+@dataclass
+class Ranker:
+    """Scores a policy by rollouts in every model: from each start, in each model, for
+    ``steps`` steps as the rig runs them (the readings through the loop's filter, 3 periods
+    at rest first). A rollout's share is the steps it stays inside / ``steps``, less
+    ``margin_weight * max |x| / x_lim``; per model the mean over the starts; ``score`` is the
+    worst model's."""
+
+    models: list[Any]
+    filt: BatchFilter
+    action_input: NDArray[np.float64]
+    limits: tuple[float, float]  # |x|, |theta|
+    steps: int
+    noise_scale: float
+    margin_weight: float
+    period: float
+
+    def _absorbing(self, s: NDArray[np.float64]) -> NDArray[np.bool_]:
+        return (np.abs(s[:, 0]) > self.limits[0]) | (np.abs(s[:, 2]) > self.limits[1])
+
+    def score(
+        self, policy: Any, starts: NDArray[np.float64], seed: Sequence[int]
+    ) -> dict[str, Any]:
+        n_m, n_s = len(self.models), len(starts)
+        which = np.repeat(np.arange(n_m), n_s)
+        m0 = self.models[0]
+        if isinstance(m0, CartPoleConstants):
+            rows = np.array([m.as_array() for m in self.models])[which]
+            plant: Any = GreyBoxPlant(
+                rows, period=self.period, noise_scale=self.noise_scale, substeps=2
+            )
+        else:
+            plant = ArxPlant(m0, period=self.period, noise_scale=self.noise_scale)
+        balanced, reach = filtered_episodes(
+            plant, self.filt, np.tile(starts, (n_m, 1)), action_input=self.action_input,
+            reward=lambda s: np.zeros(len(s)), absorbing=self._absorbing,
+            rng=np.random.default_rng(list(seed)), max_steps=self.steps, warmup=WARMUP_CYCLES,
+            act_batch=policy, epsilon=0.0, balanced_only=True,
+        )  # fmt: skip
+        share = balanced / self.steps - self.margin_weight * reach / self.limits[0]
+        per_model = share.reshape(n_m, n_s).mean(axis=1)
+        return {
+            "score": round(float(per_model.min()), 5),
+            "per_model": np.round(per_model, 4).tolist(),
+            "survived": int((balanced >= self.steps).sum()),
+            "rollouts": int(balanced.size),
+        }
+
+
 def _train_one(
-    samples: Any, method: str, seed: int, sub: Any, task_name: str, kw: dict[str, Any]
-) -> tuple[Any, dict[str, Any]]:
-    """One CRPI candidate (a function of its arguments only, so that it runs in a worker)."""
+    samples: Any, method: str, seed: int, sub: Any, task_name: str, kw: dict[str, Any],
+    ranker: Ranker | None, starts: Any, select_seed: Sequence[int],
+) -> tuple[Any, dict[str, Any], dict[str, Any] | None]:  # fmt: skip
+    """One CRPI candidate and its score in the models (a function of its arguments only, so
+    that it runs in a worker)."""
     from crpi import train
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return train(samples, method, seed=seed, subsampler=sub, task=task_name, **kw)
+        policy, info = train(samples, method, seed=seed, subsampler=sub, task=task_name, **kw)
+    score = None if ranker is None else ranker.score(policy, starts, select_seed)
+    return policy, info, score
+
+
+def _score_one(ranker: Ranker, policy: Any, starts: Any, seed: Sequence[int]) -> dict[str, Any]:
+    return ranker.score(policy, starts, seed)
 
 
 def for_task(
