@@ -30,6 +30,15 @@ def machine() -> dict[str, Any]:
     }
 
 
+def parse_ranges(text: str) -> list[int]:
+    """``"1-10"``, ``"1,4,7"`` or ``"1-3,11"`` -> the integers they name, in order."""
+    out: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        out.extend(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
 def write_json(name: str, payload: dict[str, Any]) -> Path:
     """Write ``benchmarks/results/<name>.json`` atomically and return its path."""
     RESULTS_DIR.mkdir(parents=True, exist_ok=True)

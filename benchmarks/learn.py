@@ -496,14 +496,9 @@ def cartpole_tables(rows: list[dict[str, Any]], from_logs: list[dict[str, Any]])
     return out
 
 
-def _variants(text: str) -> list[int]:
-    if "-" in text:
-        a, b = text.split("-", 1)
-        return list(range(int(a), int(b) + 1))
-    return [int(v) for v in text.split(",")]
-
-
 def main(argv: list[str] | None = None) -> int:
+    from benchmarks._report import parse_ranges
+
     ap = argparse.ArgumentParser(
         prog="python -m benchmarks.learn", description=__doc__.split("\n\n")[0]
     )
@@ -546,10 +541,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     tasks = args.tasks.split(",")
-    cv = _variants(args.variants or ("1,11" if args.quick else "1-20"))
+    cv = parse_ranges(args.variants or ("1,11" if args.quick else "1-20"))
     methods = args.methods.split(",")
-    baseline_variants = set(_variants(args.baseline_variants))
-    pv = _variants(args.p3at_variants or ("1-2" if args.quick else "1-5"))
+    baseline_variants = set(parse_ranges(args.baseline_variants))
+    pv = parse_ranges(args.p3at_variants or ("1-2" if args.quick else "1-5"))
     poses = 5 if args.quick else P3AT_POSES
     extra = ["--strategy", args.strategy] if args.strategy else []
     out_path = args.out or RESULTS / ("learn-quick.json" if args.quick else "learn.json")

@@ -90,16 +90,8 @@ def run(variant: int, options: dict[str, Any], seed: int) -> dict[str, Any]:
     }
 
 
-def _ints(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        lo, _, hi = part.partition("-")
-        out.extend(range(int(lo), int(hi or lo) + 1))
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
-    from benchmarks._report import machine, write_json
+    from benchmarks._report import machine, parse_ranges, write_json
 
     ap = argparse.ArgumentParser(
         prog="python -m benchmarks.learn_policy",
@@ -116,7 +108,11 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     out: dict[str, Any] = {}
     for name in args.config or list(CONFIGS):
-        runs = [run(v, CONFIGS[name], s) for v in _ints(args.variants) for s in _ints(args.seeds)]
+        runs = [
+            run(v, CONFIGS[name], s)
+            for v in parse_ranges(args.variants)
+            for s in parse_ranges(args.seeds)
+        ]
         survived = [r["survived"] for r in runs]
         out[name] = {
             "options": CONFIGS[name],

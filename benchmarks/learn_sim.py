@@ -261,15 +261,9 @@ def _parse_options(items: list[str]) -> dict[str, Any]:
     return out
 
 
-def _variants(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        lo, _, hi = part.partition("-")
-        out.extend(range(int(lo), int(hi or lo) + 1))
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
+    from benchmarks._report import parse_ranges
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="variants 1-3, budget 20 resets")
     ap.add_argument("--variants", default=None, help="e.g. 1-10 or 1,4,7 (default 1-10)")
@@ -294,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.report:
         print(report())
         return 0
-    variants = _variants(args.variants or ("1-3" if args.quick else "1-10"))
+    variants = parse_ranges(args.variants or ("1-3" if args.quick else "1-10"))
     options = _parse_options(args.option)
     budget = Budget(
         min(args.max_resets, 20) if args.quick else args.max_resets, args.max_rig_seconds

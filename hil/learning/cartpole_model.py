@@ -93,7 +93,19 @@ class CartPoleConstants:
 
 
 # ---------------------------------------------------------------------------------- fitting
-def _rows(traces: Sequence[Trace], period: float) -> tuple[NDArray[np.float64], ...]:
+@dataclass(frozen=True)
+class _Differences:
+    """Central differences at every interior reading of the traces."""
+
+    th: NDArray[np.float64]  # pole angle
+    vx: NDArray[np.float64]  # cart velocity
+    om: NDArray[np.float64]  # pole rate
+    ax: NDArray[np.float64]  # cart acceleration
+    at: NDArray[np.float64]  # pole acceleration
+    f: NDArray[np.float64]  # the force, averaged over the two periods
+
+
+def _rows(traces: Sequence[Trace], period: float) -> _Differences:
     """Central differences at every interior reading: (theta, v_x, omega, a_x, a_theta, F)."""
     cols: list[list[NDArray[np.float64]]] = [[] for _ in range(6)]
     for tr in traces:
@@ -108,19 +120,11 @@ def _rows(traces: Sequence[Trace], period: float) -> tuple[NDArray[np.float64], 
         for c, col in zip(cols, (q[1:-1, 1], v[:, 0], v[:, 1], a[:, 0], a[:, 1], f), strict=True):
             c.append(col[ok])
     if not cols[0]:
-        return tuple(np.empty(0) for _ in range(6))
-    return tuple(np.concatenate(c) for c in cols)
+        return _Differences(*(np.empty(0) for _ in range(6)))
+    return _Differences(*(np.concatenate(c) for c in cols))
 
 
-def _equation_fit(
-    th: NDArray[np.float64],
-    vx: NDArray[np.float64],
-    om: NDArray[np.float64],
-    ax: NDArray[np.float64],
-    at: NDArray[np.float64],
-    f: NDArray[np.float64],
-    g: float,
-) -> tuple[NDArray[np.float64], float]:
+def _equation_fit(d: _Differences, g: float) -> tuple[NDArray[np.float64], float]:
     """Least squares of both equations in (Mt, ml, I, bc, bp), in two stages so that the
     noisiest quantity, the pole's second difference, is only ever the regressand:
 
@@ -131,6 +135,7 @@ def _equation_fit(
        bc v_x``, with ``a_theta`` predicted by stage 1.
 
     Returns the constants and the cart equation's residual std (N)."""
+    th, vx, om, ax, at, f = d.th, d.vx, d.om, d.ax, d.at, d.f
     s, c = np.sin(th), np.cos(th)
     X2 = np.column_stack([g * s - c * ax, om])
     (k1, k2), *_ = np.linalg.lstsq(X2, at, rcond=None)
@@ -160,36 +165,26 @@ def fit_constants(
     with the forces that were commanded; this removes most of the bias the noisy second
     differences give the equation fit. The force error's std is the first equation's residual
     after the fit (the force errors of the two periods averaged, times sqrt 2)."""
-    th, vx, om, ax, at, f = _rows(traces, period)
-    if th.size < 12:
+    d = _rows(traces, period)
+    if d.th.size < 12:
         return None
-    p, r1 = _equation_fit(th, vx, om, ax, at, f, g)
+    p, r1 = _equation_fit(d, g)
     if not _physical(p):
         return None
     if refine:
         q = _refine(traces, period, p, g, horizon)
         if q is not None and _physical(q):
             p = q
-            _, r1 = _residual_std(th, vx, om, ax, at, f, p, g)
+            r1 = _cart_residual_std(d, p)
     mt, ml, inertia, bc, bp = (float(v) for v in p)
     return CartPoleConstants(mt, ml, inertia, bc, bp, force_noise_std=math.sqrt(2.0) * r1)
 
 
-def _residual_std(
-    th: NDArray[np.float64],
-    vx: NDArray[np.float64],
-    om: NDArray[np.float64],
-    ax: NDArray[np.float64],
-    at: NDArray[np.float64],
-    f: NDArray[np.float64],
-    p: NDArray[np.float64],
-    g: float,
-) -> tuple[float, float]:
-    s, c = np.sin(th), np.cos(th)
-    mt, ml, inertia, bc, bp = p
-    r1 = mt * ax + ml * (c * at - s * om**2) + bc * vx - f
-    r2 = ml * (c * ax - g * s) + inertia * at + bp * om
-    return float(np.std(r1)), float(np.std(r2))
+def _cart_residual_std(d: _Differences, p: NDArray[np.float64]) -> float:
+    """The std of the cart equation's residual (N) at the constants ``p``."""
+    mt, ml, _, bc, _ = p
+    r1 = mt * d.ax + ml * (np.cos(d.th) * d.at - np.sin(d.th) * d.om**2) + bc * d.vx - d.f
+    return float(np.std(r1))
 
 
 def _physical(p: NDArray[np.float64]) -> bool:
