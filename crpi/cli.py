@@ -12,7 +12,15 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from crpi.command import EXIT_BAD_INPUT, EXIT_OK, add_debug, error_line, run_command
+from crpi.command import (
+    EXIT_BAD_INPUT,
+    EXIT_OK,
+    Parser,
+    add_debug,
+    add_version,
+    error_line,
+    run_command,
+)
 from crpi.train_options import (
     EXTRACT_DESCRIPTION,
     METHOD_HELP,
@@ -29,14 +37,12 @@ __all__ = ["EXIT_BAD_INPUT", "EXIT_OK", "add_train_options", "error_line", "main
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from crpi import __version__
-
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="crpi",
         description="Clustering-based representation policy iteration: learn a discrete-action "
         "policy from logged transitions.",
     )
-    parser.add_argument("--version", action="version", version=f"crpi {__version__}")
+    add_version(parser, "crpi")
     add_debug(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True

@@ -1,9 +1,11 @@
 """What the three commands (``crpi``, ``hil``, ``firmware-sim``) share about running: the one
 ``error: ...`` line, the exit codes, ``--debug``, and Ctrl-C.
 
-It lives in the lowest package, which the other two import, and imports nothing of ours:
+It lives in the lowest package, which the other two import, and imports nothing of ours (but
+``crpi.__version__`` when the distribution's metadata cannot be read):
 
-    parser = argparse.ArgumentParser(prog="tool")
+    parser = Parser(prog="tool")
+    add_version(parser, "tool")
     add_debug(parser)
     ...
     return run_command(parser, argv, dispatch, known=(MyError,))
@@ -11,19 +13,28 @@ It lives in the lowest package, which the other two import, and imports nothing 
 Bad input, a missing file or a bus that cannot be opened are *expected* errors: their message
 alone is printed. Anything else is a bug or a surprise: its type is printed too, with the hint
 to give ``--debug``, which raises it with its traceback instead.
+
+:class:`Parser` is the ``argparse.ArgumentParser`` of all three: it takes no abbreviation of a
+flag (``--pol`` is not ``--policy``), and an argument it does not know is named by the parser
+of the (sub)command it was given to, with that command's usage and the flag it was likely
+meant to be, before any "the following arguments are required" is said.
 """
 
 from __future__ import annotations
 
 import argparse
+import difflib
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any
 
 __all__ = [
     "EXIT_BAD_INPUT",
     "EXIT_INTERRUPTED",
     "EXIT_OK",
+    "Parser",
     "add_debug",
+    "add_version",
     "error_line",
     "run_command",
 ]
@@ -31,6 +42,76 @@ __all__ = [
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2  # bad arguments or input: nothing was done
 EXIT_INTERRUPTED = 130  # SIGINT (Ctrl-C)
+
+
+class Parser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` with ``allow_abbrev=False``, strict about every argument.
+
+    argparse checks the required arguments before it reports the ones it did not know, and a
+    subcommand hands what it did not know up to the top-level parser, which reports it with
+    its own usage: ``hil run --polcy x.npz`` said "the following arguments are required:
+    --policy". Here each parser first parses with nothing required; any argument left over is
+    an error of *that* parser (its usage, the argument, the flag it resembles). Only then is
+    the real parse made. Subparsers made with ``add_subparsers().add_parser`` are of this
+    class too (argparse makes them of the parent's class).
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+
+    def parse_known_args(  # type: ignore[override]
+        self, args: Sequence[str] | None = None, namespace: argparse.Namespace | None = None
+    ) -> tuple[argparse.Namespace, list[str]]:
+        arg_list = list(sys.argv[1:] if args is None else args)
+        _, extras = self._lenient_parse(arg_list)
+        if extras:
+            self.error(self.unknown_message(extras))
+        return super().parse_known_args(arg_list, namespace)
+
+    def _lenient_parse(self, args: list[str]) -> tuple[argparse.Namespace, list[str]]:
+        """A parse with no argument required: what is left over is unknown here."""
+        saved = [(a, a.required) for a in self._actions]
+        groups = [(g, g.required) for g in self._mutually_exclusive_groups]
+        try:
+            for action, _ in saved:
+                action.required = False
+            for group, _ in groups:
+                group.required = False
+            return super().parse_known_args(list(args), None)
+        finally:
+            for action, required in saved:
+                action.required = required
+            for group, required in groups:
+                group.required = required
+
+    def unknown_message(self, extras: Sequence[str]) -> str:
+        """``unrecognized arguments: ...``, with the flag each unknown one resembles."""
+        options = sorted({s for a in self._actions for s in a.option_strings if s.startswith("--")})
+        hints = []
+        for token in extras:
+            if not token.startswith("-"):
+                continue
+            flag = token.split("=", 1)[0]
+            near = [o for o in options if o.startswith(flag)] if len(flag) > 2 else []
+            near = near or difflib.get_close_matches(flag, options, n=2, cutoff=0.6)
+            if near:
+                hints.append(f"{flag}: did you mean {' or '.join(near)}?")
+        text = f"unrecognized arguments: {' '.join(extras)}"
+        if hints:
+            text += " (" + "; ".join(hints) + ")"
+        return text
+
+
+def add_version(parser: argparse.ArgumentParser, prog: str) -> None:
+    """``--version``: the program and the installed distribution's version."""
+    from importlib import metadata
+
+    try:
+        version = metadata.version("crpi-hil")
+    except metadata.PackageNotFoundError:  # run from a source tree that was never installed
+        from crpi import __version__ as version
+    parser.add_argument("--version", action="version", version=f"{prog} {version}")
 
 
 def add_debug(parser: argparse.ArgumentParser) -> None:

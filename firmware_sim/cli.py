@@ -24,7 +24,7 @@ from dataclasses import asdict
 from types import FrameType
 from typing import Any
 
-from crpi.command import add_debug, run_command
+from crpi.command import Parser, add_debug, add_version, run_command
 from firmware_sim.plants import PLANTS as _PLANT_SPECS
 from hil.protocol.transport import add_bus_options
 from hil.tasks import get_task
@@ -37,11 +37,12 @@ PLANTS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="firmware-sim",
         description="Emulator of the device firmware and its plants, speaking the crpi-hil "
         "CAN contract.",
     )
+    add_version(parser, "firmware-sim")
     add_debug(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
@@ -145,8 +146,6 @@ def _load(args: argparse.Namespace) -> int:
     """``firmware-sim load``: a separate python-can client sending unrelated frames."""
     import threading
 
-    import can
-
     from firmware_sim.busload import BusLoad
     from hil.protocol.transport import check_transport
 
@@ -160,10 +159,7 @@ def _load(args: argparse.Namespace) -> int:
     if args.max_seconds is not None and not 0 < args.max_seconds <= 1e9:
         raise ValueError(f"--max-seconds must be in (0, 1e9], got {args.max_seconds}")
     check_transport(args.interface, allow_network=args.allow_network)
-    try:
-        bus = can.Bus(interface=args.interface, channel=args.channel)
-    except (can.CanError, ValueError, ImportError, OSError) as exc:
-        raise ValueError(f"cannot open interface {args.interface!r}: {exc}") from None
+    bus = _open(args.interface, args.channel)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -187,6 +183,19 @@ def _load(args: argparse.Namespace) -> int:
         bus.shutdown()
     print(json.dumps({"stopped": True, "bus_load": stats}), file=sys.stderr, flush=True)
     return 0
+
+
+def _open(interface: str, channel: str | None) -> Any:
+    """``can.Bus(interface, channel)``; ValueError saying what went wrong and what to check."""
+    import can
+
+    from hil.protocol.transport import bus_error_detail
+
+    try:
+        return can.Bus(interface=interface, channel=channel)
+    except (can.CanError, ValueError, ImportError, OSError, NotImplementedError, TypeError) as exc:
+        detail = bus_error_detail(interface, channel, exc)
+        raise ValueError(f"cannot open interface {interface!r}: {detail}") from None
 
 
 def _overrides(assignments: Sequence[str]) -> dict[str, str]:
@@ -286,10 +295,7 @@ def _serve(args: argparse.Namespace) -> int:
         bus = pty_bus
         ready.update(interface="slcan", channel=pty_bus.slave_path)
     else:
-        try:
-            bus = can.Bus(interface=args.interface, channel=args.channel)
-        except (can.CanError, ValueError, ImportError, OSError) as exc:
-            raise ValueError(f"cannot open interface {args.interface!r}: {exc}") from None
+        bus = _open(args.interface, args.channel)
         ready.update(interface=args.interface, channel=args.channel)
     try:
         node = NodeFirmware(

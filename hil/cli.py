@@ -10,7 +10,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from crpi.command import add_debug, run_command
+from crpi.command import Parser, add_debug, add_version, run_command
 from crpi.command import error_line as _error_line
 
 #: The largest magnitude of a number on the command line (seconds, periods): far beyond any
@@ -20,10 +20,11 @@ MAX_PERIOD = 10.0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="hil",
         description="Hardware-in-the-loop controller with policies learned by CRPI.",
     )
+    add_version(parser, "hil")
     add_debug(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True

@@ -26,7 +26,7 @@ import numpy as np
 
 from hil.loop import Controller, LoopConfig
 from hil.protocol.transport import add_bus_options
-from hil.tasks import TASKS, Task, get_task
+from hil.tasks import Task, get_task
 
 LOCKSTEP_TIMEOUT = 5.0  # s: how long collect waits for an answer in lockstep
 
@@ -108,7 +108,7 @@ class Episodes:
 
 def collect(args: argparse.Namespace) -> int:
     from hil.recording import default_run_folder
-    from hil.run import RunError, execute
+    from hil.run import RunError, ended_line, execute, mode_text
 
     task = get_task(args.task)
     if args.episodes < 1:
@@ -122,8 +122,18 @@ def collect(args: argparse.Namespace) -> int:
     # In lockstep the emulator answers when it is scheduled: a host busy with other work can
     # stall it past the loop's default 1 s, which would cut an episode in two in the log.
     # Waiting longer costs nothing there (hil learn waits as long).
+    # A random policy balances nothing: the task's outcome is left out of the summary.
     config = LoopConfig(
-        period=task.period, mode=args.mode, status_interval=0, lockstep_timeout=LOCKSTEP_TIMEOUT
+        period=task.period,
+        mode=args.mode,
+        status_interval=0,
+        lockstep_timeout=LOCKSTEP_TIMEOUT,
+        outcome=False,
+    )
+    print(
+        f"hil collect: task {task.name}, {args.episodes} episodes, mode "
+        f"{mode_text(args.mode, task.period)}",
+        file=sys.stderr,
     )
     try:
         summary = execute(
@@ -146,11 +156,16 @@ def collect(args: argparse.Namespace) -> int:
         "samples": episodes.steps_total,
         "mean_length": float(np.mean(episodes.lengths)) if episodes.lengths else 0.0,
     }
+    line = ended_line("hil collect", summary)
+    if line is not None:
+        print(line, file=sys.stderr, flush=True)
     print(json.dumps(summary), flush=True)
     return int(summary["exit_code"])
 
 
 def add_parser(sub: Any) -> None:
+    from hil.run import add_mode_option, add_task_option
+
     p = sub.add_parser(
         "collect",
         help="record exploration episodes with the random policy",
@@ -159,10 +174,10 @@ def add_parser(sub: Any) -> None:
         "task's exploration distribution through SimControl; --manual-reset is for a real "
         "rig. Train from the recording with crpi train --from-logs FOLDER.",
     )
-    p.add_argument("--task", required=True, choices=tuple(TASKS))
+    add_task_option(p)
     p.add_argument("--episodes", required=True, type=int, help="how many episodes")
     add_bus_options(p)
-    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    add_mode_option(p, "lockstep")
     p.add_argument("--record", help="the run folder [logs/<time>-<task>-explore/]")
     p.add_argument("--seed", type=int, help="seed of the random actions")
     p.add_argument(

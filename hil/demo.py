@@ -160,7 +160,12 @@ def run_demo(
         )
         if runs[name].get("exit_code") in INTERRUPTED:
             break  # Ctrl-C or SIGTERM: the stop command went out; do not start the next run
-    return {"folder": str(folder), "mode": "lockstep" if lockstep else "realtime", "runs": runs}
+    return {
+        "folder": str(folder),
+        "mode": "lockstep" if lockstep else "realtime",
+        "tasks": [t.name for t in demo_tasks()],
+        "runs": runs,
+    }
 
 
 def run_from_logs_demo(
@@ -224,7 +229,7 @@ def run_from_logs_demo(
     )
     summary["trained"] = trained
     return {"folder": str(folder), "mode": "lockstep" if lockstep else "realtime",
-            "runs": {task.name: summary}}  # fmt: skip
+            "tasks": [task.name], "runs": {task.name: summary}}  # fmt: skip
 
 
 def _last_line(text: str) -> str:
@@ -237,8 +242,13 @@ def _ms(block: dict[str, Any], key: str) -> str:
     return "n/a" if value is None else f"{value:.2f} ms"
 
 
+def _signal_name(code: Any) -> str:
+    return "SIGTERM" if code == 143 else "SIGINT"
+
+
 def format_summary(res: dict[str, Any]) -> str:
-    """A few lines a person reads: what happened and where the recordings are."""
+    """A few lines a person reads: what happened, where the recordings are, and a closing
+    line that says whether the demo worked (:func:`closing_line`)."""
     from hil.tasks import get_task
 
     lines = [f"hil demo ({res['mode']}), recordings in {res['folder']}/"]
@@ -248,6 +258,8 @@ def format_summary(res: dict[str, Any]) -> str:
             continue
         lines.append(f"  {task_name:8s} {get_task(task_name).summary_line(s)}")
         state = s["state"] if s.get("fault_reason") is None else f"FAULT: {s['fault_reason']}"
+        if s.get("exit_code") in INTERRUPTED:
+            state = f"INTERRUPTED by {_signal_name(s['exit_code'])} (the stop command was sent)"
         lines.append(
             f"           {s['cycles']} cycles, ended {state}; overruns {s['overruns']}, "
             f"stale {s['stale_cycles']}, crc errors {s['crc_errors']}; period error p99 "
@@ -255,19 +267,68 @@ def format_summary(res: dict[str, Any]) -> str:
         )
         if "record" in s:
             lines.append(f"           {s['record']}/ (can.log, run.rrd, summary.json)")
+    for task_name in not_run(res):
+        lines.append(f"  {task_name:8s} NOT RUN: the demo stopped before it")
     rrds = [f"{s['record']}/run.rrd" for s in res["runs"].values() if "record" in s]
     if rrds:
-        lines.append(f"  replay: rerun {' '.join(rrds)}")
+        lines.append(f"  replay: {rerun_command()} {' '.join(rrds)}")
+    lines.append(closing_line(res))
     return "\n".join(lines)
 
 
-def demo_ok(res: dict[str, Any]) -> bool:
-    """Every run did its task's job (``Task.goal_met``): the cart-pole stayed up, the P3-AT
-    reached the path, ..."""
+def not_run(res: dict[str, Any]) -> list[str]:
+    """The demo's tasks that never ran (a signal stopped the demo before them)."""
+    return [t for t in res.get("tasks", []) if t not in res["runs"]]
+
+
+def closing_line(res: dict[str, Any]) -> str:
+    """One line: the demo worked, it was interrupted (and what did not run), or what failed."""
     from hil.tasks import get_task
 
     runs = res["runs"]
-    return bool(runs) and all(get_task(name).goal_met(s) for name, s in runs.items())
+    skipped = not_run(res)
+    for name, s in runs.items():
+        if s.get("exit_code") in INTERRUPTED:
+            rest = f"; not run: {', '.join(skipped)}" if skipped else ""
+            return (
+                f"hil demo: INTERRUPTED by {_signal_name(s['exit_code'])} during the {name} run "
+                f"(the stop command was sent){rest}"
+            )
+    failed = [name for name, s in runs.items() if not get_task(name).goal_met(s)]
+    if failed or skipped or not runs:
+        what = [f"{n} did not meet its goal" for n in failed]
+        what += [f"{n} did not run" for n in skipped]
+        return f"hil demo: FAILED: {'; '.join(what) or 'nothing ran'}"
+    return f"hil demo: it worked: every run met its goal ({', '.join(runs)})"
+
+
+def rerun_command() -> str:
+    """``rerun`` as this shell can run it: when the ``rerun`` on PATH is not the one beside
+    this Python (the venv was not activated), the path of the venv's own ``bin/rerun``,
+    relative when it lies under the current folder (``.venv/bin/rerun``)."""
+    import shutil
+
+    beside = Path(sys.executable).with_name("rerun")
+    found = shutil.which("rerun")
+    if not beside.is_file() or (found is not None and Path(found).samefile(beside)):
+        return "rerun"
+    try:
+        return str(beside.relative_to(Path.cwd()))
+    except ValueError:
+        return str(beside)
+
+
+def demo_ok(res: dict[str, Any]) -> bool:
+    """Every task of the demo ran and did its job (``Task.goal_met``): the cart-pole stayed
+    up, the P3-AT reached the path, ..."""
+    from hil.tasks import get_task
+
+    runs = res["runs"]
+    return (
+        bool(runs)
+        and not not_run(res)
+        and all(get_task(name).goal_met(s) for name, s in runs.items())
+    )
 
 
 # ---------------------------------------------------------------------- the pendulum mode
@@ -370,6 +431,7 @@ def main_demo(args: Any) -> int:
             seconds=seconds, log=log,
         )  # fmt: skip
     res["ok"] = demo_ok(res)
+    res["not_run"] = not_run(res)
     print(json.dumps(res) if args.json else format_summary(res), flush=True)
     for summary in res["runs"].values():
         if summary.get("exit_code") in INTERRUPTED:

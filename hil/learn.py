@@ -613,6 +613,15 @@ def learn_command(args: argparse.Namespace) -> int:
         history = []
         lf = LearnFolder(root, settings)
     learner = make_learner_from(settings)  # bad settings fail here, before anything moves
+    from hil.run import mode_text
+
+    resets = "by hand (--manual-reset)" if settings["manual_reset"] else "through SimControl"
+    print(
+        f"hil learn: task {task.name}, mode {mode_text(settings['mode'], task.period)}, "
+        f"resets {resets}",
+        file=sys.stderr,
+        flush=True,
+    )
     root.mkdir(parents=True, exist_ok=True)
     moved = _set_aside_cut_episodes(root, len(history)) if args.resume is not None else []
     if moved:
@@ -737,7 +746,9 @@ def add_parser(sub: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=__doc__.split("\n\n", 1)[1] if __doc__ else None,
     )
-    p.add_argument("--task", required=True, choices=tuple(TASKS))
+    from hil.run import add_task_option
+
+    add_task_option(p)
     add_bus_options(p)
     p.add_argument(
         "--mode",

@@ -18,7 +18,7 @@ from typing import Any
 
 from hil.loop import Controller, ExitCode, LoopConfig, install_signal_handlers
 from hil.loop.readers import READERS
-from hil.protocol.transport import add_bus_options
+from hil.protocol.transport import add_bus_options, bus_error_detail
 from hil.tasks import TASKS, Task, get_task
 
 
@@ -27,7 +27,13 @@ class RunError(ValueError):
 
 
 def check_policy(policy: Any, task: Task) -> None:
-    """Refuse a policy that does not fit the task, before anything moves."""
+    """Refuse a policy that does not fit the task, before anything moves. A policy file that
+    records its task is named by it first: "a p3at policy", not "2-D states"."""
+    if policy.task not in (None, "", task.name):
+        raise RunError(
+            f"the policy was trained for task {policy.task}, not {task.name}: give --task "
+            f"{policy.task}, or a {task.name} policy"
+        )
     if policy.state_dim != task.state_dim:
         raise RunError(
             f"the policy takes {policy.state_dim}-D states but task {task.name} has "
@@ -37,11 +43,11 @@ def check_policy(policy: Any, task: Task) -> None:
         raise RunError(
             f"the policy has {policy.n_actions} actions but task {task.name} has {task.n_actions}"
         )
-    if policy.task not in (None, "", task.name):
-        raise RunError(f"the policy was trained for task {policy.task!r}, not {task.name!r}")
 
 
 def open_bus(interface: str | None, channel: str | None) -> Any:
+    """``can.Bus`` for ``--interface``/``--channel`` (python-can's own configuration when
+    neither is given); ConnectionError with what went wrong and what to check."""
     import can
 
     kwargs: dict[str, Any] = {}
@@ -56,8 +62,12 @@ def open_bus(interface: str | None, channel: str | None) -> Any:
         if interface is None and channel is None:
             return can.Bus(**kwargs)  # python-can's own configuration (can.rc, env, can.conf)
         return can.Bus(interface=interface, channel=channel, **kwargs)
-    except (can.CanError, ValueError, ImportError, OSError, NotImplementedError) as exc:
-        raise ConnectionError(f"cannot open the CAN bus ({asked}, {channel}): {exc}") from None
+    except (can.CanError, ValueError, ImportError, OSError, NotImplementedError, TypeError) as exc:
+        detail = bus_error_detail(asked, channel, exc)
+        where = f" (interface {asked}, channel {channel})"
+        if asked is None and channel is None:
+            where = ""
+        raise ConnectionError(f"cannot open the CAN bus{where}: {detail}") from None
 
 
 def stage_start(controller: Controller, start: Any) -> None:
@@ -122,9 +132,10 @@ def execute(
     start: Any = None,
     raise_errors: bool = True,
 ) -> dict[str, Any]:
-    """One recorded controller run: open the recording and the bus, warm up, run the loop,
-    close everything. Returns the summary (with ``record``, the run folder, when recorded);
-    a bus that cannot be opened gives a summary with ``error`` and exit code 4.
+    """One recorded controller run: open the bus, then the recording (so that a bus that
+    cannot be opened leaves no run folder behind), warm up, run the loop, close everything.
+    Returns the summary (with ``record``, the run folder, when recorded); a bus that cannot
+    be opened gives a summary with ``error`` and exit code 4, and no folder.
 
     An unexpected error during the run (a policy that raises, a recorder on a full disk) is
     a FAULT: the controller sends the stop command, and the summary (``state`` "fault",
@@ -132,28 +143,25 @@ def execute(
     raised again, or, with ``raise_errors=False`` (the ``hil run`` command), returned as that
     summary with exit code 3 (5 when the stop command could not be sent)."""
     estimator = task.make_estimator(config.period)
-    recorder = None
-    if record is not None:
-        from hil.recording import RunRecorder
-
-        recorder = RunRecorder(
-            record,
-            task.name,
-            list(estimator.state_names),
-            list(task.measured_signals),
-            metadata={"mode": config.mode, "period": config.period, **(metadata or {})},
-            **(recorder_options or {}),  # e.g. rrd_batch (benchmarks.soak)
-        )
-        recorder.warm_up()
     try:
         bus = open_bus(interface, channel)
-    except ConnectionError as exc:
-        summary: dict[str, Any] = {"error": str(exc), "exit_code": int(ExitCode.NO_LINK)}
-        if recorder is not None:
-            summary["record"] = str(recorder.close(summary))
-        return summary
+    except ConnectionError as exc:  # no run folder is made for a bus that never opened
+        return {"error": str(exc), "exit_code": int(ExitCode.NO_LINK)}
+    recorder = None
     controller: Controller | None = None
     try:
+        if record is not None:
+            from hil.recording import RunRecorder
+
+            recorder = RunRecorder(
+                record,
+                task.name,
+                list(estimator.state_names),
+                list(task.measured_signals),
+                metadata={"mode": config.mode, "period": config.period, **(metadata or {})},
+                **(recorder_options or {}),  # e.g. rrd_batch (benchmarks.soak)
+            )
+            recorder.warm_up()
         policy.act(estimator.policy_state())  # warm up the policy's code paths
         controller = Controller(
             bus,
@@ -208,13 +216,55 @@ def close_bus(bus: Any, log: Any = None) -> None:
             print(text, file=sys.stderr, flush=True)
 
 
+def policy_file(task: Task, given: Path | None) -> tuple[Path, str]:
+    """``--policy``, or the task's shipped policy when it is left out; with how to say it."""
+    if given is not None:
+        return Path(given), str(given)
+    from hil.policies import SHIPPED, shipped_policy_path
+
+    if task.name not in SHIPPED:
+        raise RunError(
+            f"task {task.name} has no shipped policy: give --policy (hil learn or hil train "
+            "--from-logs makes one)"
+        )
+    path = shipped_policy_path(task.name)
+    return path, f"the shipped {task.name} policy ({path})"
+
+
+def mode_text(mode: str, period: float) -> str:
+    """What ``--mode`` means for the controller, for the line every command prints."""
+    if mode == "lockstep":
+        return (
+            "lockstep (each Sync goes out as soon as the last cycle ended; the emulator "
+            "advances one period per Sync; a rig needs --mode realtime)"
+        )
+    return f"realtime (a Sync every {period:g} s on the wall clock)"
+
+
+def ended_line(command: str, summary: dict[str, Any]) -> str | None:
+    """The human line for a run that did not end as asked: interrupted, or no node."""
+    code = summary.get("exit_code")
+    record = f"; recorded in {summary['record']}" if summary.get("record") else ""
+    stop = "the stop command " + ("was sent" if summary.get("stop_sent") else "could NOT be sent")
+    if code in (int(ExitCode.INTERRUPTED), int(ExitCode.TERMINATED)):
+        name = "SIGINT" if code == int(ExitCode.INTERRUPTED) else "SIGTERM"
+        return (
+            f"{command}: interrupted by {name} after {summary.get('cycles', 0)} cycles; "
+            f"{stop}{record}"
+        )
+    if code == int(ExitCode.NO_LINK) and "state" in summary:
+        return f"{command}: stopped: no node answered, nothing was enabled{record}"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     from crpi import load_policy
     from crpi.errors import CRPIError
 
     task = get_task(args.task)
+    path, policy_text = policy_file(task, args.policy)
     try:
-        policy = load_policy(args.policy)
+        policy = load_policy(path)
     except CRPIError as exc:
         raise RunError(str(exc)) from None
     check_policy(policy, task)
@@ -241,7 +291,11 @@ def run(args: argparse.Namespace) -> int:
         duration=args.duration,
         reader=getattr(args, "reader", "direct"),
     )
-    print(f"hil run: {task.name}, {args.mode}, period {args.period} s", file=sys.stderr)
+    print(
+        f"hil run: task {task.name}, mode {mode_text(args.mode, args.period)}, "
+        f"policy {policy_text}",
+        file=sys.stderr,
+    )
     summary = execute(
         task,
         policy,
@@ -249,7 +303,7 @@ def run(args: argparse.Namespace) -> int:
         channel=args.channel,
         config=config,
         record=record,
-        metadata={"policy": str(args.policy), "start": start},
+        metadata={"policy": str(path), "start": start},
         start=start,
         raise_errors=bool(getattr(args, "debug", False)),
     )
@@ -263,6 +317,9 @@ def run(args: argparse.Namespace) -> int:
             f"command {stop} (give --debug for the traceback)",
             file=sys.stderr,
         )
+    line = ended_line("hil run", summary)
+    if line is not None:
+        print(line, file=sys.stderr, flush=True)
     print(json.dumps(summary), flush=True)
     return int(summary["exit_code"])
 
@@ -277,10 +334,18 @@ def add_parser(sub: Any) -> None:
         "error during the run, reported in one error line), 4 no bus, "
         "5 fault with the bus lost (stop command not sent), 130 SIGINT, 143 SIGTERM.",
     )
-    p.add_argument("--task", required=True, choices=tuple(TASKS))
-    p.add_argument("--policy", required=True, type=Path, metavar="POLICY.npz")
+    add_task_option(p)
+    from hil.policies import SHIPPED
+
+    p.add_argument(
+        "--policy",
+        type=Path,
+        metavar="POLICY.npz",
+        help="the policy file (hil learn, hil train or crpi train write one) [the task's "
+        f"shipped policy: {', '.join(SHIPPED)}]",
+    )
     add_bus_options(p)
-    p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
+    add_mode_option(p, "realtime")
     limit = p.add_mutually_exclusive_group()
     limit.add_argument("--cycles", type=int, help="stop after this many cycles")
     limit.add_argument("--duration", type=float, help="stop after this many seconds")
@@ -308,4 +373,27 @@ def add_parser(sub: Any) -> None:
         help="emulator only: first set the plant through SimControl to this state, "
         "comma-separated (cart-pole x,x_dot,theta,theta_dot; P3-AT pose x,y,theta); write "
         "--start=-0.1,0,0,0 when the first value is negative",
+    )
+
+
+def add_task_option(parser: Any, *, required: bool = True, extra: str = "") -> None:
+    """``--task``, the same in every command that drives a node."""
+    parser.add_argument(
+        "--task",
+        required=required,
+        choices=tuple(TASKS),
+        help="the task: which node is driven and what its state, actions and goal are "
+        "(docs/plants.md)" + extra,
+    )
+
+
+def add_mode_option(parser: Any, default: str) -> None:
+    """``--mode``, with its default said; every command prints the mode it runs in."""
+    parser.add_argument(
+        "--mode",
+        choices=("realtime", "lockstep"),
+        default=default,
+        help="realtime: a Sync every period on the wall clock (a rig, or the emulator in "
+        "either mode); lockstep: the next Sync as soon as a cycle ends, for an emulator "
+        f"serving --mode lockstep, as fast as it answers [{default}]",
     )

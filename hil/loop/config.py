@@ -104,6 +104,9 @@ class LoopConfig:
     warm_before: float = 0.002
     status_interval: float = 2.0  # seconds between progress lines on the log (0: none)
     after_goal: float | None = None  # p3at: stop this many seconds after reaching the path
+    # The task's outcome (cycles balanced, time to the path) in the summary and the status
+    # lines. False where it means nothing: random-policy exploration (hil collect).
+    outcome: bool = True
 
 
 @dataclass

@@ -180,6 +180,27 @@ class Controller:
             self.stats.node_faults += 1
             self._fault(f"node reports FAULT (faults=0x{int(hb['faults']):04x})")
 
+    def _never_heard_from_node(self) -> bool:
+        """Not one frame of our node so far: no heartbeat, no measurement frame (valid or
+        not). A missing answer is then no fault of a node but the lack of one."""
+        return self.stats.heartbeats == 0 and sum(self.rx.counts.values()) == 0
+
+    def _no_node_reason(self) -> str:
+        name = self.task.name
+        text = (
+            f"no node answered: not one frame from the {name} node (node {self.node_id}, "
+            f"{self.task.measurement_message} id 0x{self.meas_id:03x}) in "
+            f"{self.rules.missing_run} cycles, and no heartbeat; check that firmware-sim "
+            f"serve --plant {name} (or the rig) is running and serves this channel, and that "
+            "--interface/--channel name its bus"
+        )
+        if self.stats.foreign_frames:
+            text += (
+                f"; {self.stats.foreign_frames} frames of other nodes did arrive (is another "
+                "plant served there?)"
+            )
+        return text
+
     def _node_rebooted(self, how: str) -> None:
         """A node that restarted lost its state (latched faults, the command, on real
         hardware its encoder reference): FAULT, and stay stopped."""
@@ -304,7 +325,10 @@ class Controller:
         if values is None:
             self.stats.missing += 1
             reason = self.rules.frame_missing()
-            if reason:
+            if reason and self._never_heard_from_node():
+                self._fault(self._no_node_reason())
+                self.exit_code = ExitCode.NO_LINK
+            elif reason:
                 self._fault(reason)
         else:
             self.rules.frame_ok()
@@ -505,14 +529,14 @@ class Controller:
                     for n, v in zip(self.task.state_names, self._last_pstate, strict=True)
                 )
             )
-        for key, value in sorted(self.outcome.items()):
+        for key, value in sorted(self.outcome.items() if self.config.outcome else ()):
             parts.append(f"{key} {value:g}" if isinstance(value, float) else f"{key} {value}")
         parts.append(f"overruns {s.overruns} stale {s.missing} crc {self.rx.counts['bad_crc']}")
         return " | ".join(parts)
 
     def summary(self) -> dict[str, Any]:
         s = self.stats
-        return {
+        out: dict[str, Any] = {
             "task": self.task.name,
             "mode": self.config.mode,
             "period": self.config.period,
@@ -544,8 +568,10 @@ class Controller:
             "malformed_frames": self.rx.counts[E2EStatus.WRONG_LENGTH.value],
             "out_of_order_frames": s.out_of_order,
             "read_errors": s.read_errors,
-            "outcome": dict(self.outcome),
         }
+        if self.config.outcome:
+            out["outcome"] = dict(self.outcome)
+        return out
 
 
 def install_signal_handlers(controller: Controller) -> None:
