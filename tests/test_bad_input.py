@@ -110,6 +110,7 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     pol("scale_zero.npz", scaling_scale=np.zeros_like(policy["scaling_scale"]))
     pol("meta_deep.npz", metadata=np.array("[" * 100_000 + "]" * 100_000))
     pol_meta("trained_for_p3at.npz", task="p3at")
+    pol_meta("untagged.npz", task=None)
     pol_meta("basis_null.npz", basis=None)
     _savez(d / "pickled.npz", {**policy, "weights": np.array([Marker(f["marker"])], dtype=object)})
     pol("absurd_shape.npz")
@@ -218,23 +219,30 @@ ROWS: list[tuple[str, str, list[str], str]] = [
         "damaged or truncated",
     ),
     # a policy for the wrong task
+    # (a file that records its task is named by it, before its dimensions are compared)
     (
         "run-cartpole-policy-on-p3at",
         "hil",
         ["run", "--task", "p3at", "--policy", "{policy}", *RUN],
-        "4-D states but task p3at",
+        "trained for task cartpole, not p3at: give --task cartpole",
     ),
     (
         "run-p3at-policy-on-cartpole",
         "hil",
         ["run", "--task", "cartpole", "--policy", "{p3at_policy}", *RUN],
-        "2-D states but task cartpole",
+        "trained for task p3at, not cartpole: give --task p3at",
+    ),
+    (
+        "run-untagged-cartpole-policy-on-p3at",
+        "hil",
+        ["run", "--task", "p3at", "--policy", "{untagged.npz}", *RUN],
+        "4-D states but task p3at",
     ),
     (
         "run-policy-trained-for-other-task",
         "hil",
         ["run", "--task", "cartpole", "--policy", "{trained_for_p3at.npz}", *RUN],
-        "trained for task 'p3at'",
+        "trained for task p3at, not cartpole",
     ),
     # crpi train --samples: the samples loader
     ("samples-missing", "crpi", ["train", "--samples", "{dir}/nope.npz", *P], "does not exist"),
