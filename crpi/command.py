@@ -26,7 +26,7 @@ import argparse
 import difflib
 import sys
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 __all__ = [
     "EXIT_BAD_INPUT",
@@ -44,6 +44,10 @@ EXIT_BAD_INPUT = 2  # bad arguments or input: nothing was done
 EXIT_INTERRUPTED = 130  # SIGINT (Ctrl-C)
 
 
+class _LenientError(Exception):
+    """An error of :class:`Parser`'s lenient parse, left to the real one."""
+
+
 class Parser(argparse.ArgumentParser):
     """``argparse.ArgumentParser`` with ``allow_abbrev=False``, strict about every argument.
 
@@ -59,31 +63,45 @@ class Parser(argparse.ArgumentParser):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         kwargs.setdefault("allow_abbrev", False)
         super().__init__(*args, **kwargs)
+        self._lenient = False
 
     def parse_known_args(  # type: ignore[override]
         self, args: Sequence[str] | None = None, namespace: argparse.Namespace | None = None
     ) -> tuple[argparse.Namespace, list[str]]:
         arg_list = list(sys.argv[1:] if args is None else args)
-        _, extras = self._lenient_parse(arg_list)
-        if extras:
-            self.error(self.unknown_message(extras))
+        # With -h the help is printed by the real parse, which shows what is required.
+        if not {"-h", "--help"} & set(arg_list):
+            extras = self._lenient_extras(arg_list)
+            if extras:
+                self.error(self.unknown_message(extras))
         return super().parse_known_args(arg_list, namespace)
 
-    def _lenient_parse(self, args: list[str]) -> tuple[argparse.Namespace, list[str]]:
-        """A parse with no argument required: what is left over is unknown here."""
+    def _lenient_extras(self, args: list[str]) -> list[str]:
+        """What a parse with nothing required leaves over: the arguments unknown here. An
+        error of that parse (a bad value) is left to the real parse, which says it with the
+        true usage."""
         saved = [(a, a.required) for a in self._actions]
         groups = [(g, g.required) for g in self._mutually_exclusive_groups]
+        self._lenient = True
         try:
             for action, _ in saved:
                 action.required = False
             for group, _ in groups:
                 group.required = False
-            return super().parse_known_args(list(args), None)
+            return super().parse_known_args(list(args), None)[1]
+        except _LenientError:
+            return []
         finally:
+            self._lenient = False
             for action, required in saved:
                 action.required = required
             for group, required in groups:
                 group.required = required
+
+    def error(self, message: str) -> NoReturn:
+        if self._lenient:
+            raise _LenientError(message)
+        super().error(message)
 
     def unknown_message(self, extras: Sequence[str]) -> str:
         """``unrecognized arguments: ...``, with the flag each unknown one resembles."""

@@ -43,12 +43,18 @@ def _scale_arg(text: str) -> str | list[float]:
         ) from None
 
 
-def add_train_options(parser: argparse.ArgumentParser) -> None:
-    """The learning settings of ``crpi train`` (and ``hil train``, which trains from logs)."""
+def add_train_options(
+    parser: argparse.ArgumentParser, defaults: dict[str, str] | None = None
+) -> None:
+    """The learning settings of ``crpi train`` (and ``hil train``, which trains from logs).
+
+    ``defaults`` replaces the ``[default]`` said in the help of those settings (``hil
+    train``: the task's ``train_settings``, which apply there instead of crpi's)."""
     from crpi.basis import EXTENSIONS
     from crpi.graph import LAPLACIANS
     from crpi.train import DEFAULTS, METHODS
 
+    shown = {**DEFAULTS, **(defaults or {})}
     parser.add_argument(
         "--method",
         choices=list(METHODS),
@@ -58,19 +64,19 @@ def add_train_options(parser: argparse.ArgumentParser) -> None:
         "--n-subset",
         type=int,
         metavar="K",
-        help=f"clusters (crpi) or subset size (rpi-random) [{DEFAULTS['n_subset']}]",
+        help=f"clusters (crpi) or subset size (rpi-random) [{shown['n_subset']}]",
     )
     parser.add_argument(
         "--n-neighbors",
         type=int,
         metavar="k",
-        help=f"nearest neighbours in the graph [{DEFAULTS['n_neighbors']}]",
+        help=f"nearest neighbours in the graph [{shown['n_neighbors']}]",
     )
     parser.add_argument(
         "--n-features",
         type=int,
         metavar="l",
-        help=f"proto-value functions [{DEFAULTS['n_features']}]",
+        help=f"proto-value functions [{shown['n_features']}]",
     )
     parser.add_argument(
         "--sigma",
@@ -80,32 +86,31 @@ def add_train_options(parser: argparse.ArgumentParser) -> None:
         "a number > 0 [the median squared distance of the k-NN edges]",
     )
     parser.add_argument(
-        "--laplacian", choices=LAPLACIANS, help=f"graph Laplacian [{DEFAULTS['laplacian']}]"
+        "--laplacian", choices=LAPLACIANS, help=f"graph Laplacian [{shown['laplacian']}]"
     )
     parser.add_argument(
-        "--extension", choices=EXTENSIONS, help=f"out-of-sample extension [{DEFAULTS['extension']}]"
+        "--extension", choices=EXTENSIONS, help=f"out-of-sample extension [{shown['extension']}]"
     )
     parser.add_argument(
         "--delta",
         type=float,
-        help=f"rpi-trajectory: delta-net radius in scaled units [{DEFAULTS['delta']}]",
+        help=f"rpi-trajectory: delta-net radius in scaled units [{shown['delta']}]",
     )
     parser.add_argument(
         "--scale",
         type=_scale_arg,
-        help="state scaling before distances: std, none, or factors like 3,1 "
-        f"[{DEFAULTS['scale']}]",
+        help=f"state scaling before distances: std, none, or factors like 3,1 [{shown['scale']}]",
     )
-    parser.add_argument("--gamma", type=float, metavar="G", help=f"discount [{DEFAULTS['gamma']}]")
-    parser.add_argument("--ridge", type=float, help=f"LSTDQ ridge [{DEFAULTS['ridge']}]")
-    parser.add_argument("--max-iter", type=int, help=f"LSPI iterations [{DEFAULTS['max_iter']}]")
+    parser.add_argument("--gamma", type=float, metavar="G", help=f"discount [{shown['gamma']}]")
+    parser.add_argument("--ridge", type=float, help=f"LSTDQ ridge [{shown['ridge']}]")
+    parser.add_argument("--max-iter", type=int, help=f"LSPI iterations [{shown['max_iter']}]")
     parser.add_argument(
         "--no-constant", action="store_true", help="do not add a constant feature per action"
     )
     parser.add_argument(
         "--rbf",
         choices=("grid", "lspi-pendulum"),
-        help=f"lspi-rbf: the RBF centres [{DEFAULTS['rbf']}]",
+        help=f"lspi-rbf: the RBF centres [{shown['rbf']}]",
     )
     parser.add_argument(
         "--n-actions",

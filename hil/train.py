@@ -89,6 +89,20 @@ def extract_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def task_defaults_help() -> dict[str, str]:
+    """The defaults ``hil train --help`` shows: for each setting some task sets in its
+    ``train_settings``, every task's value (crpi's where the task leaves it)."""
+    from crpi.train import DEFAULTS
+    from hil.tasks import TASKS
+
+    keys = sorted({k for t in TASKS.values() for k in t.train_settings}, key=list(DEFAULTS).index)
+    return {
+        key: "the task's: "
+        + ", ".join(f"{t.name} {t.train_settings.get(key, DEFAULTS[key])}" for t in TASKS.values())
+        for key in keys
+    }
+
+
 def add_parsers(sub: Any) -> None:
     """``hil train`` and ``hil extract``."""
     tr = sub.add_parser(
@@ -104,7 +118,7 @@ def add_parsers(sub: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     tr.add_argument("--from-logs", nargs="+", type=Path, required=True, metavar="PATH")
-    add_train_options(tr)
+    add_train_options(tr, task_defaults_help())
     tr.set_defaults(samples=None)
     ex = sub.add_parser(
         "extract", help="turn CAN logs into a samples file", description=EXTRACT_DESCRIPTION
