@@ -119,10 +119,12 @@ class Samples:
                 raise DataError("absorbing must be boolean (0/1)")
             ab = ab.astype(bool)
         ep = None if episode is None else self._int_vector("episode", episode, n)
-        self.states: NDArray[np.float64] = s
+        # C order whatever came in: the BLAS paths (and so the last bits of a fit) depend on
+        # the memory layout, and the same transitions must give the same policy.
+        self.states: NDArray[np.float64] = np.ascontiguousarray(s)
         self.actions: NDArray[np.int64] = a
-        self.rewards: NDArray[np.float64] = r
-        self.next_states: NDArray[np.float64] = s2
+        self.rewards: NDArray[np.float64] = np.ascontiguousarray(r)
+        self.next_states: NDArray[np.float64] = np.ascontiguousarray(s2)
         self.absorbing: NDArray[np.bool_] = ab
         self.episode: NDArray[np.int64] | None = ep
         self.n_actions: int = int(n_actions)

@@ -123,6 +123,36 @@ def _features(
 RBF_GRIDS = ("grid", "lspi-pendulum")
 
 
+def as_samples(X: Any) -> Samples:
+    """``X`` of :meth:`CRPI.fit` as :class:`Samples`: itself, or built from a mapping of its
+    arrays; anything else is a DataError that says what arrived."""
+    from scipy import sparse
+
+    if isinstance(X, Samples):
+        return X
+    if isinstance(X, Mapping) and not sparse.issparse(X):  # a dok matrix is a dict
+        keys = ("states", "actions", "rewards", "next_states", "absorbing")
+        missing = [k for k in keys if k not in X]
+        if missing:
+            raise DataError(
+                f"X as a mapping needs the arrays {', '.join(keys)}; it lacks {', '.join(missing)}"
+            )
+        episode = X["episode"] if "episode" in X else None
+        return Samples(
+            X["states"], X["actions"], X["rewards"], X["next_states"], X["absorbing"], episode
+        )
+    what = type(X).__name__
+    shape = getattr(X, "shape", None)
+    if shape is not None:
+        kind = "a scipy sparse matrix" if sparse.issparse(X) else "an array"
+        what = f"{kind} of dtype {getattr(X, 'dtype', '?')} and shape {tuple(shape)}"
+    raise DataError(
+        f"X must be transitions, a crpi.Samples or a mapping of its arrays (states, actions, "
+        f"rewards, next_states, absorbing), got {what}: a bare array holds no actions, "
+        "rewards or next states"
+    )
+
+
 def _check_samples(samples: Any) -> Samples:
     if not isinstance(samples, Samples):
         raise DataError(f"samples must be crpi.Samples, got {type(samples).__name__}")
@@ -277,12 +307,14 @@ class CRPI(BaseEstimator):
     subsampler_ : Subsampler or None
         The subsampler fitted (the ``subsampler`` parameter itself when one was given);
         None for lspi-rbf.
+    n_features_in_ : int
+        The dimension d of the states fitted on.
 
     Reading one of them before ``fit`` raises ``sklearn.exceptions.NotFittedError``.
 
     Examples
     --------
-    >>> est = CRPI(n_subset=50, seed=0).fit(samples)  # doctest: +SKIP
+    >>> est = CRPI(n_subset=50, seed=0).fit(samples)  # X: the transitions  # doctest: +SKIP
     >>> est.policy_.act(state), est.info_.subset_size  # doctest: +SKIP
     """
 
@@ -292,6 +324,7 @@ class CRPI(BaseEstimator):
     converged_: bool
     info_: TrainInfo
     subsampler_: Subsampler | None
+    n_features_in_: int
 
     _FITTED: ClassVar[tuple[str, ...]] = (
         "policy_",
@@ -300,6 +333,7 @@ class CRPI(BaseEstimator):
         "converged_",
         "info_",
         "subsampler_",
+        "n_features_in_",
     )
 
     def __init__(
@@ -350,7 +384,7 @@ class CRPI(BaseEstimator):
         def __getattr__(self, name: str) -> Any:
             if name in CRPI._FITTED:
                 raise NotFittedError(
-                    f"this CRPI is not fitted yet: call fit(samples) before reading {name}"
+                    f"this CRPI is not fitted yet: call fit(X) before reading {name}"
                 )
             raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
@@ -395,13 +429,26 @@ class CRPI(BaseEstimator):
                 raise DataError(f"method {method} needs a {sub_name} subsampler, got {sub.name}")
         return p
 
-    def fit(self, samples: Samples) -> Self:
-        """Learn the policy from ``samples``; returns ``self``.
+    def fit(self, X: Samples | Mapping[str, ArrayLike], y: None = None) -> Self:
+        """Learn the policy from the transitions ``X``; returns ``self``.
 
-        Raises :class:`~crpi.DataError` on a bad setting before any work is done, and
-        hands on LSPI's :class:`~crpi.ConvergenceWarning` when it did not converge.
+        Parameters
+        ----------
+        X : Samples, or a mapping of its arrays
+            The transitions: a :class:`~crpi.Samples`, or a mapping with the arrays
+            ``states`` (n, d), ``actions`` (n,), ``rewards`` (n,), ``next_states`` (n, d),
+            ``absorbing`` (n,) and optionally ``episode`` (n,), such as
+            ``np.load("samples.npz")``. A bare 2-D array is refused (DataError): it holds
+            no actions, rewards or next states.
+        y : None
+            Ignored: the rewards are part of the transitions. Present for the
+            scikit-learn API (``fit(X, y=None)``, as unsupervised estimators have).
+
+        Raises :class:`~crpi.DataError` on bad transitions or a bad setting before any
+        work is done, and hands on LSPI's :class:`~crpi.ConvergenceWarning` when it did
+        not converge.
         """
-        return self._fit(samples, stacklevel=3)
+        return self._fit(as_samples(X), stacklevel=3)
 
     def _fit(self, samples: Samples, *, stacklevel: int) -> Self:
         """``fit``; LSPI's warnings are attributed ``stacklevel`` frames up (3: the caller
@@ -516,6 +563,7 @@ class CRPI(BaseEstimator):
         self.converged_ = bool(result.converged)
         self.info_ = info
         self.subsampler_ = subsampler
+        self.n_features_in_ = int(samples.state_dim)
         return self
 
 

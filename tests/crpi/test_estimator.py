@@ -21,7 +21,7 @@ import crpi
 from crpi.subsampling import FCMSubsampler, KMeansSubsampler, Subsampler
 
 TRAIN_MODULE = importlib.import_module("crpi.train")
-FITTED = ("policy_", "basis_", "n_iter_", "converged_", "info_", "subsampler_")
+FITTED = ("policy_", "basis_", "n_iter_", "converged_", "info_", "subsampler_", "n_features_in_")
 NOT_DEFAULTS = {"method": "crpi-kmeans", "seed": None, "subsampler": None, "task": None}
 
 
@@ -302,5 +302,7 @@ def test_the_pendulum_rbf_grid_needs_2d_states_before_any_work(pendulum_samples,
 
 
 def test_fit_needs_samples(no_work):
-    with pytest.raises(crpi.DataError, match="Samples"):
+    with pytest.raises(crpi.DataError, match="X as a mapping needs the arrays"):
         crpi.CRPI().fit({"states": np.zeros((3, 2))})
+    with pytest.raises(crpi.DataError, match=r"X must be transitions, a crpi\.Samples"):
+        crpi.CRPI().fit(np.zeros((3, 2)))
