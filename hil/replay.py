@@ -1,8 +1,10 @@
 """``hil replay PATH [--out FILE.rrd] [--spawn]``: a CAN log as a rerun recording.
 
-PATH is a CAN log (any ``can.LogReader`` format), a run folder (its ``can.*`` log), or an
-existing ``.rrd``. A log is replayed with the controller's own filter (``hil.logs``) and
-written with :class:`hil.recording.RunRecorder`, so the entities (``/<task>/state/<name>``,
+PATH is a CAN log (any ``can.LogReader`` format), a run folder (its ``can.*`` log; a folder
+of several logs, such as a ``hil learn`` run with one per episode, becomes one recording with
+the logs one after the other on its timelines), or an existing ``.rrd``. A log is replayed
+with the controller's own filter (``hil.logs``) and written with
+:class:`hil.recording.RunRecorder`, so the entities (``/<task>/state/<name>``,
 ``/<task>/measured/<name>``, ``/<task>/action``, the P3-AT's ``/world``) and the blueprint are
 those of a live run; ``step`` is the cycle index and ``time`` runs from the log's first
 timestamp, which is also the recording's start time. Without ``--spawn`` the command only
@@ -25,39 +27,59 @@ from hil.tasks import TASKS
 
 
 def replay_log(path: Path, out: Path, task_name: str | None = None) -> dict[str, Any]:
-    from hil.logs import action_of, load_cycles
-    from hil.recording import RunRecorder
+    """Write ``out``, the rerun recording of the CAN log(s) at ``path``: one log, or every
+    log of a folder (a ``hil learn`` folder holds one per episode) as one timeline. Each log
+    is replayed with a filter of its own (an episode starts afresh, as it did live), in the
+    order of their first Sync; ``step`` counts the cycles across them and ``time`` runs from
+    the first log's first Sync, so the episodes lie one after the other as they happened."""
+    from hil.logs import action_of, load_cycles, log_files
 
-    task, cycles, report = load_cycles(path, task_name)
     if out.exists():
         raise FileExistsError(f"{out} exists; choose another --out")
     if not out.parent.is_dir():
         raise FileNotFoundError(f"the folder of --out {out} does not exist")
-    t0 = cycles[0].timestamp
+    loaded = []
+    for f in log_files([path]):
+        task, cycles, report = load_cycles(f, task_name)
+        task_name = task.name  # every further log must be of the same task
+        loaded.append((task, cycles, report))
+    loaded.sort(key=lambda item: item[1][0].timestamp)
+    task = loaded[0][0]
+    t0 = loaded[0][1][0].timestamp
+    from hil.recording import RunRecorder
+
+    episodes: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=".replay-") as tmp:
         rec = RunRecorder(
             Path(tmp) / "run",
             task.name,
             list(task.make_estimator().state_names),
             list(task.measured_signals),
-            metadata={"replay_of": str(report["path"])},
+            metadata={"replay_of": str(path), "logs": [r["path"] for _, _, r in loaded]},
             start_unix=t0,
         )
-        rows = 0
-        for k, cyc in enumerate(cycles):
-            state = None if cyc.state is None else cyc.state.tolist()
-            rec.cycle(k, cyc.timestamp - t0, state, cyc.measured, action_of(task, cyc))
-            rows += cyc.state is not None
-        summary = {"replay_of": report["path"], "cycles": len(cycles), "state_rows": rows}
-        rec.close(summary)
+        k = rows = 0
+        for _, cycles, report in loaded:
+            episodes.append({"log": report["path"], "first_step": k, "cycles": len(cycles)})
+            for cyc in cycles:
+                state = None if cyc.state is None else cyc.state.tolist()
+                rec.cycle(k, cyc.timestamp - t0, state, cyc.measured, action_of(task, cyc))
+                rows += cyc.state is not None
+                k += 1
+        replay_of = loaded[0][2]["path"] if len(loaded) == 1 else str(path)
+        summary = {"replay_of": replay_of, "cycles": k, "state_rows": rows}
+        rec.close({**summary, "episodes": episodes})
         shutil.move(str(Path(tmp) / "run" / "run.rrd"), out)
-    return {
+    result: dict[str, Any] = {
         "out": str(out),
         "task": task.name,
         **summary,
-        "cut_off": report["cut_off"],
-        "bad_lines": report["bad_lines"],
+        "cut_off": any(r["cut_off"] for _, _, r in loaded),
+        "bad_lines": sum(r["bad_lines"] for _, _, r in loaded),
     }
+    if len(loaded) > 1:
+        result["logs"] = episodes
+    return result
 
 
 def check_rrd(path: Path) -> dict[str, Any]:
@@ -107,10 +129,11 @@ def add_parser(sub: Any) -> None:
         help="turn a CAN log into a rerun recording (or open an .rrd)",
         description="Turn a CAN log (any can.LogReader format) or a run folder into a rerun "
         "recording with the entities and blueprint of a live run, the log's own timestamps on "
-        "the time timeline and the cycle index on step. The states are rebuilt with the "
-        "controller's own Kalman filter. Writes the file and prints one JSON line; works "
-        "headless. Given an .rrd, checks that it reads back and lists its entities. --spawn "
-        "opens the result in the rerun viewer.",
+        "the time timeline and the cycle index on step. A folder of several logs (a hil learn "
+        "run: one per episode) becomes one recording, the logs one after the other. The "
+        "states are rebuilt with the controller's own Kalman filter. Writes the file and "
+        "prints one JSON line; works headless. Given an .rrd, checks that it reads back and "
+        "lists its entities. --spawn opens the result in the rerun viewer.",
     )
     p.add_argument("path", metavar="PATH", help="a CAN log, a run folder, or an .rrd")
     p.add_argument(

@@ -5,6 +5,7 @@ udp_multicast run inside a loopback-only namespace is tests/hil/test_logs.py.)""
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import subprocess
 import time
@@ -84,11 +85,15 @@ def test_the_rerun_viewer_server_listens_on_loopback_only(tmp_path: Path) -> Non
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     cmd = [*argv[:-1], "--serve-grpc", "--port", str(port)]
+    # ``python -m rerun`` runs the viewer binary as its child: terminating the wrapper alone
+    # left ``rerun --serve-grpc`` running. It gets a process group of its own, and the whole
+    # group is ended, also when the test run is interrupted (KeyboardInterrupt runs finally).
     proc = subprocess.Popen(
         cmd,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         env={**os.environ, "CI": "true"},
+        start_new_session=True,
     )
     try:
         deadline = time.monotonic() + 20
@@ -98,5 +103,49 @@ def test_the_rerun_viewer_server_listens_on_loopback_only(tmp_path: Path) -> Non
             found = _listening(port)
         assert found == ["0100007F"], found  # 127.0.0.1, and nothing else
     finally:
-        proc.terminate()
+        end_process_group(proc)
+    left = _serving(port)
+    assert not left, f"the viewer outlived the test: {left}"
+
+
+def end_process_group(proc: subprocess.Popen[bytes]) -> None:
+    """SIGTERM to ``proc``'s process group (it leads one: ``start_new_session``), then SIGKILL
+    to what is left after 10 s."""
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    try:
         proc.wait(10)
+    finally:
+        deadline = time.monotonic() + 10
+        while _group_alive(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if _group_alive(proc.pid):
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def _serving(port: int) -> list[str]:
+    """The command lines of live processes started with ``--port <port>``."""
+    found = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            args = cmdline.read_bytes().split(b"\0")
+            state = (cmdline.parent / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if b"--port" in args and str(port).encode() in args and state != "Z":
+            found.append(b" ".join(args).decode(errors="replace"))
+    return found
+
+
+def _group_alive(pgid: int) -> bool:
+    """Whether any process of group ``pgid`` is still there (zombies do not count)."""
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":  # state, ppid, pgrp
+            return True
+    return False
