@@ -33,10 +33,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="the main job: balance the cart-pole and drive the P3-AT on the emulator",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Start the built-in emulator (firmware-sim serve --slcan-pty) and run the "
-        "controller against it over python-can's slcan interface, with the CRPI policies that "
-        "ship in the package: the cart-pole balances for 20 s in real time, then the P3-AT "
-        "drives from (0, 0, 0) to the path y = 1 m. Both runs are recorded (CAN log, rerun "
-        "run.rrd, summary.json) and a short summary is printed.",
+        "controller against it over --interface slcan (python-can's slcan with a buffered "
+        "reader: fast_slcan), with the CRPI policies that ship in the package: the cart-pole "
+        "balances for 20 s in real time, then the P3-AT drives from (0, 0, 0) to the path "
+        "y = 1 m. Both runs are recorded (CAN log, rerun run.rrd, summary.json) and a short "
+        "summary is printed; its last line says whether the demo worked.",
         epilog="exit codes: 0 both runs met their goal, 1 a run did not (the summary says "
         "which), 2 bad arguments, 130/143 stopped by SIGINT/SIGTERM (the stop command was "
         "sent)\n\n"

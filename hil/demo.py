@@ -5,7 +5,8 @@
 2. It loads the CRPI policy that ships in the package (``hil.policies``), or with
    ``--train`` learns one first with ``hil learn`` against a fresh emulator (person-like
    resets, recorded under ``<folder>/<task>-learn``).
-3. It connects to the pty with python-can's ``slcan`` interface and runs the controller:
+3. It connects to the pty as ``--interface slcan`` (python-can's slcan with the buffered
+   reader of ``hil.protocol.slcan``, ``fast_slcan``) and runs the controller:
    the cart-pole balances for 20 s in real time, then the P3-AT drives from (0, 0, 0) to
    the path y = 1 m (and a few seconds along it).
 4. Both runs are recorded (CAN log, rerun ``run.rrd``, ``summary.json``) under one folder.

@@ -1,10 +1,10 @@
 """``hil run``: one controller run against a node, recorded.
 
 Exit codes (:class:`hil.loop.ExitCode`): 0 the run ended as asked; 2 bad input (nothing
-moved); 3 a safety check stopped the run (the stop command was sent); 4 the bus could not be
-opened; 5 a FAULT with the bus gone during the run (e.g. the emulator and its pty died), so the
-stop command could not be sent; 130 SIGINT and 143 SIGTERM (the stop command was sent in both
-cases).
+moved); 3 a safety check stopped the run (the stop command was sent); 4 no link: the bus could
+not be opened, or no node answered in the first cycles; 5 a FAULT with the bus gone during the
+run (e.g. the emulator and its pty died), so the stop command could not be sent; 130 SIGINT and
+143 SIGTERM (the stop command was sent in both cases).
 """
 
 from __future__ import annotations
@@ -331,7 +331,7 @@ def add_parser(sub: Any) -> None:
         description="Run the 20 Hz controller: Sync, read the node's frame, Kalman filter, "
         "policy, command. Records the CAN traffic, a rerun recording and summary.json. "
         "Exit codes: 0 done, 2 bad input, 3 fault (stop command sent; also an unexpected "
-        "error during the run, reported in one error line), 4 no bus, "
+        "error during the run, reported in one error line), 4 no bus or no node answered, "
         "5 fault with the bus lost (stop command not sent), 130 SIGINT, 143 SIGTERM.",
     )
     add_task_option(p)

@@ -553,7 +553,9 @@ def test_a_bus_silent_from_the_start_never_enables(rig):
     s = r.run()
     cycles, after = r.cycles()
     assert [c.enabled for c in cycles] == [False] * 3
-    assert s["state"] == "fault" and s["exit_code"] == ExitCode.FAULT
+    # Nothing of the node ever came: not a safety fault of a node but the lack of one.
+    assert s["state"] == "fault" and s["exit_code"] == ExitCode.NO_LINK
+    assert s["fault_reason"].startswith("no node answered"), s["fault_reason"]
     assert s["active_cycles"] == 0 and s["stale_cycles"] == 3 and s["heartbeats"] == 0
     assert after[-1]["enable"] == 0
 

@@ -1,0 +1,379 @@
+"""The commands of README.md and docs/*.md, run as they are written.
+
+Every fenced ``sh`` block is read line by line (a ``\\`` joins lines, ``#`` starts a comment)
+and each command is run, in the order of its document, in a fresh folder of that document,
+with the venv's ``bin`` first on PATH (the README says to activate it):
+
+* ``firmware-sim serve ...`` (with or without ``&``) starts in the background; its ready line
+  names the pty, which stands for the ``/dev/pts/N`` (or ``/dev/pts/3``) of the commands after
+  it. It is stopped (SIGTERM, exit 0) when the document ends.
+* ``hil ...``, ``crpi ...``, ``firmware-sim ...``: run as written; exit 0 (``hil learn``: 0, the
+  goal, or 1, the budget spent with the best policy written, as docs/learn.md says).
+* ``rerun FILE.rrd`` opens a window, which this headless test cannot: the viewer beside this
+  Python must exist and ``rerun rrd verify FILE.rrd`` must accept the file it would open.
+* ``python -m benchmarks.X ...`` runs for minutes to an hour: every flag it is given must be in
+  ``python -m benchmarks.X --help``.
+* The two set-up lines of the README install a fresh venv: here the venv is this one, so the
+  main job runs as ``hil demo --lockstep`` (the README's "does the same" form); the line as
+  written, install included, is ``test_the_main_job_line_installs_and_runs`` (slow: it needs
+  the package registry). The test line is this suite itself (CI runs it as written).
+
+Fenced ``python`` blocks run as scripts in the document's folder, except those declared
+sketches below, with the reason. Inline code spans that start with ``hil``, ``crpi`` or
+``firmware-sim`` are checked against the command's parser: each flag they name must exist.
+
+A command the test does not know how to run fails the test: teach it here, so a documented
+command never goes unchecked.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import re
+import runpy
+import select
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+BIN = Path(sys.executable).parent
+PTY_PLACEHOLDER = re.compile(r"/dev/pts/(?:N|\d+)\b")
+
+#: Python blocks that are not programs, by (document, first line): why they are not run.
+SKETCHES = {
+    ("estimation.md", "est = make_estimator"): "a sketch of the API: first_frame, frame and "
+    "u_prev stand for what the text around it names",
+    ("recording.md", "from hil.recording import RunRecorder"): "a sketch of the recorder's "
+    "calls: n, sync, encoders, command and x_filtered stand for a loop's own values",
+    ("recording.md", '{"path": ...'): "the report read_can_log returns, shown as output",
+    ("slcan.md", "from firmware_sim.slcan import SlcanPtyBus"): "a sketch of the two ends of "
+    "the pty: msg and reply stand for frames the text describes",
+}
+
+
+@dataclass
+class Block:
+    doc: Path
+    lang: str
+    line: int  # 1-based line of the fence
+    text: str
+    commands: list[str] = field(default_factory=list)
+
+
+def blocks(doc: Path) -> list[Block]:
+    """The fenced sh and python blocks of ``doc``, with each shell command joined and its
+    comments dropped."""
+    out: list[Block] = []
+    lines = doc.read_text().splitlines()
+    i = 0
+    while i < len(lines):
+        m = re.match(r"^```(\w+)\s*$", lines[i])
+        if not m or m.group(1) not in ("sh", "bash", "shell", "python"):
+            i += 1
+            continue
+        start, body = i + 1, []
+        i += 1
+        while i < len(lines) and not lines[i].startswith("```"):
+            body.append(lines[i])
+            i += 1
+        block = Block(doc, "python" if m.group(1) == "python" else "sh", start, "\n".join(body))
+        if block.lang == "sh":
+            joined = re.sub(r"\\\n\s*", " ", block.text)
+            for raw in joined.splitlines():
+                tokens = shlex.split(raw, comments=True)
+                if tokens:
+                    block.commands.append(shlex.join(tokens))
+        out.append(block)
+        i += 1
+    return out
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PATH"] = f"{BIN}{os.pathsep}{env.get('PATH', '')}"  # the venv, activated
+    old = env.get("PYTHONPATH")
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + old if old else "")
+    env["CI"] = "true"  # rerun's analytics off
+    return env
+
+
+class Session:
+    """One document's commands, in one folder, with its background emulators."""
+
+    def __init__(self, doc: Path, folder: Path) -> None:
+        self.doc = doc
+        self.folder = folder
+        self.env = _env()
+        self.serving: list[tuple[subprocess.Popen[str], str]] = []
+        self.channel: str | None = None
+        self.ran: list[str] = []
+        self.skipped: list[str] = []  # commands that need kernel CAN, on a kernel without it
+
+    # -- the kinds of command
+    def run(self, command: str) -> None:
+        tokens = shlex.split(command)
+        background = tokens[-1] == "&"
+        tokens = [t for t in tokens if t != "&"]
+        if needs_kernel_can(tokens) and not kernel_has_can():
+            self.skipped.append(command)
+        elif tokens[:2] == ["firmware-sim", "serve"]:
+            self.serve(tokens)
+        elif tokens[0] in ("hil", "crpi", "firmware-sim"):
+            assert not background, f"{command}: only the emulator is documented in the background"
+            self.tool(tokens)
+        elif tokens[0] == "rerun":
+            self.viewer(tokens)
+        elif tokens[:2] == ["python", "-m"] and tokens[2].startswith("benchmarks."):
+            check_benchmark_flags(tokens)
+        elif tokens[:3] == ["python3", "-m", "venv"]:
+            self.setup_line(command)
+        else:
+            pytest.fail(f"{self.doc.name}: test_docs.py does not know how to run: {command}")
+        self.ran.append(command)
+
+    def _argv(self, tokens: list[str]) -> list[str]:
+        out = []
+        for t in tokens:
+            if PTY_PLACEHOLDER.search(t):
+                assert self.channel is not None, f"{tokens}: no emulator serves a pty yet"
+                t = PTY_PLACEHOLDER.sub(self.channel, t)
+            out.append(t)
+        exe = shutil.which(out[0], path=self.env["PATH"])
+        assert exe is not None, f"{out[0]} is not on the activated venv's PATH"
+        return [exe, *out[1:]]
+
+    def serve(self, tokens: list[str]) -> None:
+        proc = subprocess.Popen(
+            self._argv(tokens), cwd=self.folder, env=self.env, stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE, text=True, start_new_session=True,
+        )  # fmt: skip
+        assert proc.stdout is not None
+        ready, _, _ = select.select([proc.stdout], [], [], 60)
+        assert ready, f"{shlex.join(tokens)}: no ready line within 60 s"
+        line = json.loads(proc.stdout.readline())
+        assert line["ready"] is True and line["channel"].startswith("/dev/pts/"), line
+        self.serving.append((proc, shlex.join(tokens)))
+        self.channel = line["channel"]
+
+    def tool(self, tokens: list[str], extra: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
+        ok = (0, 1) if tokens[:2] == ["hil", "learn"] else (0,)
+        t0 = time.monotonic()
+        proc = subprocess.run(
+            [*self._argv(tokens), *extra], cwd=self.folder, env=self.env, capture_output=True,
+            text=True, timeout=900,
+        )  # fmt: skip
+        took = time.monotonic() - t0
+        assert proc.returncode in ok, (
+            f"{self.doc.name}: `{shlex.join(tokens)}` exited {proc.returncode} after {took:.0f} s"
+            f"\nstdout: {proc.stdout[-1500:]}\nstderr: {proc.stderr[-1500:]}"
+        )
+        print(f"{self.doc.name}: {shlex.join(tokens)}: exit {proc.returncode}, {took:.1f} s")
+        if tokens[:2] == ["hil", "learn"]:
+            line = json.loads(proc.stdout.strip().splitlines()[-1])
+            out = Path(self.folder, tokens[tokens.index("--out") + 1])
+            assert line["policy"] and out.is_file(), line  # the best policy, written
+        return proc
+
+    def viewer(self, tokens: list[str]) -> None:
+        """A window this test cannot open: the viewer exists and takes the file."""
+        assert len(tokens) == 2 and tokens[1].endswith(".rrd"), tokens
+        exe = shutil.which("rerun", path=self.env["PATH"])
+        assert exe is not None and Path(exe).parent == BIN, exe
+        proc = subprocess.run(
+            [exe, "rrd", "verify", tokens[1]], cwd=self.folder, env=self.env,
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+
+    def setup_line(self, command: str) -> None:
+        """The README's set-up lines (see the module doc)."""
+        if "pytest" in command:
+            return  # this suite itself; .ci/run runs the line as written
+        assert command.endswith(".venv/bin/hil demo"), command
+        proc = self.tool(["hil", "demo", "--lockstep"])
+        assert "hil demo: it worked" in proc.stdout, proc.stdout
+
+    def python(self, block: Block) -> None:
+        path = self.folder / f"block-{block.line}.py"
+        path.write_text(block.text + "\n")
+        proc = subprocess.run(
+            [sys.executable, str(path)], cwd=self.folder, env=self.env, capture_output=True,
+            text=True, timeout=300,
+        )  # fmt: skip
+        assert proc.returncode == 0, f"{block.doc.name}:{block.line}: {proc.stderr[-2000:]}"
+
+    def close(self) -> None:
+        for proc, command in self.serving:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(10)
+                pytest.fail(f"{command}: did not stop on SIGTERM")
+            assert proc.returncode == 0, (command, proc.returncode, proc.stderr.read())
+
+
+def needs_kernel_can(tokens: list[str]) -> bool:
+    """A command for SocketCAN (vcan0 and its set-up), which only a kernel with CAN runs."""
+    return (
+        tokens[0] in ("sudo", "modprobe", "ip")
+        or "socketcan" in tokens
+        or any(t.startswith("vcan") for t in tokens)
+    )
+
+
+def kernel_has_can() -> bool:
+    import errno
+    import socket
+
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except OSError as exc:
+        if exc.errno == errno.EAFNOSUPPORT:
+            return False
+        raise
+    return True
+
+
+def _sketch(block: Block) -> str | None:
+    for (doc, head), reason in SKETCHES.items():
+        if block.doc.name == doc and block.text.lstrip().startswith(head):
+            return reason
+    return None
+
+
+def _with_blocks() -> list[Path]:
+    return [d for d in DOCS if any(b.commands or b.lang == "python" for b in blocks(d))]
+
+
+@pytest.mark.parametrize("doc", _with_blocks(), ids=lambda d: d.name)
+def test_the_commands_of_each_document_run_as_written(doc: Path, tmp_path: Path) -> None:
+    session = Session(doc, tmp_path)
+    try:
+        for block in blocks(doc):
+            if block.lang == "python":
+                if _sketch(block) is None:
+                    session.python(block)
+                continue
+            for command in block.commands:
+                session.run(command)
+    finally:
+        session.close()
+    if session.skipped:
+        pytest.skip(
+            f"{len(session.ran)} commands ran as written; {len(session.skipped)} need kernel "
+            f"CAN (SocketCAN, vcan0), which this kernel lacks: {'; '.join(session.skipped)}"
+        )
+
+
+def test_every_python_sketch_declared_is_still_in_the_docs() -> None:
+    found = set()
+    for block in (b for d in DOCS for b in blocks(d) if b.lang == "python"):
+        for name, head in SKETCHES:
+            if block.doc.name == name and block.text.lstrip().startswith(head):
+                found.add((name, head))
+    assert found == set(SKETCHES), set(SKETCHES) - found
+
+
+# ------------------------------------------------------------------ flags of inline commands
+_HELP: dict[str, str] = {}
+
+
+def check_benchmark_flags(tokens: list[str]) -> None:
+    """Every ``--flag`` of a ``python -m benchmarks.X`` command is in its ``--help``."""
+    module = tokens[2]
+    if module not in _HELP:
+        out = io.StringIO()
+        argv = sys.argv
+        sys.argv = [module, "--help"]
+        try:
+            with contextlib.redirect_stdout(out), pytest.raises(SystemExit) as stop:
+                runpy.run_module(module, run_name="__main__", alter_sys=True)
+        finally:
+            sys.argv = argv
+        assert stop.value.code == 0, (module, out.getvalue())
+        _HELP[module] = out.getvalue()
+    for flag in _flags(tokens[3:]):
+        assert re.search(rf"{re.escape(flag)}\b", _HELP[module]), f"{shlex.join(tokens)}: {flag}"
+
+
+def _flags(tokens: list[str]) -> list[str]:
+    return [t.strip("[]").split("=", 1)[0] for t in tokens if t.strip("[]").startswith("--")]
+
+
+INLINE = re.compile(r"`((?:hil|crpi|firmware-sim|python -m benchmarks\.\w+) [^`]*)`")
+
+
+def inline_commands() -> list[tuple[str, str]]:
+    out = []
+    for doc in DOCS:
+        for m in INLINE.finditer(doc.read_text()):
+            if "--" in m.group(1):
+                out.append((doc.name, m.group(1)))
+    return sorted(set(out))
+
+
+def _subparser(parser, name: str):  # type: ignore[no-untyped-def]
+    for action in parser._subparsers._group_actions:
+        if name in action.choices:
+            return action.choices[name]
+    return None
+
+
+def test_every_flag_of_an_inline_command_exists() -> None:
+    import crpi.cli
+    import firmware_sim.cli
+    import hil.cli
+
+    parsers = {
+        "hil": hil.cli.build_parser(),
+        "crpi": crpi.cli.build_parser(),
+        "firmware-sim": firmware_sim.cli.build_parser(),
+    }
+    checked = 0
+    for doc, text in inline_commands():
+        tokens = text.replace("...", " ").split()
+        if tokens[0] == "python":
+            check_benchmark_flags(tokens)
+            checked += 1
+            continue
+        top = parsers[tokens[0]]
+        sub = _subparser(top, tokens[1]) if len(tokens) > 1 else None
+        options = {s for a in (sub or top)._actions for s in a.option_strings}
+        options |= {s for a in top._actions for s in a.option_strings}
+        for flag in _flags(tokens[1:]):
+            assert flag in options, f"{doc}: `{text}`: {tokens[0]} {tokens[1]} has no {flag}"
+        checked += 1
+    assert checked > 30  # the docs name many; a parse that finds none is broken
+
+
+@pytest.mark.slow
+def test_the_main_job_line_installs_and_runs(tmp_path: Path) -> None:
+    """The README's first command as written, in a copy of this tree: a fresh venv, the
+    install from the package registry, and ``hil demo`` in real time."""
+    text = (ROOT / "README.md").read_text()
+    line = next(c for b in blocks(ROOT / "README.md") for c in b.commands if "hil demo" in c)
+    assert line in text
+    copy = tmp_path / "crpi-hil"
+    shutil.copytree(ROOT, copy, ignore=shutil.ignore_patterns(".venv", ".git", "logs/2*"))
+    env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
+    env["CI"] = "true"
+    proc = subprocess.run(
+        line, shell=True, cwd=copy, env=env, capture_output=True, text=True, timeout=1800
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "hil demo: it worked" in proc.stdout, proc.stdout
