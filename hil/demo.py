@@ -127,6 +127,10 @@ def run_task(
             record=folder,
             metadata={"demo": True, "emulator": node.ready},
             log=log,
+            # The plant set to its start just before the first Sync: a realtime plant runs
+            # from the emulator's boot, and a busy machine took long enough to start the
+            # loop for the cart-pole to fall first.
+            start=[0.0] * len(task.plant_state_names),
         )
         code, stats = node.stop()
     summary["emulator"] = {"exit_code": code, "stats": stats.get("stats", {})}

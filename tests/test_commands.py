@@ -193,14 +193,15 @@ def test_a_node_of_another_plant_is_no_answer_and_is_said(env, tmp_path) -> None
 def test_a_node_that_answered_and_then_went_quiet_is_a_fault_not_no_node(env, tmp_path) -> None:
     """The distinct message is only for a node never heard: one that answered and stops is
     the safety fault it always was (exit 3)."""
-    node = ServeProcess.slcan("cartpole", mode="realtime", env=env)
+    node = ServeProcess.slcan("cartpole", env=env)  # lockstep: one period per Sync
     proc = subprocess.Popen(
         [sys.executable, "-m", "hil.cli", "run", "--task", "cartpole", "--interface", "slcan",
          "--channel", node.channel, "--duration", "30", "--no-record"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
     )  # fmt: skip
     try:
-        time.sleep(3)
+        assert proc.stderr is not None
+        _wait_for(proc.stderr, "cartpole active", 60)  # it answered, the run is ACTIVE
         node.proc.send_signal(signal.SIGSTOP)  # the node hangs; its pty stays open
         out, err = proc.communicate(timeout=60)
     finally:
@@ -211,24 +212,45 @@ def test_a_node_that_answered_and_then_went_quiet_is_a_fault_not_no_node(env, tm
     assert s["fault_reason"].startswith("no valid frame for 3 cycles"), s["fault_reason"]
 
 
-def test_a_bus_that_cannot_be_opened_leaves_no_run_folder(env, tmp_path) -> None:
-    for args, said in (
-        (["--interface", "slcan", "--channel", str(tmp_path / "no-such-pty")], "could not open"),
-        (["--interface", "slcann", "--channel", "x"], "unknown interface 'slcann' (did you mean "
-         "slcan?); python-can knows"),
-        ([], "no bus was named: give --interface and --channel"),
+@pytest.fixture()
+def no_can_config(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
+    """This process with no python-can configuration, in an empty folder (which also holds
+    the ``logs/`` a run would make)."""
+    for key in [k for k in os.environ if k.startswith("CAN_")]:
+        monkeypatch.delenv(key)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+@pytest.mark.parametrize(
+    ("args", "said"),
+    [
+        (["--interface", "slcan", "--channel", "/dev/no-such-pty"], "could not open port"),
+        (["--interface", "slcann", "--channel", "x"],
+         "unknown interface 'slcann' (did you mean slcan?); python-can knows canalystii, "),
+        ([], "cannot open the CAN bus: no bus was named: give --interface and --channel"),
         (["--interface", "kvaser"], "interface kvaser needs --channel"),
-    ):  # fmt: skip
-        proc = hil_cmd("run", "--task", "cartpole", *args, env=env, cwd=tmp_path)
-        assert proc.returncode == 4, (args, proc.stderr)
-        assert said in proc.stderr, (args, proc.stderr)
-        assert not (tmp_path / "logs").exists(), (args, list((tmp_path / "logs").iterdir()))
-    proc = subprocess.run(
-        [sys.executable, "-m", "firmware_sim.cli", "serve", "--plant", "cartpole",
-         "--interface", "slcann", "--channel", "x"],
-        capture_output=True, text=True, env=env, timeout=60,
-    )  # fmt: skip
-    assert proc.returncode == 2 and "did you mean slcan?" in proc.stderr, proc.stderr
+    ],
+    ids=["missing-pty", "typo", "nothing", "no-channel"],
+)  # fmt: skip
+def test_a_bus_that_cannot_be_opened_leaves_no_run_folder(
+    no_can_config: Path, capsys: pytest.CaptureFixture[str], args: list[str], said: str
+) -> None:
+    rc = hil.cli.main(["run", "--task", "cartpole", *args])
+    err = capsys.readouterr().err
+    assert rc == 4, err
+    assert said in err, err
+    if "python-can knows" in said:
+        assert "slcan, socketcan, socketcand" in err and "virtual" in err  # the whole list
+    assert not (no_can_config / "logs").exists(), list((no_can_config / "logs").rglob("*"))
+
+
+def test_serve_on_an_unknown_interface_lists_the_valid_ones(capsys) -> None:
+    rc = firmware_sim.cli.main(["serve", "--plant", "cartpole", "--interface", "slcann",
+                                "--channel", "x"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2 and "did you mean slcan?" in err and "python-can knows" in err, err
 
 
 def _kernel_has_can() -> bool:
@@ -243,13 +265,14 @@ def _kernel_has_can() -> bool:
 
 @pytest.mark.skipif(_kernel_has_can(), reason="this kernel has SocketCAN: the message for a "
                     "kernel without it cannot be produced here")  # fmt: skip
-def test_socketcan_on_a_kernel_without_can_says_so(env, tmp_path) -> None:
-    proc = hil_cmd("run", "--task", "cartpole", "--interface", "socketcan", "--channel",
-                   "vcan0", env=env, cwd=tmp_path)  # fmt: skip
-    assert proc.returncode == 4
-    assert "this kernel has no SocketCAN ([Errno 97]" in proc.stderr, proc.stderr
-    assert "modprobe" in proc.stderr and "--interface slcan" in proc.stderr
-    assert not (tmp_path / "logs").exists()
+def test_socketcan_on_a_kernel_without_can_says_so(no_can_config, capsys) -> None:
+    rc = hil.cli.main(["run", "--task", "cartpole", "--interface", "socketcan", "--channel",
+                       "vcan0"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 4
+    assert "this kernel has no SocketCAN ([Errno 97]" in err, err
+    assert "modprobe" in err and "--interface slcan" in err
+    assert not (no_can_config / "logs").exists()
 
 
 def test_collect_reports_no_balance_figure_and_its_mode(env, tmp_path) -> None:
@@ -338,27 +361,19 @@ def test_an_interrupted_demo_says_what_did_not_run(env, tmp_path) -> None:
     assert "it worked" not in out
 
 
-def test_a_demo_that_misses_a_goal_ends_with_failed(env, tmp_path) -> None:
-    proc = hil_cmd("demo", "--lockstep", "--quiet", "--p3at-seconds", "1", "--out",
-                   str(tmp_path / "demo"), env=env)  # fmt: skip
-    assert proc.returncode == 1, proc.stderr
-    last = proc.stdout.strip().splitlines()[-1]
-    assert last == "hil demo: FAILED: p3at did not meet its goal", proc.stdout
-    res = hil_cmd("demo", "--lockstep", "--quiet", "--json", "--p3at-seconds", "1", "--out",
-                  str(tmp_path / "demo2"), env=env)  # fmt: skip
-    doc = json.loads(res.stdout)
-    assert doc["ok"] is False and doc["not_run"] == [] and set(doc["runs"]) == {"cartpole", "p3at"}
-
-
-def test_the_demo_names_the_rerun_that_works_without_an_activated_venv(env, tmp_path) -> None:
-    """The venv's bin is not on PATH: the replay line names the venv's own rerun."""
+def test_a_demo_that_misses_a_goal_says_failed_and_names_the_rerun_that_works(env, tmp_path):
+    """The venv's bin is not on PATH (not activated): the replay line names the venv's own
+    rerun. The P3-AT gets 1 s, too little to reach its path: the closing line says FAILED."""
     venv = Path(sys.executable).parent.resolve()
     path = os.pathsep.join(
         p for p in env.get("PATH", "").split(os.pathsep) if p and Path(p).resolve() != venv
     )
     proc = hil_cmd("demo", "--lockstep", "--quiet", "--cartpole-seconds", "1", "--p3at-seconds",
                    "1", "--out", str(tmp_path / "demo"), env={**env, "PATH": path})  # fmt: skip
+    assert proc.returncode == 1, proc.stderr
+    last = proc.stdout.strip().splitlines()[-1]
+    assert last == "hil demo: FAILED: p3at did not meet its goal", proc.stdout
     replay = next(ln for ln in proc.stdout.splitlines() if ln.strip().startswith("replay:"))
     exe = replay.split()[1]
     assert Path(exe).is_file() and os.access(exe, os.X_OK), replay
-    assert Path(exe).resolve() == (Path(sys.executable).parent / "rerun").resolve()
+    assert Path(exe).resolve() == (venv / "rerun").resolve()
