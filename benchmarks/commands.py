@@ -18,6 +18,7 @@ import argparse
 import json
 import os
 import select
+import shutil
 import signal
 import subprocess
 import sys
@@ -98,11 +99,16 @@ def collect_3000(cwd: Path) -> float:
     return _collect(cwd)
 
 
+_EXPLORE: list[Path] = []  # the 3,000 episodes train_3000 trains on, collected once
+
+
 def train_3000(cwd: Path) -> float:
-    if not (cwd / "logs" / "explore").is_dir():
-        _collect(cwd)
-    out = cwd / "cartpole.npz"
-    out.unlink(missing_ok=True)
+    if not _EXPLORE:
+        keep = Path(tempfile.mkdtemp(prefix="cmd-explore-"))
+        _collect(keep)
+        _EXPLORE.append(keep)
+    (cwd / "logs").mkdir()
+    (cwd / "logs" / "explore").symlink_to(_EXPLORE[0] / "logs" / "explore")
     return _run(["hil", "train", "--from-logs", "logs/explore", "--out", "cartpole.npz"], cwd)[0]
 
 
@@ -233,6 +239,8 @@ def main(argv: list[str] | None = None) -> int:
     if "rebuild" in names:
         with tempfile.TemporaryDirectory(prefix="cmd-rebuild-") as tmp:
             result["rebuild"] = rebuild(Path(tmp))
+    for keep in _EXPLORE:
+        shutil.rmtree(keep, ignore_errors=True)
     emit(result)
     if not args.no_write:
         previous = ROOT / "benchmarks" / "results" / "commands.json"

@@ -18,9 +18,11 @@ with the venv's ``bin`` first on PATH (the README says to activate it):
   written, install included, is ``test_the_main_job_line_installs_and_runs`` (slow: it needs
   the package registry). The test line is this suite itself (CI runs it as written).
 
-Fenced ``python`` blocks run as scripts in the document's folder, except those declared
-sketches below, with the reason. Inline code spans that start with ``hil``, ``crpi`` or
-``firmware-sim`` are checked against the command's parser: each flag they name must exist.
+A document in ``SLOW_DOCS`` runs as written only under ``-m slow``; the suite parses its
+commands with their own parsers. Fenced ``python`` blocks run as scripts in the document's
+folder, except those declared sketches below, with the reason. Inline code spans that start
+with ``hil``, ``crpi``, ``firmware-sim`` or ``python -m benchmarks.`` are checked against the
+command's parser (or ``--help``): each flag they name must exist.
 
 A command the test does not know how to run fails the test: teach it here, so a documented
 command never goes unchecked.
@@ -41,6 +43,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -260,7 +263,23 @@ def _with_blocks() -> list[Path]:
     return [d for d in DOCS if any(b.commands or b.lang == "python" for b in blocks(d))]
 
 
-@pytest.mark.parametrize("doc", _with_blocks(), ids=lambda d: d.name)
+#: Documents whose commands run too long for the suite CI runs, with why: they run as
+#: written under ``-m slow``, and in the suite every command of theirs is parsed by its
+#: command's own parser (``test_the_commands_of_a_slow_document_parse``).
+SLOW_DOCS = {
+    "learn.md": "hil learn on firmware-sim serve --variant 3 runs until its goal or its budget "
+    "(50 resets): 605 s here, the budget spent",
+}
+
+
+def _params() -> list[object]:
+    return [
+        pytest.param(d, id=d.name, marks=[pytest.mark.slow] if d.name in SLOW_DOCS else [])
+        for d in _with_blocks()
+    ]
+
+
+@pytest.mark.parametrize("doc", _params())
 def test_the_commands_of_each_document_run_as_written(doc: Path, tmp_path: Path) -> None:
     session = Session(doc, tmp_path)
     try:
@@ -278,6 +297,26 @@ def test_the_commands_of_each_document_run_as_written(doc: Path, tmp_path: Path)
             f"{len(session.ran)} commands ran as written; {len(session.skipped)} need kernel "
             f"CAN (SocketCAN, vcan0), which this kernel lacks: {'; '.join(session.skipped)}"
         )
+
+
+@pytest.mark.parametrize("name", sorted(SLOW_DOCS))
+def test_the_commands_of_a_slow_document_parse(name: str) -> None:
+    """What the suite checks of a document it cannot run (SLOW_DOCS): each hil, crpi and
+    firmware-sim command is accepted by that command's own parser, and each benchmark's flags
+    are in its --help."""
+    commands = [c for b in blocks(ROOT / "docs" / name) for c in b.commands]
+    assert commands, name
+    for command in commands:
+        tokens = [t for t in shlex.split(command) if t != "&"]
+        if tokens[0] in PARSERS:
+            try:
+                PARSERS[tokens[0]]().parse_args(tokens[1:])
+            except SystemExit as exc:
+                pytest.fail(f"{name}: `{command}` is refused by its parser (exit {exc.code})")
+        elif tokens[:2] == ["python", "-m"]:
+            check_benchmark_flags(tokens)
+        else:
+            pytest.fail(f"{name}: test_docs.py does not know how to check: {command}")
 
 
 def test_every_python_sketch_declared_is_still_in_the_docs() -> None:
@@ -301,7 +340,13 @@ def check_benchmark_flags(tokens: list[str]) -> None:
         argv = sys.argv
         sys.argv = [module, "--help"]
         try:
-            with contextlib.redirect_stdout(out), pytest.raises(SystemExit) as stop:
+            with (
+                warnings.catch_warnings(),
+                contextlib.redirect_stdout(out),
+                pytest.raises(SystemExit) as stop,
+            ):
+                # runpy warns when another test imported the module already: it runs anew.
+                warnings.filterwarnings("ignore", "'benchmarks", RuntimeWarning)
                 runpy.run_module(module, run_name="__main__", alter_sys=True)
         finally:
             sys.argv = argv
@@ -334,16 +379,23 @@ def _subparser(parser, name: str):  # type: ignore[no-untyped-def]
     return None
 
 
-def test_every_flag_of_an_inline_command_exists() -> None:
+def _parsers():  # type: ignore[no-untyped-def]
     import crpi.cli
     import firmware_sim.cli
     import hil.cli
 
-    parsers = {
-        "hil": hil.cli.build_parser(),
-        "crpi": crpi.cli.build_parser(),
-        "firmware-sim": firmware_sim.cli.build_parser(),
+    return {
+        "hil": hil.cli.build_parser,
+        "crpi": crpi.cli.build_parser,
+        "firmware-sim": firmware_sim.cli.build_parser,
     }
+
+
+PARSERS = _parsers()
+
+
+def test_every_flag_of_an_inline_command_exists() -> None:
+    parsers = {name: build() for name, build in PARSERS.items()}
     checked = 0
     for doc, text in inline_commands():
         tokens = text.replace("...", " ").split()
