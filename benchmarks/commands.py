@@ -31,6 +31,7 @@ from typing import Any
 from benchmarks._report import ROOT, emit, machine, update_section, write_json
 
 BIN = Path(sys.executable).parent
+RESULTS = ROOT / "benchmarks" / "results"
 
 
 def _env() -> dict[str, str]:
@@ -112,18 +113,21 @@ def train_3000(cwd: Path) -> float:
     return _run(["hil", "train", "--from-logs", "logs/explore", "--out", "cartpole.npz"], cwd)[0]
 
 
-COMMANDS: dict[str, tuple[str, Callable[[Path], float]]] = {
-    "demo_lockstep": ("hil demo --lockstep", demo_lockstep),
-    "demo_realtime": ("hil demo", demo_realtime),
-    "demo_pendulum": ("hil demo --pendulum --lockstep", demo_pendulum),
-    "demo_train": ("hil demo --train --lockstep", demo_train),
+#: name -> (the command as the docs write it, what it runs against, the timed function)
+COMMANDS: dict[str, tuple[str, str, Callable[[Path], float]]] = {
+    "demo_lockstep": ("hil demo --lockstep", "", demo_lockstep),
+    "demo_realtime": ("hil demo", "", demo_realtime),
+    "demo_pendulum": ("hil demo --pendulum --lockstep", "", demo_pendulum),
+    "demo_train": ("hil demo --train --lockstep", "", demo_train),
     "collect_3000": (
         "hil collect --task cartpole --episodes 3000 --interface slcan --channel /dev/pts/N "
-        "--record logs/explore (against firmware-sim serve --plant cartpole --slcan-pty --seed 1)",
+        "--record logs/explore",
+        "firmware-sim serve --plant cartpole --slcan-pty --seed 1",
         collect_3000,
     ),
     "train_3000": (
-        "hil train --from-logs logs/explore --out cartpole.npz (the 3,000 episodes above)",
+        "hil train --from-logs logs/explore --out cartpole.npz",
+        "the 3,000 episodes of the hil collect row",
         train_3000,
     ),
 }
@@ -170,14 +174,17 @@ def table(result: dict[str, Any]) -> str:
         "work, whose load average at each start is in the JSON). Each command as the README "
         "and the docs write it, in a fresh folder, wall time of each run:",
         "",
-        "| command | runs | seconds (min - max) | load average at the starts |",
-        "|---|---:|---:|---:|",
+        "| command | against | runs | seconds (min - max) | load average at the starts |",
+        "|---|---|---:|---:|---:|",
     ]
     for row in result["commands"].values():
         loads = row["load_average"]
+        against = f"`{row['against']}`" if row.get("against", "").startswith("firmware") else ""
+        against = against or row.get("against", "")
         lines.append(
-            f"| `{row['command']}` | {len(row['seconds'])} | {min(row['seconds']):.1f} - "
-            f"{max(row['seconds']):.1f} | {min(loads):.1f} - {max(loads):.1f} |"
+            f"| `{row['command']}` | {against} | {len(row['seconds'])} | "
+            f"{min(row['seconds']):.1f} - {max(row['seconds']):.1f} | "
+            f"{min(loads):.1f} - {max(loads):.1f} |"
         )
     if result.get("rebuild"):
         lines += [
@@ -208,7 +215,15 @@ def main(argv: list[str] | None = None) -> int:
         help="comma-separated names to run (" + ", ".join([*COMMANDS, "rebuild"]) + ") [all]",
     )
     ap.add_argument("--no-write", action="store_true", help="print only; write no file")
+    ap.add_argument(
+        "--report",
+        action="store_true",
+        help="only write docs/RESULTS.md's table again from benchmarks/results/commands.json",
+    )
     args = ap.parse_args(argv)
+    if args.report:
+        update_section("commands", table(json.loads((RESULTS / "commands.json").read_text())))
+        return 0
     names = args.only.split(",") if args.only else [*COMMANDS, "rebuild"]
     unknown = sorted(set(names) - {*COMMANDS, "rebuild"})
     if unknown:
@@ -223,9 +238,10 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         if name == "rebuild":
             continue
-        command, fn = COMMANDS[name]
+        command, against, fn = COMMANDS[name]
         row: dict[str, Any] = {
             "command": command,
+            "against": against,
             "date": result["date"],
             "seconds": [],
             "load_average": [],
@@ -243,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(keep, ignore_errors=True)
     emit(result)
     if not args.no_write:
-        previous = ROOT / "benchmarks" / "results" / "commands.json"
+        previous = RESULTS / "commands.json"
         if args.only and previous.is_file():  # keep the commands not run this time
             old = json.loads(previous.read_text())
             result["commands"] = {**old.get("commands", {}), **result["commands"]}

@@ -421,7 +421,14 @@ def test_the_main_job_line_installs_and_runs(tmp_path: Path) -> None:
     line = next(c for b in blocks(ROOT / "README.md") for c in b.commands if "hil demo" in c)
     assert line in text
     copy = tmp_path / "crpi-hil"
-    shutil.copytree(ROOT, copy, ignore=shutil.ignore_patterns(".venv", ".git", "logs/2*"))
+
+    def ignore(folder: str, names: list[str]) -> set[str]:
+        dropped = {n for n in names if n in (".venv", ".git", "__pycache__", ".mypy_cache")}
+        if Path(folder) == ROOT / "logs":  # recordings of earlier runs
+            dropped |= {n for n in names if n[:1].isdigit()}
+        return dropped
+
+    shutil.copytree(ROOT, copy, ignore=ignore)
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
     env["CI"] = "true"
     proc = subprocess.run(
