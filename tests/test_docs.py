@@ -95,12 +95,24 @@ def blocks(doc: Path) -> list[Block]:
         if block.lang == "sh":
             joined = re.sub(r"\\\n\s*", " ", block.text)
             for raw in joined.splitlines():
-                tokens = shlex.split(raw, comments=True)
-                if tokens:
-                    block.commands.append(shlex.join(tokens))
+                if shlex.split(raw, comments=True):  # not blank, not only a comment
+                    block.commands.append(_uncommented(raw))
         out.append(block)
         i += 1
     return out
+
+
+def _uncommented(line: str) -> str:
+    """``line`` without its trailing ``# comment`` (a ``#`` outside quotes, after a space)."""
+    quote = None
+    for i, ch in enumerate(line):
+        if quote:
+            quote = None if ch == quote else quote
+        elif ch in "'\"":
+            quote = ch
+        elif ch == "#" and (i == 0 or line[i - 1].isspace()):
+            return line[:i].strip()
+    return line.strip()
 
 
 def _env() -> dict[str, str]:
