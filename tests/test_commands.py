@@ -196,7 +196,8 @@ def test_a_node_that_answered_and_then_went_quiet_is_a_fault_not_no_node(env, tm
     node = ServeProcess.slcan("cartpole", env=env)  # lockstep: one period per Sync
     proc = subprocess.Popen(
         [sys.executable, "-m", "hil.cli", "run", "--task", "cartpole", "--interface", "slcan",
-         "--channel", node.channel, "--duration", "30", "--no-record"],
+         "--channel", node.channel, "--mode", "lockstep", "--cycles", "1000000",
+         "--no-record"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
     )  # fmt: skip
     try:
@@ -326,11 +327,12 @@ def _wait_for(stream, text: str, timeout: float) -> str:  # type: ignore[no-unty
 
 
 def test_an_interrupted_run_says_so(env, tmp_path) -> None:
+    """Lockstep (a realtime run on a machine at load 10 could fault before the signal)."""
     with ServeProcess.slcan("cartpole", env=env) as node:
         proc = subprocess.Popen(
             [sys.executable, "-m", "hil.cli", "run", "--task", "cartpole", "--interface",
-             "slcan", "--channel", node.channel, "--duration", "60", "--record",
-             str(tmp_path / "run")],
+             "slcan", "--channel", node.channel, "--mode", "lockstep", "--cycles", "1000000",
+             "--record", str(tmp_path / "run")],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
         )  # fmt: skip
         assert proc.stderr is not None
@@ -344,8 +346,11 @@ def test_an_interrupted_run_says_so(env, tmp_path) -> None:
 
 
 def test_an_interrupted_demo_says_what_did_not_run(env, tmp_path) -> None:
+    """Lockstep, with a long cart-pole run: the signal comes while it runs, whatever the load
+    of the machine (a realtime cart-pole on a machine at load 10 fell before the signal)."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hil.cli", "demo", "--out", str(tmp_path / "demo")],
+        [sys.executable, "-m", "hil.cli", "demo", "--lockstep", "--cartpole-seconds", "600",
+         "--out", str(tmp_path / "demo")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
     )  # fmt: skip
     assert proc.stderr is not None
