@@ -10,7 +10,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from crpi.command import add_debug, run_command
+from crpi.command import Parser, add_debug, add_version, run_command
 from crpi.command import error_line as _error_line
 
 #: The largest magnitude of a number on the command line (seconds, periods): far beyond any
@@ -20,10 +20,11 @@ MAX_PERIOD = 10.0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="hil",
         description="Hardware-in-the-loop controller with policies learned by CRPI.",
     )
+    add_version(parser, "hil")
     add_debug(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
@@ -32,10 +33,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="the main job: balance the cart-pole and drive the P3-AT on the emulator",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Start the built-in emulator (firmware-sim serve --slcan-pty) and run the "
-        "controller against it over python-can's slcan interface, with the CRPI policies that "
-        "ship in the package: the cart-pole balances for 20 s in real time, then the P3-AT "
-        "drives from (0, 0, 0) to the path y = 1 m. Both runs are recorded (CAN log, rerun "
-        "run.rrd, summary.json) and a short summary is printed.",
+        "controller against it over --interface slcan (python-can's slcan with a buffered "
+        "reader: fast_slcan), with the CRPI policies that ship in the package: the cart-pole "
+        "balances for 20 s in real time, then the P3-AT drives from (0, 0, 0) to the path "
+        "y = 1 m. Both runs are recorded (CAN log, rerun run.rrd, summary.json) and a short "
+        "summary is printed; its last line says whether the demo worked.",
         epilog="exit codes: 0 both runs met their goal, 1 a run did not (the summary says "
         "which), 2 bad arguments, 130/143 stopped by SIGINT/SIGTERM (the stop command was "
         "sent)\n\n"
