@@ -208,11 +208,15 @@ class PVFBasis(Basis):
         num = w @ self.eigenvectors
         den = dx[:, None] - lam
         bad = np.abs(den) <= SINGULAR_RTOL * np.maximum(dx[:, None], lam)
-        bad &= (dx > 0.0)[:, None]  # rows without any weight are zeroed by the caller
+        empty = (dx == 0.0)[:, None]  # rows without any weight: zeroed by the caller
+        bad &= ~empty
+        # 1 where a row has no weight: 0 / (0 - lambda_0) would be 0 / 0 (a warning and a
+        # NaN the caller then zeroes); the other rows are divided as they are.
+        safe = np.where(empty, 1.0, den)
         if not bad.any():
-            out: NDArray[np.float64] = num / den
+            out: NDArray[np.float64] = num / safe
             return out, 0
-        out = num / np.where(bad, 1.0, den)
+        out = num / np.where(bad, 1.0, safe)
         rows, cols = np.nonzero(bad)
         nearest = d2[rows].argmin(axis=1)
         on_vertex = d2[rows, nearest] <= 1e-24 * (1.0 + self.kernel.sigma)

@@ -140,7 +140,7 @@ class Session:
     def run(self, command: str) -> None:
         tokens = shlex.split(command)
         background = tokens[-1] == "&"
-        tokens = [t for t in tokens if t != "&"]
+        tokens, self.stdin = operator_enter([t for t in tokens if t != "&"])
         if needs_kernel_can(tokens) and not kernel_has_can():
             self.skipped.append(command)
         elif tokens[:2] == ["firmware-sim", "serve"]:
@@ -187,7 +187,7 @@ class Session:
         t0 = time.monotonic()
         proc = subprocess.run(
             [*self._argv(tokens), *extra], cwd=self.folder, env=self.env, capture_output=True,
-            text=True, timeout=900,
+            text=True, timeout=900, input=getattr(self, "stdin", None),
         )  # fmt: skip
         took = time.monotonic() - t0
         assert proc.returncode in ok, (
@@ -319,7 +319,7 @@ def test_the_commands_of_a_slow_document_parse(name: str) -> None:
     commands = [c for b in blocks(ROOT / "docs" / name) for c in b.commands]
     assert commands, name
     for command in commands:
-        tokens = [t for t in shlex.split(command) if t != "&"]
+        tokens, _ = operator_enter([t for t in shlex.split(command) if t != "&"])
         if tokens[0] in PARSERS:
             try:
                 PARSERS[tokens[0]]().parse_args(tokens[1:])
@@ -338,6 +338,14 @@ def test_every_python_sketch_declared_is_still_in_the_docs() -> None:
             if block.doc.name == name and block.text.lstrip().startswith(head):
                 found.add((name, head))
     assert found == set(SKETCHES), set(SKETCHES) - found
+
+
+def operator_enter(tokens: list[str]) -> tuple[list[str], str | None]:
+    """``yes "" | CMD`` (an operator who only presses Enter): CMD's tokens, and the Enter
+    presses to give it on stdin; other commands as they are, with no stdin."""
+    if tokens[:3] == ["yes", "", "|"]:
+        return tokens[3:], "\n" * 1000
+    return tokens, None
 
 
 # ------------------------------------------------------------------ flags of inline commands
