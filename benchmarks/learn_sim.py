@@ -52,6 +52,7 @@ PERSON_THETA = 0.05  # rad
 # ablations measured before 2026-12-16 18:10 ran with 2 (one period less at rest).
 WARMUP_CYCLES = 3
 CHECK_CYCLES = 10_000
+GOAL_CYCLES = 2000  # hil learn's default --goal-cycles: the length of an evaluation
 
 
 def cartpole_variant(n: int) -> Any:
@@ -161,13 +162,19 @@ class SimRig:
         )
 
 
+CHECK_STARTS = 3
+
+
 def check(policy: Any, params: Any, seed: int, cycles: int = CHECK_CYCLES) -> dict[str, Any]:
-    """The final test: ``policy`` from a new person-like start for ``cycles`` acted cycles;
-    success when the TRUE state stays inside the reward region throughout."""
-    rig = SimRig(params, seed=seed)
-    res = rig.run_episode(EpisodeRequest("evaluate", policy, cycles, label="check"))
-    ok = res.outcome["true_balanced"] >= cycles
-    return {"success": bool(ok), "balanced": int(res.outcome["true_balanced"])}
+    """The final test: ``policy`` from ``CHECK_STARTS`` new person-like starts for ``cycles``
+    acted cycles each; success when the TRUE state stays inside the reward region throughout,
+    from every start."""
+    runs = []
+    for i in range(CHECK_STARTS):
+        rig = SimRig(params, seed=seed * 10 + i)
+        res = rig.run_episode(EpisodeRequest("evaluate", policy, cycles, label="check"))
+        runs.append(int(res.outcome["true_balanced"]))
+    return {"success": all(r >= cycles for r in runs), "balanced": runs}
 
 
 def run_variant(
@@ -183,7 +190,7 @@ def run_variant(
 
     params = cartpole_variant(variant)
     rig = SimRig(params, seed=1_000 * variant + seed)
-    learner = make_learner(CARTPOLE, method=method, seed=seed, **options)
+    learner = make_learner(CARTPOLE, method=method, seed=seed, goal_cycles=GOAL_CYCLES, **options)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -211,12 +218,39 @@ def run_variant(
     out["compare"] = {}
     last = len(res.rows) - 1 if res.rows else 0
     for other in compare:
-        lo = make_learner(CARTPOLE, method=other, seed=seed, **options)
+        lo = make_learner(CARTPOLE, method=other, seed=seed, goal_cycles=GOAL_CYCLES, **options)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             pol, _ = lo.fit(last, res.episodes)
         out["compare"][other] = check(pol, params, seed=900_000 + 1_000 * variant + seed)
     return out
+
+
+def report() -> str:
+    """The ablation table of docs/RESULTS.md from benchmarks/results/learn_sim-*.json: one
+    row per saved run (``--save NAME``)."""
+    from benchmarks._report import RESULTS_DIR
+
+    rows = [
+        "| learner (one change from the default) | options | goal reached | 3 x 10,000-cycle "
+        "check passed | resets: median / max | rig time (s): median | seconds |",
+        "|---|---|---:|---:|---|---:|---:|",
+    ]
+    files = sorted(
+        RESULTS_DIR.glob("learn_sim-*.json"), key=lambda f: (f.stem != "learn_sim-default", f.stem)
+    )
+    for f in files:
+        d = json.loads(f.read_text())
+        runs = d["runs"]
+        resets = [r["resets"] for r in runs]
+        rig = [r["rig_seconds"] for r in runs]
+        opts = ", ".join(f"`{k}={json.dumps(v)}`" for k, v in d["options"].items()) or "-"
+        rows.append(
+            f"| {f.stem.removeprefix('learn_sim-')} | {opts} | {d['goal_reached']}/{len(runs)} | "
+            f"{d['check_success']}/{len(runs)} | {np.median(resets):.0f} / {max(resets)} | "
+            f"{np.median(rig):.0f} | {d['seconds']:.0f} |"
+        )
+    return "\n".join(rows)
 
 
 def _parse_options(items: list[str]) -> dict[str, Any]:
@@ -227,15 +261,9 @@ def _parse_options(items: list[str]) -> dict[str, Any]:
     return out
 
 
-def _variants(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        lo, _, hi = part.partition("-")
-        out.extend(range(int(lo), int(hi or lo) + 1))
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
+    from benchmarks._report import parse_ranges
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="variants 1-3, budget 20 resets")
     ap.add_argument("--variants", default=None, help="e.g. 1-10 or 1,4,7 (default 1-10)")
@@ -246,12 +274,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-rig-seconds", type=float, default=600.0)
     ap.add_argument("--out", default=None)
     ap.add_argument(
+        "--save",
+        metavar="NAME",
+        help="also write benchmarks/results/learn_sim-NAME.json (with the command and seconds)",
+    )
+    ap.add_argument(
         "--compare",
         default="",
         help="methods refitted on the same episodes, e.g. rpi-random,lspi-rbf",
     )
+    ap.add_argument("--report", action="store_true", help="print the ablation table and stop")
     args = ap.parse_args(argv)
-    variants = _variants(args.variants or ("1-3" if args.quick else "1-10"))
+    if args.report:
+        print(report())
+        return 0
+    variants = parse_ranges(args.variants or ("1-3" if args.quick else "1-10"))
     options = _parse_options(args.option)
     budget = Budget(
         min(args.max_resets, 20) if args.quick else args.max_resets, args.max_rig_seconds
@@ -266,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
     ok = [r for r in runs if r["check"]["success"]]
     goal = [r for r in runs if r["goal"]]
     summary = {
+        "command": "python -m benchmarks.learn_sim " + " ".join(argv or sys.argv[1:]),
+        "seconds": round(time.perf_counter() - t0, 1),
         "method": args.method,
         "options": options,
         "seed": args.seed,
@@ -286,6 +325,10 @@ def main(argv: list[str] | None = None) -> int:
         "runs": runs,
     }
     text = json.dumps(summary, indent=1)
+    if args.save:
+        from benchmarks._report import machine, write_json
+
+        write_json(f"learn_sim-{args.save}", {**summary, "machine": machine()})
     if args.out:
         with open(args.out, "w") as fh:
             fh.write(text + "\n")
