@@ -297,6 +297,14 @@ class P3atLearner:
         self.plant: P3atOdometryModel | None = None
         self._potential: _Grid | None = None
 
+    def recorded_options(self) -> dict[str, Any]:
+        """Every option as ``learn.json`` records it (JSON: tuples as lists), so that a
+        rebuild or a resume uses these, not later defaults."""
+        o = self.options
+        return {
+            f.name: list(v) if isinstance(v := getattr(o, f.name), tuple) else v for f in fields(o)
+        }
+
     # -- the goal -------------------------------------------------------------------------
 
     def _runs(self, episodes: Sequence[RecordedEpisode]) -> dict[int, list[float]]:

@@ -7,6 +7,7 @@ tests stay fast; benchmarks/learn_sim_p3at.py runs the learner on the emulated r
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Any
 
@@ -324,6 +325,9 @@ def test_the_ranking_prefers_the_schedule_that_does_not_circle() -> None:
     assert scores[1] < 0 < scores[2]  # set 1 everywhere is slower near the path
 
 
-def test_unknown_option_is_refused() -> None:
+def test_unknown_option_is_refused_and_recorded_options_rebuild_the_learner() -> None:
     with pytest.raises(ValueError, match="unknown P3-AT learner option"):
         make_p3at_learner(gama=0.9)
+    learner = make_p3at_learner(seed=2, hold=5, eval_pose=(0.0, 0.5, 0.0))
+    recorded = json.loads(json.dumps(learner.recorded_options()))
+    assert make_p3at_learner(seed=2, **recorded).options == learner.options
