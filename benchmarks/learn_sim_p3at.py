@@ -396,6 +396,7 @@ def _one_variant(n: int, args: argparse.Namespace, feasible: dict[str, Any]) -> 
     runs = repeated_runs(run, policies, poses, args.pose_runs)
     table = pose_table(runs, feasible["poses"])
     return {
+        "model": _model_check(learner, params, feasible),
         "variant": n,
         "params": dataclasses.asdict(params),
         "resets": res.resets,
@@ -427,6 +428,33 @@ def _one_variant(n: int, args: argparse.Namespace, feasible: dict[str, Any]) -> 
     }
 
 
+def _model_check(learner: Any, params: P3atParams, feasible: dict[str, Any]) -> dict[str, Any]:
+    """The learner's last grey-box model against the variant: its lag against the robot's,
+    and its noise-free times to the path of each fixed set from the box poses against the
+    noise-free emulator's (``feasible``)."""
+    from hil.learning.p3at import _model_times
+
+    plant = learner.plant
+    if plant is None:
+        return {}
+    poses = np.array([r["pose"] for r in feasible["poses"]])
+    model = _model_times(plant, plant.at_rest(poses), 3000)
+    errors = []
+    for i, r in enumerate(feasible["poses"]):
+        for a, t in enumerate(r["fixed"]):
+            m = model[a, i]
+            if t is not None and math.isfinite(m):
+                errors.append(abs(m - t) / t)
+            elif (t is None) != (not math.isfinite(m)):
+                errors.append(1.0)  # one reaches the path, the other does not
+    return {
+        "constants": plant.constants.describe(),
+        "true_tau": params.wheel_time_constant,
+        "fixed_time_error_median": float(np.median(errors)) if errors else None,
+        "fixed_time_error_max": float(np.max(errors)) if errors else None,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.learn_sim_p3at", description=__doc__)
     ap.add_argument("--variants", type=int, nargs="+", default=[0, 1, 2, 3, 4])
@@ -444,7 +472,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--feasibility-json", default="", help="reuse a --feasibility run's JSON (same poses)"
     )
+    ap.add_argument(
+        "--report", nargs="+", metavar="JSON", help="only print the ablation table of these runs"
+    )
     args = ap.parse_args(argv)
+    if args.report:
+        print(report(args.report))
+        return 0
     if args.quick:
         args.variants, args.poses = args.variants[:1], min(args.poses, 5)
     command = "python -m benchmarks.learn_sim_p3at " + " ".join(argv or sys.argv[1:])
@@ -476,6 +510,42 @@ def main(argv: list[str] | None = None) -> int:
     _write(out, args.out)
     print(json.dumps(out["summary"], indent=1))
     return 0
+
+
+def report(paths: list[str]) -> str:
+    """The ablation table of docs/RESULTS.md from ``benchmarks.learn_sim_p3at --out`` files,
+    one row each: the options, from (0, 0, 0) (learned median beats every fixed set), the
+    resets and rig time of the learning runs, the box poses (won of the winnable, slower by
+    more than 2 % of the others) and the fits' time."""
+    out = [
+        "| options | beats every set from (0, 0, 0) | resets per variant | rig time (s), "
+        "median | box: won of the winnable | box: slower by > 2 % of the others | "
+        "fit (s), median | run (s) |",
+        "|---|---:|---|---:|---:|---:|---:|---:|",
+    ]
+    for path in paths:
+        with open(path) as f:
+            doc = json.load(f)
+        vs = doc["variants"]
+        opts = doc["command"].split("--options", 1)
+        name = opts[1].split("--", 1)[0].strip().strip("'") if len(opts) > 1 else "{}"
+        fits = [
+            it["train_seconds"]
+            for v in vs
+            for it in v["iterations"]
+            if it["train_seconds"] and it["train_seconds"] > 0.5
+        ]
+        won = sum(v["box"]["won_of_winnable"] for v in vs)
+        win = sum(v["box"]["winnable"] for v in vs)
+        out.append(
+            f"| `{name}` | {sum(v['beats_every_fixed_from_origin'] for v in vs)}/{len(vs)} | "
+            + " ".join(str(v["resets"]) for v in vs)
+            + f" | {np.median([v['rig_seconds'] for v in vs]):.0f} | {won} of {win} | "
+            f"{sum(v['box']['slower_of_others'] for v in vs)} of "
+            f"{sum(v['box']['others'] for v in vs)} | "
+            f"{np.median(fits) if fits else 0:.0f} | {doc.get('seconds', 0):.0f} |"
+        )
+    return "\n".join(out)
 
 
 def _write(doc: dict[str, Any], path: str) -> None:
