@@ -35,7 +35,11 @@ def build_parser() -> argparse.ArgumentParser:
         "controller against it over python-can's slcan interface, with the CRPI policies that "
         "ship in the package: the cart-pole balances for 20 s in real time, then the P3-AT "
         "drives from (0, 0, 0) to the path y = 1 m. Both runs are recorded (CAN log, rerun "
-        "run.rrd, summary.json) and a short summary is printed.",
+        "run.rrd, summary.json) and a short summary is printed. With --interface (and "
+        "--channel) it starts no emulator: the runs go over that python-can bus to the nodes "
+        "already serving there, one per task (firmware-sim serve --plant P --interface I "
+        "--channel C --mode realtime, or --mode lockstep for --lockstep), each plant first "
+        "staged at rest at the origin through SimControl.",
         epilog="exit codes: 0 both runs met their goal, 1 a run did not (the summary says "
         "which), 2 bad arguments, 130/143 stopped by SIGINT/SIGTERM (the stop command was "
         "sent)\n\n"
@@ -55,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
         "recorded beside the runs) instead of loading the shipped ones",
     )
     demo.add_argument("--out", type=Path, help="the folder for both recordings [logs/<time>-demo]")
+    from hil.protocol.transport import add_bus_options
+
+    add_bus_options(demo)  # --interface/--channel: nodes already on a bus, e.g. socketcan vcan0
     from hil.tasks import TASKS
 
     for t in TASKS.values():  # --cartpole-seconds, --p3at-seconds: one per demo task
@@ -123,7 +130,9 @@ def check_arguments(args: argparse.Namespace) -> None:
     period = getattr(args, "period", None)
     if period is not None and not 0 < period <= MAX_PERIOD:
         raise ValueError(f"--period must be in (0, {MAX_PERIOD:g}] s, got {period}")
-    if args.command in ("run", "collect", "learn"):
+    if args.command in ("run", "collect", "learn") or (
+        args.command == "demo" and args.interface is not None
+    ):
         from hil.protocol.transport import check_transport, configured_interface
 
         check_transport(

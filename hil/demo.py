@@ -12,9 +12,14 @@
 5. It prints a short human summary and where the recordings are.
 
 ``--lockstep`` runs the same thing as fast as the two processes can go: the emulator
-advances one control period per Sync. ``--pendulum`` (or the old ``--episodes``/``--runs``
-flags) runs the learning comparison on the LSPI inverted pendulum that ``hil demo`` was
-before the CAN loop existed.
+advances one control period per Sync. ``--interface``/``--channel`` (e.g. ``socketcan``
+``vcan0``) start no emulator: each run goes over that bus to the node already serving
+there for its task (``firmware-sim serve --plant P --interface ... --channel ...`` in the
+same mode), whose plant is first staged at rest at the origin through SimControl (a node
+that has served for a while has let its pole fall).
+
+``--pendulum`` (or the old ``--episodes``/``--runs`` flags) runs the learning comparison on
+the LSPI inverted pendulum that ``hil demo`` was before the CAN loop existed.
 """
 
 from __future__ import annotations
@@ -99,8 +104,12 @@ def run_task(
     seconds: float,
     seed: int,
     log: Callable[[str], None],
+    interface: str | None = None,
+    channel: str | None = None,
 ) -> dict[str, Any]:
-    """One recorded run of ``task_name`` against a fresh emulator process."""
+    """One recorded run of ``task_name`` against a fresh emulator process, or, with
+    ``interface``, against the node already serving on that bus (its plant staged at rest
+    at the origin first)."""
     from firmware_sim.process import ServeProcess
     from hil.loop import LoopConfig
     from hil.run import check_policy, execute
@@ -115,6 +124,21 @@ def run_task(
         cycles=round(seconds / task.period),
         after_goal=task.demo_after_goal,
     )
+    if interface is not None:
+        log(f"hil demo: {task_name}: the node on {interface} {channel} ({mode})")
+        summary = execute(
+            task,
+            policy,
+            interface=interface,
+            channel=channel,
+            config=config,
+            record=folder,
+            metadata={"demo": True, "bus": {"interface": interface, "channel": channel}},
+            log=log,
+            start=np.zeros(len(task.plant_state_names)),
+        )
+        summary["emulator"] = {"interface": interface, "channel": channel}
+        return summary
     with ServeProcess.slcan(task_name, mode=mode, seed=seed) as node:
         log(f"hil demo: {task_name}: firmware-sim serve on {node.channel} ({mode})")
         summary = execute(
@@ -140,9 +164,13 @@ def run_demo(
     seed: int = 0,
     seconds: dict[str, float] | None = None,
     log: Callable[[str], None] | None = None,
+    interface: str | None = None,
+    channel: str | None = None,
 ) -> dict[str, Any]:
     """One run per demo task (:func:`demo_tasks`), ``seconds[task]`` long (default the
-    task's ``demo_seconds``); returns ``{"folder", "mode", "runs": {task: summary}}``."""
+    task's ``demo_seconds``), each against a fresh emulator behind an SLCAN pty or, with
+    ``interface``, against the nodes on that bus; returns ``{"folder", "mode", "runs":
+    {task: summary}}``."""
     say = log or (lambda text: print(text, file=sys.stderr, flush=True))
     folder = Path(out) if out is not None else demo_folder()
     runs: dict[str, Any] = {}
@@ -157,6 +185,8 @@ def run_demo(
             seconds=(seconds or {}).get(name, task.demo_seconds),
             seed=seed,
             log=say,
+            interface=interface,
+            channel=channel,
         )
         if runs[name].get("exit_code") in INTERRUPTED:
             break  # Ctrl-C or SIGTERM: the stop command went out; do not start the next run
@@ -337,7 +367,16 @@ def main_demo(args: Any) -> int:
     from hil.tasks import TASKS
 
     from_logs = [t for t in TASKS.values() if getattr(args, f"demo_{t.name}", False)]
-    if args.runs is not None or (args.episodes is not None and not from_logs):
+    interface, channel = getattr(args, "interface", None), getattr(args, "channel", None)
+    if channel is not None and interface is None:
+        raise ValueError("--channel needs --interface")
+    pure = args.runs is not None or (args.episodes is not None and not from_logs)
+    if interface is not None and (pure or from_logs):
+        raise ValueError(
+            "--interface runs the main demo against nodes on that bus; the pendulum modes "
+            "start their own emulators"
+        )
+    if pure:
         # The older form: CRPI against RPI on the LSPI pendulum in pure simulation.
         episodes = 100 if args.episodes is None else args.episodes
         runs = 5 if args.runs is None else args.runs
@@ -367,7 +406,7 @@ def main_demo(args: Any) -> int:
             raise ValueError(f"{' and '.join(bad)} must be > 0")
         res = run_demo(
             lockstep=args.lockstep, train=args.train, out=args.out, seed=args.seed,
-            seconds=seconds, log=log,
+            seconds=seconds, log=log, interface=interface, channel=channel,
         )  # fmt: skip
     res["ok"] = demo_ok(res)
     print(json.dumps(res) if args.json else format_summary(res), flush=True)

@@ -21,6 +21,27 @@ import crpi  # noqa: E402
 from firmware_sim.plants.pendulum import collect_random_episodes  # noqa: E402
 
 
+def has_vcan0() -> bool:
+    """A socketcan interface named vcan0 on this host (the kernel has CAN and it is up)."""
+    import socket
+
+    return hasattr(socket, "AF_CAN") and os.path.exists("/sys/class/net/vcan0")
+
+
+#: Set by scripts/vcan_ci.sh inside its VM: there, a missing vcan0 is a failure, not a skip.
+REQUIRE_VCAN = os.environ.get("CRPI_REQUIRE_VCAN") == "1"
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """Tests marked ``vcan`` need vcan0: skipped with the reason where the kernel has no CAN
+    (this machine's), failed instead when ``CRPI_REQUIRE_VCAN=1`` (the VM stage of CI)."""
+    if item.get_closest_marker("vcan") is None or has_vcan0():
+        return
+    if REQUIRE_VCAN:
+        pytest.fail("CRPI_REQUIRE_VCAN=1 but there is no vcan0 (AF_CAN and /sys/class/net/vcan0)")
+    pytest.skip("no vcan0 on this host (the kernel has no CAN); scripts/vcan_ci.sh runs it in a VM")
+
+
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     return REPO_ROOT

@@ -190,16 +190,8 @@ def test_a_recorded_run_over_the_slcan_pty_replays(
     check_recording_replays(task, tmp_path / "run")
 
 
-def _has_vcan0() -> bool:
-    try:
-        can.Bus(interface="socketcan", channel="vcan0").shutdown()
-    except Exception:
-        return False
-    return True
-
-
 @ALL
-@pytest.mark.skipif(not _has_vcan0(), reason="no vcan0 on this host (the kernel has no CAN)")
+@pytest.mark.vcan
 def test_a_recorded_run_over_socketcan_replays(task: Task, tmp_path: Path) -> None:
     fw = NodeFirmware(
         can.Bus(interface="socketcan", channel="vcan0"), task.name, seed=0, noise=False

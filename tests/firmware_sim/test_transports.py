@@ -5,8 +5,6 @@ namespace, and this workplace allows loopback traffic only (docs/architecture.md
 
 from __future__ import annotations
 
-import os
-import socket
 import threading
 
 import can
@@ -18,13 +16,7 @@ from hil.protocol import Codec, E2EReceiver, E2EStatus
 CODEC = Codec()
 
 
-def _has_vcan0() -> bool:
-    if not hasattr(socket, "AF_CAN"):
-        return False
-    return os.path.exists("/sys/class/net/vcan0")
-
-
-@pytest.mark.skipif(not _has_vcan0(), reason="no AF_CAN / vcan0 on this host (kernel without CAN)")
+@pytest.mark.vcan
 def test_node_answers_sync_over_socketcan_vcan0():
     node_bus = can.Bus(interface="socketcan", channel="vcan0")
     bus = can.Bus(interface="socketcan", channel="vcan0")

@@ -170,3 +170,63 @@ def test_sigint_stops_the_demo_after_sending_the_stop_command(
     ]
     assert commands[-1]["enable"] == 0 and commands[-1]["force"] == 0.0
     assert any(c["enable"] == 1 for c in commands)
+
+
+def test_demo_over_a_given_bus_runs_against_the_nodes_already_there(tmp_path: Path) -> None:
+    """``hil demo --interface I --channel C`` starts no emulator: each run goes to the node
+    serving on that bus, its plant first staged at rest at the origin (both nodes share the
+    bus, as two ECUs do). In-process on ``virtual`` here; over socketcan vcan0 in the VM
+    (scripts/vcan_demo.sh)."""
+    import threading
+
+    import numpy as np
+
+    from firmware_sim.node import NodeFirmware
+    from hil.demo import demo_ok, demo_tasks, run_demo
+
+    channel = f"demo-bus-{id(tmp_path)}"
+    nodes = [
+        NodeFirmware(can.Bus(interface="virtual", channel=channel), t.name, seed=1)
+        for t in demo_tasks()
+    ]
+    for fw in nodes:  # a plant far from where the demo starts: the staging must move it
+        fw.adapter.reset(np.full(len(fw.task.plant_state_names), 0.2))
+    threads = [threading.Thread(target=fw.serve, kwargs={"max_seconds": 120}) for fw in nodes]
+    for t in threads:
+        t.start()
+    try:
+        res = run_demo(
+            lockstep=True,
+            out=tmp_path / "demo",
+            seconds={"cartpole": 5.0},  # the P3-AT runs until 3 s after the path
+            log=lambda text: None,
+            interface="virtual",
+            channel=channel,
+        )
+    finally:
+        for fw in nodes:
+            fw.stop()
+        for t in threads:
+            t.join(10)
+        for fw in nodes:
+            fw.bus.shutdown()
+    assert demo_ok(res), res
+    for fw, (task, summary) in zip(nodes, res["runs"].items(), strict=True):
+        assert fw.task.name == task and summary["emulator"]["channel"] == channel
+        assert summary["stale_cycles"] == 0 and summary["state"] == "stopped"
+        assert fw.stats.resets >= 1 and fw.stats.commands_ok >= summary["active_cycles"]
+
+
+@pytest.mark.parametrize(
+    "args, says",
+    [
+        (["--channel", "vcan0"], "--channel needs --interface"),
+        (["--interface", "virtual", "--runs", "1"], "pendulum modes"),
+    ],
+)
+def test_demo_bus_options_refuse_what_they_cannot_do(
+    args: list[str], says: str, cli_env: dict[str, str]
+) -> None:
+    proc = run_hil(["demo", *args], cli_env)
+    assert proc.returncode == 2 and proc.stderr.startswith("error:") and says in proc.stderr
+    assert "Traceback" not in proc.stderr
