@@ -250,6 +250,17 @@ def _plants(args: argparse.Namespace) -> int:
     return 0
 
 
+def _node_filters(plant: str) -> list[dict[str, Any]]:
+    """The frames the node acts on (Sync, SimControl, its task's command), as python-can
+    filters. On socketcan the kernel applies them (``CAN_RAW_FILTER``): the other ECUs'
+    traffic of a busy bus never wakes the node's process, nor queues ahead of a Sync."""
+    from hil.protocol import Codec
+
+    codec = Codec()
+    names = ("Sync", "SimControl", get_task(plant).command_message)
+    return [{"can_id": codec.frame_id(n), "can_mask": 0x7FF, "extended": False} for n in names]
+
+
 def _serve(args: argparse.Namespace) -> int:
     import can
 
@@ -286,11 +297,16 @@ def _serve(args: argparse.Namespace) -> int:
         bus = pty_bus
         ready.update(interface="slcan", channel=pty_bus.slave_path)
     else:
+        kwargs: dict[str, Any] = {}
+        if args.interface == "socketcan":
+            kwargs["can_filters"] = _node_filters(args.plant)
         try:
-            bus = can.Bus(interface=args.interface, channel=args.channel)
+            bus = can.Bus(interface=args.interface, channel=args.channel, **kwargs)
         except (can.CanError, ValueError, ImportError, OSError) as exc:
             raise ValueError(f"cannot open interface {args.interface!r}: {exc}") from None
         ready.update(interface=args.interface, channel=args.channel)
+        if kwargs:
+            ready["kernel_filters"] = [f"{f['can_id']:03X}" for f in kwargs["can_filters"]]
     try:
         node = NodeFirmware(
             bus,

@@ -41,6 +41,32 @@ def check_policy(policy: Any, task: Task) -> None:
         raise RunError(f"the policy was trained for task {policy.task!r}, not {task.name!r}")
 
 
+#: socketcan: the receive queue asked of the kernel for the controller's socket (its
+#: default, 208 KiB, holds some 250 frames: 60 ms of a bus at 4,000 frames/s). 4 MiB hold
+#: about 5,000, so a loop that was not scheduled for a moment loses no frame of a busy bus.
+SOCKETCAN_RECEIVE_BUFFER = 4 << 20
+
+
+def deepen_receive_queue(bus: Any, size: int = SOCKETCAN_RECEIVE_BUFFER) -> int:
+    """Ask the kernel for a receive queue of ``size`` bytes on a socketcan bus's socket
+    (``SO_RCVBUFFORCE`` where the process may, else ``SO_RCVBUF``, which the kernel caps at
+    ``net.core.rmem_max``); returns the size the kernel reports (it doubles what it grants,
+    for its own bookkeeping). Best effort: 0 when the bus has no socket."""
+    import socket
+
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
+        return 0
+    force = getattr(socket, "SO_RCVBUFFORCE", None)
+    try:
+        if force is None:
+            raise PermissionError
+        sock.setsockopt(socket.SOL_SOCKET, force, size)
+    except PermissionError:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+    return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+
+
 def open_bus(interface: str | None, channel: str | None) -> Any:
     import can
 
@@ -54,10 +80,14 @@ def open_bus(interface: str | None, channel: str | None) -> Any:
         kwargs["sleep_after_open"] = 0  # an emulated adapter on a pty needs no settle time
     try:
         if interface is None and channel is None:
-            return can.Bus(**kwargs)  # python-can's own configuration (can.rc, env, can.conf)
-        return can.Bus(interface=interface, channel=channel, **kwargs)
+            bus = can.Bus(**kwargs)  # python-can's own configuration (can.rc, env, can.conf)
+        else:
+            bus = can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanError, ValueError, ImportError, OSError, NotImplementedError) as exc:
         raise ConnectionError(f"cannot open the CAN bus ({asked}, {channel}): {exc}") from None
+    if type(bus).__name__ == "SocketcanBus":  # python-can's socketcan (Linux only)
+        deepen_receive_queue(bus)
+    return bus
 
 
 def stage_start(controller: Controller, start: Any) -> None:
