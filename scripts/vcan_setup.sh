@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# Bring up a virtual CAN interface on a Linux machine (docs/protocol.md, "socketcan"):
+#
+#   scripts/vcan_setup.sh [NAME]        # NAME defaults to vcan0
+#
+# Loads the kernel's vcan module and adds NAME as a vcan device, up; uses sudo unless run as
+# root. Does nothing that is already done, so it can run again. Then, for example:
+#
+#   firmware-sim serve --plant cartpole --interface socketcan --channel vcan0 --mode realtime &
+#   firmware-sim serve --plant p3at --interface socketcan --channel vcan0 --mode realtime &
+#   hil demo --interface socketcan --channel vcan0
+#
+# (scripts/vcan_demo.sh does those three). Without a Linux kernel with CAN (this project's
+# CI host, macOS, WSL1): scripts/vm -- scripts/vcan_demo.sh runs them in a VM.
+set -euo pipefail
+name="${1:-vcan0}"
+as_root() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi; }
+if [ ! -d /sys/module/vcan ]; then
+  as_root modprobe vcan
+fi
+if [ ! -e "/sys/class/net/$name" ]; then
+  as_root ip link add dev "$name" type vcan
+fi
+as_root ip link set up "$name"
+ip -details link show "$name"
