@@ -57,12 +57,13 @@ def deepen_receive_queue(bus: Any, size: int = SOCKETCAN_RECEIVE_BUFFER) -> int:
     sock = getattr(bus, "socket", None)
     if not isinstance(sock, socket.socket):
         return 0
-    force = getattr(socket, "SO_RCVBUFFORCE", None)
+    # Python's socket module does not name SO_RCVBUFFORCE; Linux's value is 33.
+    force = getattr(socket, "SO_RCVBUFFORCE", 33 if sys.platform.startswith("linux") else None)
     try:
         if force is None:
             raise PermissionError
         sock.setsockopt(socket.SOL_SOCKET, force, size)
-    except PermissionError:
+    except PermissionError:  # no CAP_NET_ADMIN: as much as net.core.rmem_max allows
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
     return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
 

@@ -52,7 +52,9 @@ from hil.tasks import Task, get_task  # noqa: E402
 
 CHANNEL = os.environ.get("CRPI_VCAN_CHANNEL", "vcan0")
 SECONDS = float(os.environ.get("CRPI_VCAN_SECONDS", "60"))
-CANGEN = os.environ.get("CRPI_VCAN_CANGEN", "-g 0.25").split()  # 4,000 frames/s nominal
+# 4,000 frames/s nominal; -p: when the kernel's queue is full (ENOBUFS), cangen waits up to
+# 1 s for room instead of exiting (a TCG guest on a loaded host falls behind now and then)
+CANGEN = os.environ.get("CRPI_VCAN_CANGEN", "-g 0.25 -p 1000").split()
 LOAD_ID = 0x300  # outside the contract (firmware_sim.busload.BUS_LOAD_IDS)
 # candump's log format, a receive queue of 8 MiB (some 10,000 frames: seconds of the load
 # while candump is not scheduled), and a DROPCOUNT line (which fails the checks) for any

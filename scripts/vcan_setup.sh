@@ -22,4 +22,10 @@ if [ ! -e "/sys/class/net/$name" ]; then
   as_root ip link add dev "$name" type vcan
 fi
 as_root ip link set up "$name"
+# hil run asks for a 4 MiB receive queue on its socketcan socket (about 5,000 frames: a
+# second of a busy bus while the loop is not scheduled); without CAP_NET_ADMIN the kernel
+# grants at most net.core.rmem_max, 208 KiB by default.
+if [ "$(cat /proc/sys/net/core/rmem_max)" -lt 4194304 ]; then
+  as_root sysctl -q -w net.core.rmem_max=4194304
+fi
 ip -details link show "$name"

@@ -346,3 +346,23 @@ def test_every_test_that_needs_vcan0_is_marked() -> None:
         if any(o in (text := p.read_text()) for o in opens) and "pytest.mark.vcan" not in text
     ]
     assert not unmarked, unmarked
+
+
+def test_the_controllers_receive_queue_is_deepened() -> None:
+    """hil run's socketcan socket asks for ``SOCKETCAN_RECEIVE_BUFFER``: here on a UDP
+    socket (the same SOL_SOCKET options), the kernel grants it (doubled) with CAP_NET_ADMIN,
+    else as much as ``net.core.rmem_max`` allows."""
+    import socket
+    from types import SimpleNamespace
+
+    from hil.run import SOCKETCAN_RECEIVE_BUFFER, deepen_receive_queue
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        before = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        got = deepen_receive_queue(SimpleNamespace(socket=sock))
+    rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
+    allowed = (
+        SOCKETCAN_RECEIVE_BUFFER if os.geteuid() == 0 else min(SOCKETCAN_RECEIVE_BUFFER, rmem_max)
+    )
+    assert got == 2 * allowed and got >= before
+    assert deepen_receive_queue(SimpleNamespace()) == 0  # a bus without a socket
