@@ -194,14 +194,15 @@ def _load(args: argparse.Namespace) -> int:
     return 0
 
 
-def _open(interface: str, channel: str | None) -> Any:
-    """``can.Bus(interface, channel)``; ValueError saying what went wrong and what to check."""
+def _open(interface: str, channel: str | None, **kwargs: Any) -> Any:
+    """``can.Bus(interface, channel, **kwargs)``; ValueError saying what went wrong and what to
+    check."""
     import can
 
     from hil.protocol.transport import bus_error_detail
 
     try:
-        return can.Bus(interface=interface, channel=channel)
+        return can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanError, ValueError, ImportError, OSError, NotImplementedError, TypeError) as exc:
         detail = bus_error_detail(interface, channel, exc)
         raise ValueError(f"cannot open interface {interface!r}: {detail}") from None
@@ -268,6 +269,17 @@ def _plants(args: argparse.Namespace) -> int:
     return 0
 
 
+def _node_filters(plant: str) -> list[dict[str, Any]]:
+    """The frames the node acts on (Sync, SimControl, its task's command), as python-can
+    filters. On socketcan the kernel applies them (``CAN_RAW_FILTER``): the other ECUs'
+    traffic of a busy bus never wakes the node's process, nor queues ahead of a Sync."""
+    from hil.protocol import Codec
+
+    codec = Codec()
+    names = ("Sync", "SimControl", get_task(plant).command_message)
+    return [{"can_id": codec.frame_id(n), "can_mask": 0x7FF, "extended": False} for n in names]
+
+
 def _serve(args: argparse.Namespace) -> int:
     import can
 
@@ -313,8 +325,13 @@ def _serve(args: argparse.Namespace) -> int:
         bus = pty_bus
         ready.update(interface="slcan", channel=pty_bus.slave_path)
     else:
-        bus = _open(args.interface, args.channel)
+        kwargs: dict[str, Any] = {}
+        if args.interface == "socketcan":
+            kwargs["can_filters"] = _node_filters(args.plant)
+        bus = _open(args.interface, args.channel, **kwargs)
         ready.update(interface=args.interface, channel=args.channel)
+        if kwargs:
+            ready["kernel_filters"] = [f"{f['can_id']:03X}" for f in kwargs["can_filters"]]
     try:
         node = NodeFirmware(
             bus,

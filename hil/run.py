@@ -45,6 +45,33 @@ def check_policy(policy: Any, task: Task) -> None:
         )
 
 
+#: socketcan: the receive queue asked of the kernel for the controller's socket (its
+#: default, 208 KiB, holds some 250 frames: 60 ms of a bus at 4,000 frames/s). 4 MiB hold
+#: about 5,000, so a loop that was not scheduled for a moment loses no frame of a busy bus.
+SOCKETCAN_RECEIVE_BUFFER = 4 << 20
+
+
+def deepen_receive_queue(bus: Any, size: int = SOCKETCAN_RECEIVE_BUFFER) -> int:
+    """Ask the kernel for a receive queue of ``size`` bytes on a socketcan bus's socket
+    (``SO_RCVBUFFORCE`` where the process may, else ``SO_RCVBUF``, which the kernel caps at
+    ``net.core.rmem_max``); returns the size the kernel reports (it doubles what it grants,
+    for its own bookkeeping). Best effort: 0 when the bus has no socket."""
+    import socket
+
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
+        return 0
+    # Python's socket module does not name SO_RCVBUFFORCE; Linux's value is 33.
+    force = getattr(socket, "SO_RCVBUFFORCE", 33 if sys.platform.startswith("linux") else None)
+    try:
+        if force is None:
+            raise PermissionError
+        sock.setsockopt(socket.SOL_SOCKET, force, size)
+    except PermissionError:  # no CAP_NET_ADMIN: as much as net.core.rmem_max allows
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+    return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+
+
 def open_bus(interface: str | None, channel: str | None) -> Any:
     """``can.Bus`` for ``--interface``/``--channel`` (python-can's own configuration when
     neither is given); ConnectionError with what went wrong and what to check."""
@@ -60,14 +87,18 @@ def open_bus(interface: str | None, channel: str | None) -> Any:
         kwargs["sleep_after_open"] = 0  # an emulated adapter on a pty needs no settle time
     try:
         if interface is None and channel is None:
-            return can.Bus(**kwargs)  # python-can's own configuration (can.rc, env, can.conf)
-        return can.Bus(interface=interface, channel=channel, **kwargs)
+            bus = can.Bus(**kwargs)  # python-can's own configuration (can.rc, env, can.conf)
+        else:
+            bus = can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanError, ValueError, ImportError, OSError, NotImplementedError, TypeError) as exc:
         detail = bus_error_detail(asked, channel, exc)
         where = f" (interface {asked}, channel {channel})"
         if asked is None and channel is None:
             where = ""
         raise ConnectionError(f"cannot open the CAN bus{where}: {detail}") from None
+    if type(bus).__name__ == "SocketcanBus":  # python-can's socketcan (Linux only)
+        deepen_receive_queue(bus)
+    return bus
 
 
 def stage_start(controller: Controller, start: Any) -> None:
