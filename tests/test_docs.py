@@ -154,6 +154,8 @@ class Session:
             check_benchmark_flags(tokens)
         elif tokens[:3] == ["python3", "-m", "venv"]:
             self.setup_line(command)
+        elif tokens[0].startswith("scripts/"):
+            check_scripts(tokens)
         else:
             pytest.fail(f"{self.doc.name}: test_docs.py does not know how to run: {command}")
         self.ran.append(command)
@@ -350,6 +352,34 @@ def operator_enter(tokens: list[str]) -> tuple[list[str], str | None]:
 
 # ------------------------------------------------------------------ flags of inline commands
 _HELP: dict[str, str] = {}
+
+
+def check_scripts(tokens: list[str]) -> None:
+    """``scripts/...`` (joined by ``&&``): they bring up vcan0 (sudo) or boot a VM for minutes
+    after an apt install, which CI's vcan stage does (``scripts/vcan_ci.sh``); here each script
+    named must exist and be executable, and each flag given to ``scripts/vm`` (before its
+    ``--``) must be in its ``--help``."""
+    parts: list[list[str]] = [[]]
+    for t in tokens:
+        if t == "&&":
+            parts.append([])
+        else:
+            parts[-1].append(t)
+    for part in parts:
+        script = ROOT / part[0]
+        assert script.is_file() and os.access(script, os.X_OK), f"{part[0]}: no such script"
+        if part[0] != "scripts/vm":
+            continue
+        shown = subprocess.run(
+            [str(script), "--help"], capture_output=True, text=True, timeout=30, check=True
+        ).stdout
+        own = part[1 : part.index("--")] if "--" in part else part[1:]
+        for flag in (t for t in own if t.startswith("--")):
+            assert re.search(rf"(^|\s){re.escape(flag)}\b", shown), f"scripts/vm has no {flag}"
+        if "--" in part:
+            inner = part[part.index("--") + 1 :]
+            if inner and inner[0].startswith("scripts/"):
+                check_scripts(inner)
 
 
 def check_benchmark_flags(tokens: list[str]) -> None:
