@@ -1,6 +1,6 @@
 """Where the loop's Sync -> command latency goes, piece by piece, on this machine.
 
-    python -m benchmarks.latency [--samples 200]
+    python -m benchmarks.latency [--samples 200] [--lockstep-cycles 3000] [--no-write]
 
 ``benchmarks.loop`` measures the latency of the whole cycle; this one takes it apart, every
 piece measured in the same run with the same 50 ms idle gap between exchanges that the 20 Hz
@@ -19,6 +19,10 @@ loop has:
 * ``update``: the controller's work between the answer and the command (Kalman filter step
   and ``Policy.act`` with the shipped policies), back to back ("hot") and after 47 ms asleep
   ("after idle").
+* ``lockstep``: the whole cycle as fast as it goes: :class:`hil.loop.Controller` against
+  ``firmware-sim serve --mode lockstep`` behind its SLCAN pty, the shipped policy, the Kalman
+  filter and both recordings (the lockstep run of ``benchmarks.loop``), ``--lockstep-cycles``
+  cycles per task: cycles per second.
 
 Prints one JSON object (microseconds, p50 / p99) and writes its table to docs/RESULTS.md.
 """
@@ -221,6 +225,63 @@ def update(n: int) -> dict[str, Any]:
     return out
 
 
+def lockstep(n: int) -> dict[str, Any]:
+    import tempfile
+    from pathlib import Path
+
+    import can
+
+    from crpi import load_policy
+    from firmware_sim.process import ServeProcess
+    from hil.estimation import make_estimator
+    from hil.loop import Controller, LoopConfig
+    from hil.policies import shipped_policy_path
+    from hil.recording import RunRecorder
+    from hil.tasks import get_task
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "CI": "true"}
+    out: dict[str, Any] = {}
+    for name in ("p3at", "cartpole"):
+        task = get_task(name)
+        with (
+            tempfile.TemporaryDirectory() as tmp,
+            ServeProcess.slcan(name, mode="lockstep", env=env, ready_timeout=30) as node,
+        ):
+            policy = load_policy(shipped_policy_path(name))
+            est = make_estimator(name)
+            rec = RunRecorder(
+                Path(tmp) / "run", name, list(est.state_names), list(task.measured_signals)
+            )
+            rec.warm_up()
+            bus = can.Bus(interface="fast_slcan", channel=node.channel, sleep_after_open=0)
+            try:
+                policy.act(est.policy_state())
+                controller = Controller(
+                    bus,
+                    task,
+                    policy,
+                    est,
+                    recorder=rec,
+                    log=lambda s: None,
+                    config=LoopConfig(mode="lockstep", status_interval=0, cycles=n),
+                )
+                t0 = time.perf_counter()
+                summary = controller.run()
+                wall = time.perf_counter() - t0
+            finally:
+                bus.shutdown()
+            rec.close(summary)
+            node.stop()
+        out[name] = {
+            "cycles": summary["cycles"],
+            "cycles_per_s": summary["cycles"] / wall,
+            "latency_ms": summary["latency_ms"],
+            "stale_cycles": summary["stale_cycles"],
+            "state": summary["state"],
+        }
+    return out
+
+
 def table(result: dict[str, Any]) -> str:
     def cell(s: dict[str, float]) -> str:
         return f"{s['p50_us']:.0f} / {s['p99_us']:.0f}"
@@ -256,10 +317,19 @@ def table(result: dict[str, Any]) -> str:
             cell(r["update"]["p3at"]["warmed"]),
         ),
     ]
+    rows += [
+        (
+            f"lockstep over the pty, {name} ({s['cycles']} cycles, both recordings): "
+            "cycles per second (not us)",
+            f"{s['cycles_per_s']:.0f}",
+        )
+        for name, s in r["lockstep"].items()
+    ]
     lines = [
         "## Where the Sync -> command latency goes",
         "",
-        f"`python -m benchmarks.latency --samples {r['params']['samples']}` (all in one run).",
+        f"`python -m benchmarks.latency --samples {r['params']['samples']} --lockstep-cycles "
+        f"{r['params']['lockstep_cycles']}` (all in one run).",
         "",
         "| piece | p50 / p99 (us) |",
         "|---|---:|",
@@ -275,18 +345,24 @@ def main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     ap.add_argument("--samples", type=int, default=200, help="exchanges per measurement")
+    ap.add_argument("--lockstep-cycles", type=int, default=3000, help="cycles of each lockstep run")
     ap.add_argument("--no-write", action="store_true", help="do not touch docs/ or results/")
     args = ap.parse_args(argv)
     if args.samples < 10:
         ap.error("--samples must be at least 10")
+    if args.lockstep_cycles < 100:
+        ap.error("--lockstep-cycles must be at least 100")
     sys.path.insert(0, str(ROOT))
     result = {
         "benchmark": "latency",
-        "params": {"samples": args.samples},
+        "load_average_start": list(os.getloadavg()),
+        "params": {"samples": args.samples, "lockstep_cycles": args.lockstep_cycles},
         "pty_echo": pty_echo(args.samples),
         "emulator_rtt": emulator_rtt(args.samples),
         "slcan_recv_buffered": slcan_recv_buffered(args.samples),
         "update": update(args.samples),
+        "lockstep": lockstep(args.lockstep_cycles),
+        "load_average_end": list(os.getloadavg()),
         "machine": machine(),
     }
     if not args.no_write:
