@@ -36,8 +36,7 @@ import can
 
 from firmware_sim.node import NodeFirmware
 from firmware_sim.slcan import SlcanPtyBus
-from hil.protocol import Codec, E2EReceiver, E2ESender, FaultBits, NodeState
-from hil.protocol.codec import node_ids
+from hil.protocol import Codec, E2EReceiver, E2ESender, FaultBits, NodeState, node_ids
 from hil.tasks import get_task
 
 CODEC = Codec()

@@ -57,7 +57,7 @@ TARGETS = {"overruns": 0, "period_error_p99_ms": 0.5, "rss_growth_mb": 5.0}
 
 # ---------------------------------------------------------------- the controller process
 class Rearm:
-    """Episode hook of the soak. It resets the node to the upright state (SimControl 2 + 3)
+    """Episode hook of the soak. It resets the node to the upright state (``hil.run.stage_start``)
     as the loop starts, so that the pole has not fallen while the controller started, and
     again whenever the state reaches the task's absorbing limits (|theta| > 12 degrees or
     |x| > 0.4 m, inside the safety range of 0.45 m). The shipped policy balances the pole but
@@ -76,14 +76,10 @@ class Rearm:
         return max(0, self.begun - 1)
 
     def begin(self, controller: Any) -> bool:
+        from hil.run import stage_start
+
         self.begun += 1
-        codec = controller.codec
-        controller.send_frame(
-            codec.encode("SimControl", {"command": 2, "state_0": 0.0, "state_1": 0.0})
-        )
-        controller.send_frame(
-            codec.encode("SimControl", {"command": 3, "state_2": 0.0, "state_3": 0.0})
-        )
+        stage_start(controller, [0.0] * len(self.task.plant_state_names))
         return True
 
     def done(self, state: Any, steps: int) -> bool:

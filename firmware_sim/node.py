@@ -18,8 +18,8 @@ The node follows the wire contract (``hil/protocol``, DESIGN.md section 3):
 * **SimControl** (emulator only): reset to a random exploration start (the task's
   distribution) or to a given state, set the seed, inject faults (drop a fraction of
   answers, corrupt a byte of a fraction, delay answers, go silent), clear them, reboot the
-  node (command 7), and garble the SLCAN serial line to the host (command 8, when the node
-  sits behind :class:`firmware_sim.slcan.SlcanPtyBus`).
+  node (``reboot``), and garble the SLCAN serial line to the host (``line_noise``, when the
+  node sits behind :class:`firmware_sim.slcan.SlcanPtyBus`).
 * A ``Sync`` with the same counter as the previous one, less than half a period after it
   (a duplicated frame), is ignored and counted (``repeated_syncs``): the plant does not
   advance twice.
@@ -68,7 +68,7 @@ from hil.protocol import (
     FaultBits,
     NodeState,
     ProtocolError,
-    crc8_sae_j1850,
+    SimCommand,
 )
 from hil.tasks import get_task
 
@@ -80,92 +80,6 @@ HEARTBEAT_PERIOD = 0.1
 REALTIME_TICK = 0.001  # realtime: the plant is kept integrated this close to the wall clock
 IDLE_WAIT = 0.01  # the longest recv() wait of the serve loop
 ANSWER_SAMPLES = 4096  # answer times kept for the percentiles (the latest ones)
-
-
-class _FrameCodec:
-    """One message of the contract packed and unpacked as ``Codec`` does, without its
-    per-frame work (the strict checks' name look-ups, the dict copies, cantools' generic
-    packing): the layout is read once from the DBC. Only for what it can do exactly: 8
-    bytes, no multiplexing, little-endian integer signals without value tables; ``ok`` is
-    False otherwise. Each signal's raw value is cantools' own conversion of it; the range
-    check is cantools' strict one. ``pack`` returns None when it cannot encode (a value out of
-    range, a signal missing): the caller then takes the ``Codec`` way, which raises the
-    ``ProtocolError``. Equality with ``Codec`` is a test (tests/firmware_sim/test_node.py)."""
-
-    def __init__(self, codec: Codec, name: str, *, e2e: bool) -> None:
-        msg = codec.message(name)
-        self.frame_id = int(msg.frame_id)
-        self.length = int(msg.length)
-        self.ok = (
-            self.length == 8
-            and not msg.is_container
-            and not msg.is_multiplexed()
-            and all(
-                sig.byte_order == "little_endian"
-                and not sig.is_float
-                and not sig.conversion.choices
-                and sig.multiplexer_ids is None
-                for sig in msg.signals
-            )
-        )
-        self.e2e = e2e
-        if e2e:
-            crc = msg.get_signal_by_name("crc")
-            self.ok = self.ok and crc.start == 56 and crc.length == 8
-        # (name, start, mask, signed bit or 0, min raw, max raw, scaled_to_raw, lo, hi)
-        self.signals: list[tuple[str, int, int, int, int, int, Any, float, float]] = []
-        self.decoders: list[tuple[str, int, int, int, Any]] = []
-        for sig in msg.signals:
-            mask = (1 << sig.length) - 1
-            sign = 1 << (sig.length - 1) if sig.is_signed else 0
-            lo_raw, hi_raw = (-sign, sign - 1) if sig.is_signed else (0, mask)
-            tol = abs(sig.conversion.scale) * 1e-6  # cantools' strict range check
-            lo = -math.inf if sig.minimum is None else sig.minimum - tol
-            hi = math.inf if sig.maximum is None else sig.maximum + tol
-            self.decoders.append((sig.name, sig.start, mask, sign, sig.conversion.raw_to_scaled))
-            if e2e and sig.name == "crc":
-                continue
-            self.signals.append(
-                (
-                    sig.name,
-                    sig.start,
-                    mask,
-                    sign,
-                    lo_raw,
-                    hi_raw,
-                    sig.conversion.numeric_scaled_to_raw,
-                    lo,
-                    hi,
-                )
-            )
-
-    def pack(self, values: Mapping[str, Any]) -> can.Message | None:
-        word = 0
-        for name, start, mask, _, lo_raw, hi_raw, to_raw, lo, hi in self.signals:
-            value = values.get(name)
-            if not isinstance(value, int | float) or not lo <= value <= hi:
-                return None
-            raw = to_raw(value)
-            if not lo_raw <= raw <= hi_raw:
-                return None
-            word |= (raw & mask) << start
-        data = bytearray(word.to_bytes(8, "little"))
-        if self.e2e:
-            data[7] = crc8_sae_j1850(data[:7])
-        return can.Message(arbitration_id=self.frame_id, data=data, is_extended_id=False)
-
-    def unpack(self, data: bytes | bytearray) -> dict[str, Any] | None:
-        """The physical values of ``data`` (None for a wrong length)."""
-        if len(data) != self.length:
-            return None
-        word = int.from_bytes(data, "little")
-        out: dict[str, Any] = {}
-        for name, start, mask, sign, to_scaled in self.decoders:
-            raw = (word >> start) & mask
-            if sign and raw & sign:
-                raw -= sign << 1
-            out[name] = to_scaled(raw, False)
-        return out
 
 
 @dataclass
@@ -303,9 +217,6 @@ class NodeFirmware:
         self.adapter = spec.node_plant(self.rng, noise=noise, params=params)
         self.params: Any = self.adapter.plant.params
         self.sender = E2ESender(self.codec, self.task.measurement_message)
-        # the answer and the Sync, packed and unpacked without cantools' per-frame work
-        self._answer_codec = _FrameCodec(self.codec, self.task.measurement_message, e2e=True)
-        self._sync_codec = _FrameCodec(self.codec, "Sync", e2e=False)
         self.cmd_rx = E2EReceiver(self.codec, self.task.command_message)
         self.state = NodeState.BOOT
         self.faults = 0
@@ -444,13 +355,11 @@ class NodeFirmware:
             self._on_command(msg)
 
     def _on_sync(self, msg: can.Message) -> None:
-        values = self._sync_codec.unpack(msg.data) if self._sync_codec.ok else None
-        if values is None:
-            try:
-                _, values = self.codec.decode(msg)
-            except ProtocolError:
-                self.stats.wrong_length += 1
-                return
+        try:
+            _, values = self.codec.decode(msg)
+        except ProtocolError:
+            self.stats.wrong_length += 1
+            return
         now = time.monotonic()
         counter = int(values["counter"])
         if counter == self.last_sync and now - self._last_sync_time < 0.5 * self.period:
@@ -490,7 +399,7 @@ class NodeFirmware:
         if inj.silent:
             return
         try:
-            frame = self._encode_answer(self.adapter.sample(), self.last_sync or 0)
+            frame = self.sender.frame(self.adapter.sample(), self.last_sync or 0)
         except ProtocolError:
             # A reading outside its field (never expected: sample() wraps and clips); the
             # firmware answers nothing rather than stop, and counts it.
@@ -509,18 +418,6 @@ class NodeFirmware:
         self._send(frame)
         self.stats.answers += 1
         self.stats.record_answer((time.time() - arrived) * 1e6, integrated * 1e6)
-
-    def _encode_answer(self, signals: dict[str, float], sync_counter: int) -> can.Message:
-        """``self.sender.frame(signals, sync_counter)``, the same bytes, faster."""
-        sender = self.sender
-        if self._answer_codec.ok:
-            frame = self._answer_codec.pack(
-                {**signals, "sync_counter": sync_counter & 0xFF, "alive_counter": sender.alive}
-            )
-            if frame is not None:
-                sender.alive = (sender.alive + 1) & 0xFF
-                return frame
-        return sender.frame(signals, sync_counter)  # raises the ProtocolError, if any
 
     def _on_command(self, msg: can.Message) -> None:
         status, values = self.cmd_rx.check(msg, expected_sync=self.last_sync)
@@ -597,15 +494,15 @@ class NodeFirmware:
         self.stats.sim_controls += 1
         self._undo_ahead()  # as if the period were still to be integrated at the next Sync
         cmd = int(v["command"])
-        if self.hands is not None and cmd in (0, 3):
+        if self.hands is not None and cmd in (SimCommand.RESET_RANDOM, SimCommand.RESET_TO_STATE):
             self.hands.let_go()  # the test or trainer sets the plant, not the person
-        if cmd == 0:
+        if cmd == SimCommand.RESET_RANDOM:
             self._reset(self.task.initial_state(self.rng))
-        elif cmd == 1:
+        elif cmd == SimCommand.CLEAR_FAULTS:
             self._clear_faults()
-        elif cmd == 2:
+        elif cmd == SimCommand.STAGE_STATE_01:
             self._staged = {"state_0": v["state_0"], "state_1": v["state_1"]}
-        elif cmd == 3:
+        elif cmd == SimCommand.RESET_TO_STATE:
             st = [
                 self._staged.get("state_0", 0.0),
                 self._staged.get("state_1", 0.0),
@@ -614,13 +511,13 @@ class NodeFirmware:
             ]
             n = len(self.task.plant_state_names)
             self._reset(np.asarray(st[:n], dtype=np.float64))
-        elif cmd == 4:
+        elif cmd == SimCommand.SEED:
             self.rng = np.random.default_rng(int(v["seed"]))
             self.adapter.rng = self.rng
             self.adapter.make()
             if self.hands is not None:
                 self.hands.reseed(int(v["seed"]))
-        elif cmd == 5:
+        elif cmd == SimCommand.FAULTS:
             self.injection = Injection(
                 drop=float(v["drop_percent"]) / 100.0,
                 corrupt=float(v["corrupt_percent"]) / 100.0,
@@ -628,12 +525,12 @@ class NodeFirmware:
                 silent=bool(v["silent"]),
             )
             self.faults |= FaultBits.INJECTION
-        elif cmd == 6:
+        elif cmd == SimCommand.CLEAR_FAULT_INJECTION:
             self.injection = Injection()
             self.faults &= ~FaultBits.INJECTION
-        elif cmd == 7:
+        elif cmd == SimCommand.REBOOT:
             self.reboot()
-        elif cmd == 8:
+        elif cmd == SimCommand.LINE_NOISE:
             set_noise = getattr(self.bus, "set_line_noise", None)
             if set_noise is None:
                 self.stats.extra["line_noise_unsupported"] = (

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from hil.loop import Controller, LoopConfig
+from hil.protocol import SimCommand
 from hil.protocol.transport import add_bus_options
 from hil.tasks import Task, get_task
 
@@ -100,7 +101,8 @@ class Episodes:
         else:
             controller.send_frame(
                 controller.codec.encode(
-                    "SimControl", {"command": 0, "target_node": self.task.node_id}
+                    "SimControl",
+                    {"command": SimCommand.RESET_RANDOM, "target_node": self.task.node_id},
                 )
             )
         return True

@@ -72,13 +72,17 @@ def open_bus(interface: str | None, channel: str | None) -> Any:
 
 def stage_start(controller: Controller, start: Any) -> None:
     """Emulator only: set the plant to ``start`` (cart-pole (x, x_dot, theta, theta_dot), or
-    a P3-AT pose (x, y, theta)) through SimControl 2 (stage the first two values) and 3 (the
-    last two, then reset). Commands 2 and 3 carry no target node: every emulated node on the
-    bus takes them; a real node ignores SimControl."""
+    a P3-AT pose (x, y, theta)) through SimControl ``stage_state_01`` (stage the first two
+    values) and ``reset_to_state`` (the last two, then reset). These two carry no target node:
+    every emulated node on the bus takes them; a real node ignores SimControl."""
+    from hil.protocol import SimCommand
+
     st = [float(v) for v in start] + [0.0] * (4 - len(start))
     enc = controller.codec.encode
-    controller.send_frame(enc("SimControl", {"command": 2, "state_0": st[0], "state_1": st[1]}))
-    controller.send_frame(enc("SimControl", {"command": 3, "state_2": st[2], "state_3": st[3]}))
+    stage = {"command": SimCommand.STAGE_STATE_01, "state_0": st[0], "state_1": st[1]}
+    reset = {"command": SimCommand.RESET_TO_STATE, "state_2": st[2], "state_3": st[3]}
+    controller.send_frame(enc("SimControl", stage))
+    controller.send_frame(enc("SimControl", reset))
 
 
 def parse_start(text: str, task: Task) -> list[float]:

@@ -74,10 +74,9 @@ from numpy.typing import ArrayLike, NDArray
 from firmware_sim.plants.base import NodePlant, PlantSpec
 from firmware_sim.plants.params import check_variant, log_uniform, with_overrides
 from hil.protocol import counts_per_turn, signal_scale
-from hil.protocol.units import wrap_angle  # re-exported: the one wrap of the project
 from hil.tasks import CARTPOLE
 
-__all__ = ["CARTPOLE_VARIANT_SEED", "CartPole", "CartPoleParams", "wrap_angle"]
+__all__ = ["CARTPOLE_VARIANT_SEED", "CartPole", "CartPoleParams"]
 
 #: Variant n >= 1 is drawn from ``np.random.default_rng(CARTPOLE_VARIANT_SEED + n)``.
 CARTPOLE_VARIANT_SEED = 20_140_000

@@ -10,7 +10,7 @@ package (and ``hil.protocol``, ``hil.tasks``):
 - :mod:`~hil.estimation.base`, what every filter shares: the :class:`Estimator` base class (a
   template method around a :class:`filterpy.kalman.KalmanFilter`: validation, missing frames,
   the staleness bound), :class:`EstimatorStale`, and the helpers :func:`zoh_discretise` and
-  ``_check_params``;
+  :func:`~hil.estimation.base.check_params`;
 - :mod:`~hil.estimation.cartpole`, :class:`CartPoleModel` and :class:`CartPoleEstimator`: a
   linear Kalman filter on the cart-pole linearised about upright, with the commanded force as
   its control input; it estimates (x, x_dot, theta, theta_dot) from the quantised
@@ -23,7 +23,7 @@ package (and ``hil.protocol``, ``hil.tasks``):
 - :mod:`~hil.estimation.pendulum`, :class:`PendulumEstimator`: an extended Kalman filter on
   the LSPI pendulum's equations, (theta, theta_dot) from the quantised ``pole_angle``;
 - :mod:`~hil.estimation.cycle`, :class:`CycleFilter` (what the loop and the replay of a CAN
-  log do with the estimator each cycle), :func:`signals_of` and :data:`E2E_SIGNALS`.
+  log do with the estimator each cycle) and :func:`signals_of`.
 
 A new task's filter is one module here, a subclass of :class:`Estimator`, referenced from its
 ``hil.tasks`` task (``Task.make_estimator`` builds it). No module here holds a task's name as a
@@ -53,19 +53,13 @@ from __future__ import annotations
 
 from typing import Any
 
-from hil.estimation.base import TWO_PI as TWO_PI
 from hil.estimation.base import Estimator, EstimatorStale, zoh_discretise
-from hil.estimation.base import _check_params as _check_params
-from hil.estimation.cartpole import _CARTPOLE_CONSTANTS as _CARTPOLE_CONSTANTS
 from hil.estimation.cartpole import CartPoleEstimator, CartPoleModel
-from hil.estimation.cycle import E2E_SIGNALS, CycleFilter, signals_of
-from hil.estimation.p3at import _SIMPSON as _SIMPSON
+from hil.estimation.cycle import CycleFilter, signals_of
 from hil.estimation.p3at import P3atEstimator, P3atModel
 from hil.estimation.pendulum import PendulumEstimator
-from hil.protocol.units import wrap_angle
 
 __all__ = [
-    "E2E_SIGNALS",
     "CartPoleEstimator",
     "CartPoleModel",
     "CycleFilter",
@@ -76,7 +70,6 @@ __all__ = [
     "PendulumEstimator",
     "make_estimator",
     "signals_of",
-    "wrap_angle",
     "zoh_discretise",
 ]
 

@@ -4,7 +4,7 @@
 validates measurements and commands, counts missing frames and raises :class:`EstimatorStale`
 past ``max_predict_only``, and calls a task filter's ``_predict`` / ``_update``. Next to it the
 helpers the task filters share: :func:`zoh_discretise` (the exact zero-order-hold
-discretisation), :func:`_check_params` (the validation of a model dataclass) and ``TWO_PI``.
+discretisation) and :func:`check_params` (the validation of a model dataclass).
 """
 
 from __future__ import annotations
@@ -21,8 +21,6 @@ from scipy.linalg import expm
 
 from hil.protocol.units import wrap_angle
 
-TWO_PI = 2.0 * math.pi
-
 
 class EstimatorStale(RuntimeError):
     """More consecutive cycles without a measurement than ``max_predict_only``.
@@ -32,7 +30,7 @@ class EstimatorStale(RuntimeError):
     """
 
 
-def _check_params(obj: Any, name: str, may_be_zero: tuple[str, ...]) -> None:
+def check_params(obj: Any, name: str, may_be_zero: tuple[str, ...]) -> None:
     """Every field of the dataclass ``obj`` a finite number (or a tuple of them), > 0, or
     >= 0 for the fields in ``may_be_zero``."""
     for f in fields(obj):

@@ -14,8 +14,9 @@ import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from numpy.typing import NDArray
 
-from hil.estimation.base import TWO_PI, Estimator, _check_params, zoh_discretise
+from hil.estimation.base import Estimator, check_params, zoh_discretise
 from hil.protocol import counts_per_turn, signal_scale
+from hil.protocol.units import TWO_PI
 from hil.tasks import CARTPOLE
 
 _CARTPOLE_CONSTANTS = (
@@ -63,7 +64,7 @@ class CartPoleModel:
     start_velocity_std: tuple[float, float] = (0.5, 2.0)  # m/s, rad/s: P0 after a reset
 
     def __post_init__(self) -> None:
-        _check_params(
+        check_params(
             self,
             "CartPoleModel",
             ("g", "cart_friction", "pivot_friction", "force_noise_std", "model_accel_std"),

@@ -1,6 +1,6 @@
 """What the controller does with its estimator each cycle (:class:`CycleFilter`), shared by
 the online loop (``hil.loop``) and the replay of CAN logs (``hil.logs``), and the physical
-signals of a decoded frame (:func:`signals_of`, :data:`E2E_SIGNALS`)."""
+signals of a decoded frame (:func:`signals_of`)."""
 
 from __future__ import annotations
 
@@ -10,12 +10,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-E2E_SIGNALS = frozenset({"sync_counter", "alive_counter", "crc", "enable"})
+from hil.protocol import E2E_SIGNALS
+
+# What a decoded measurement or command frame carries besides its physical signals.
+_NOT_PHYSICAL = E2E_SIGNALS | {"enable"}
 
 
 def signals_of(values: Mapping[str, float]) -> dict[str, float]:
     """The physical signals of a decoded frame: its E2E fields and ``enable`` left out."""
-    return {n: float(v) for n, v in values.items() if n not in E2E_SIGNALS}
+    return {n: float(v) for n, v in values.items() if n not in _NOT_PHYSICAL}
 
 
 class CycleFilter:

@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hil.estimation.base import TWO_PI, Estimator, _check_params
+from hil.estimation.base import Estimator, check_params
 from hil.protocol import counts_per_turn, signal_scale
-from hil.protocol.units import wrap_angle
+from hil.protocol.units import TWO_PI, wrap_angle
 from hil.tasks import P3AT
 
 
@@ -44,7 +44,7 @@ class P3atModel:
     start_rate_std: float = math.radians(140.0)  # rad/s, P0 of theta_dot after a reset
 
     def __post_init__(self) -> None:
-        _check_params(self, "P3atModel", ("wheel_speed_noise_std",))
+        check_params(self, "P3atModel", ("wheel_speed_noise_std",))
         if self.quantum_margin < 1 or self.noise_margin < 1:
             raise ValueError(
                 "P3atModel.quantum_margin and noise_margin must be >= 1, got "

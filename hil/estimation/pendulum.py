@@ -9,9 +9,9 @@ import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from numpy.typing import NDArray
 
-from hil.estimation.base import TWO_PI, Estimator
+from hil.estimation.base import Estimator
 from hil.protocol import counts_per_turn
-from hil.protocol.units import wrap_angle
+from hil.protocol.units import TWO_PI, wrap_angle
 from hil.tasks import PENDULUM
 
 

@@ -5,164 +5,124 @@ Every frame that carries ``crc`` is protected: byte 7 is CRC-8/SAE-J1850 over by
 echoes the ``Sync.counter`` the frame answers. :class:`E2ESender` fills those three in;
 :class:`E2EReceiver` checks them and counts every kind of error, so that a receiver never
 acts on a corrupt or stale frame without knowing it.
+
+:class:`Codec` builds one :class:`MessageCodec` per message of the DBC, once, as cantools
+builds its own codecs: the layout of each signal (start bit, mask, sign, conversion, range)
+is read from the DBC then, so that encoding a frame is a few integer operations per signal.
+That fast path covers what it can do exactly (8-byte frames without multiplexing, little-endian
+integer signals, numeric values); anything else, and every value it refuses, goes through
+cantools' strict encoding, which raises the :class:`ProtocolError` that names the signal. Both
+the controller and the emulator's node encode and decode through it.
 """
 
 from __future__ import annotations
 
 import enum
-import functools
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import can
 import cantools
 from cantools.database.can import Database, Message
 
+from hil.protocol.contract import E2E_MESSAGES, ProtocolError, load_database
 from hil.protocol.crc import crc8_sae_j1850
 
-__all__ = [
-    "DBC_PATH",
-    "E2E_MESSAGES",
-    "NODE_IDS",
-    "Codec",
-    "E2EReceiver",
-    "E2ESender",
-    "E2EStatus",
-    "FaultBits",
-    "NodeState",
-    "ProtocolError",
-    "counts_per_turn",
-    "load_database",
-    "signal_bits",
-    "signal_scale",
-]
-
-DBC_PATH = Path(__file__).with_name("crpi_hil.dbc")
+__all__ = ["Codec", "E2EReceiver", "E2ESender", "E2EStatus", "MessageCodec"]
 
 
-class NodeState(enum.IntEnum):
-    """``Heartbeat.state``."""
+class MessageCodec:
+    """One message of the contract, its layout read once from the DBC.
 
-    BOOT = 0
-    READY = 1
-    ACTIVE = 2
-    FAULT = 3
+    ``pack`` gives the frame's 8 bytes (the crc in byte 7 for an E2E message), or None where
+    the fast path cannot say what cantools' strict encoding would (a layout it does not
+    cover, a signal missing or unknown, a value that is not a number, out of its range or of
+    its bits): the caller then encodes with cantools. ``unpack`` gives the physical values in
+    the DBC's signal order, each converted by cantools' own conversion of that signal.
+    Agreement with cantools, byte for byte and value for value, is a property test
+    (tests/hil/test_properties.py)."""
 
-
-class FaultBits(enum.IntFlag):
-    """``Heartbeat.faults``."""
-
-    WATCHDOG = 1 << 0
-    BAD_CRC = 1 << 1
-    STALE_SYNC = 1 << 2
-    TRACK_END = 1 << 3
-    INJECTION = 1 << 4
-
-
-class ProtocolError(ValueError):
-    """A frame or a set of signal values that does not fit the contract."""
-
-
-#: What a DBC must define to be this contract: the messages every task shares and their
-#: signals (DESIGN.md section 3). ``SimControl``'s signals are the emulator's own and not
-#: fixed. A task's own measurement and command messages are the task's (``hil.tasks``): any
-#: message with the :data:`E2E_SIGNALS` is E2E-protected.
-CONTRACT: dict[str, frozenset[str]] = {
-    "Sync": frozenset({"counter"}),
-    "Heartbeat": frozenset({"node_id", "state", "faults"}),
-    "SimControl": frozenset({"command"}),
-}
-
-#: The signals of an E2E-protected message: ``crc`` is byte 7 (bits 56-63).
-E2E_SIGNALS = frozenset({"sync_counter", "alive_counter", "crc"})
-
-
-@functools.cache
-def load_database(path: str | None = None) -> Database:
-    """The contract's DBC, loaded once (cantools, strict).
-
-    ``path`` names another DBC (a rig's own edit of the contract). It must define every
-    message and signal of :data:`CONTRACT` as 8-byte standard frames, with the crc in the
-    last byte of the E2E messages. Any failure, from a missing file to a DBC of another
-    contract, is one :class:`ProtocolError` naming the file.
-    """
-    where = str(path or DBC_PATH)
-    try:
-        db = cantools.database.load_file(where, strict=True)
-    except FileNotFoundError:
-        raise ProtocolError(f"DBC file {where} does not exist") from None
-    except (OSError, UnicodeError) as exc:
-        raise ProtocolError(f"cannot read DBC file {where}: {exc}") from None
-    except Exception as exc:  # cantools raises its ParseError, UnsupportedDatabaseFormatError...
-        reason = " ".join(str(exc).split())[:300] or type(exc).__name__
-        raise ProtocolError(f"{where} is not a valid DBC file ({reason})") from None
-    if not isinstance(db, Database):  # pragma: no cover - a .dbc always gives a CAN database
-        raise ProtocolError(f"{where} is not a CAN database")
-    _check_contract(db, where)
-    return db
-
-
-def _check_contract(db: Database, where: str) -> None:
-    by_name = {m.name: m for m in db.messages}
-    missing = [name for name in CONTRACT if name not in by_name]
-    if missing:
-        raise ProtocolError(f"{where} is not this contract: it lacks {', '.join(missing)}")
-    for name, signals in CONTRACT.items():
-        msg = by_name[name]
-        have = {s.name for s in msg.signals}
-        if not signals <= have:
-            lacking = ", ".join(sorted(signals - have))
-            raise ProtocolError(f"{where}: message {name} lacks the signal(s) {lacking}")
-    for msg in db.messages:
-        name = msg.name
-        if msg.length != 8 or msg.is_extended_frame:
-            raise ProtocolError(f"{where}: message {name} must be an 8-byte standard frame")
-        if E2E_SIGNALS <= {s.name for s in msg.signals}:
-            crc = msg.get_signal_by_name("crc")
-            if crc.start != 56 or crc.length != 8:
-                raise ProtocolError(f"{where}: {name}.crc must be byte 7 (bits 56-63)")
-    node_id = by_name["Heartbeat"].get_signal_by_name("node_id")
-    if not node_id.choices:
-        raise ProtocolError(
-            f"{where}: Heartbeat.node_id needs a value table (VAL_) naming each task's node"
+    def __init__(self, msg: Message) -> None:
+        self.message = msg
+        self.name = str(msg.name)
+        self.frame_id = int(msg.frame_id)
+        self.length = int(msg.length)
+        self.e2e = self.name in E2E_MESSAGES
+        self.fast = (
+            self.length == 8
+            and not msg.is_container
+            and not msg.is_multiplexed()
+            and all(
+                sig.byte_order == "little_endian"
+                and not sig.is_float
+                and sig.multiplexer_ids is None
+                for sig in msg.signals
+            )
         )
+        # (name, start, mask, lowest raw, highest raw, scaled -> raw, lowest, highest, choices)
+        self._encoders: list[
+            tuple[str, int, int, int, int, Callable[[Any], Any], float, float, Any]
+        ] = []
+        # (name, start, mask, sign bit or 0, raw -> scaled)
+        self._decoders: list[tuple[str, int, int, int, Callable[[Any, bool], Any]]] = []
+        for sig in msg.signals:
+            mask = (1 << sig.length) - 1
+            sign = 1 << (sig.length - 1) if sig.is_signed else 0
+            self._decoders.append((sig.name, sig.start, mask, sign, sig.conversion.raw_to_scaled))
+            if self.e2e and sig.name == "crc":
+                continue
+            tol = abs(sig.conversion.scale) * 1e-6  # cantools' strict range check
+            self._encoders.append(
+                (
+                    sig.name,
+                    sig.start,
+                    mask,
+                    -sign if sig.is_signed else 0,
+                    sign - 1 if sig.is_signed else mask,
+                    sig.conversion.numeric_scaled_to_raw,
+                    -math.inf if sig.minimum is None else sig.minimum - tol,
+                    math.inf if sig.maximum is None else sig.maximum + tol,
+                    sig.conversion.choices or None,
+                )
+            )
+        self._n_values = len(self._encoders)
 
+    def pack(self, values: Mapping[str, Any]) -> bytes | None:
+        if not self.fast or len(values) != self._n_values:
+            return None
+        word = 0
+        for name, start, mask, lo_raw, hi_raw, to_raw, lo, hi, choices in self._encoders:
+            value = values.get(name)
+            if not isinstance(value, int | float):
+                return None
+            if lo <= value <= hi:
+                raw = to_raw(value)
+            elif choices is not None and math.isfinite(value):
+                raw = to_raw(value)  # a value of the table needs no range (as in cantools)
+                if raw not in choices:
+                    return None
+            else:
+                return None
+            if not lo_raw <= raw <= hi_raw:
+                return None
+            word |= (raw & mask) << start
+        data = bytearray(word.to_bytes(8, "little"))
+        if self.e2e:
+            data[7] = crc8_sae_j1850(data[:7])
+        return bytes(data)
 
-def e2e_messages(db: Database) -> tuple[str, ...]:
-    """The E2E-protected messages of ``db``: those with every signal of :data:`E2E_SIGNALS`."""
-    return tuple(m.name for m in db.messages if E2E_SIGNALS <= {s.name for s in m.signals})
-
-
-def node_ids(db: Database) -> dict[str, int]:
-    """Task name -> node id, from the value table of ``Heartbeat.node_id`` in ``db``."""
-    sig = db.get_message_by_name("Heartbeat").get_signal_by_name("node_id")
-    return {str(name): int(value) for value, name in (sig.choices or {}).items()}
-
-
-def signal_scale(message: str, signal: str) -> float:
-    """The quantum of ``message.signal`` in the contract's DBC (its scale: one count, in
-    physical units). The plants' encoders and the filters' measurement noise come from it."""
-    return float(load_database().get_message_by_name(message).get_signal_by_name(signal).scale)
-
-
-def counts_per_turn(message: str, signal: str) -> int:
-    """For an angle signal: its counts per revolution (2 pi over its scale, a whole number)."""
-    return round(2 * math.pi / signal_scale(message, signal))
-
-
-def signal_bits(message: str, signal: str) -> int:
-    """The length in bits of ``message.signal`` in the contract's DBC."""
-    return int(load_database().get_message_by_name(message).get_signal_by_name(signal).length)
-
-
-#: The E2E-protected messages of the contract's DBC, read from it.
-E2E_MESSAGES: tuple[str, ...] = e2e_messages(load_database())
-
-#: Task name -> node id (``Heartbeat.node_id``), read from the DBC's value table.
-NODE_IDS: dict[str, int] = node_ids(load_database())
+    def unpack(self, data: bytes | bytearray) -> dict[str, Any]:
+        """The physical values of ``data``, which must be ``length`` bytes."""
+        word = int.from_bytes(data, "little")
+        out: dict[str, Any] = {}
+        for name, start, mask, sign, to_scaled in self._decoders:
+            raw = (word >> start) & mask
+            if sign and raw & sign:
+                raw -= sign << 1
+            out[name] = to_scaled(raw, False)
+        return out
 
 
 class Codec:
@@ -170,10 +130,12 @@ class Codec:
 
     def __init__(self, db: Database | None = None) -> None:
         self.db = db or load_database()
-        self._by_name: dict[str, Message] = {m.name: m for m in self.db.messages}
-        self._by_id: dict[int, Message] = {m.frame_id: m for m in self.db.messages}
+        self._by_name: dict[str, MessageCodec] = {
+            str(m.name): MessageCodec(m) for m in self.db.messages
+        }
+        self._by_id: dict[int, MessageCodec] = {c.frame_id: c for c in self._by_name.values()}
 
-    def message(self, name: str) -> Message:
+    def codec(self, name: str) -> MessageCodec:
         try:
             return self._by_name[name]
         except KeyError:
@@ -181,31 +143,51 @@ class Codec:
                 f"no message {name!r} in the contract; it has {', '.join(self._by_name)}"
             ) from None
 
+    def message(self, name: str) -> Message:
+        return self.codec(name).message
+
     def frame_id(self, name: str) -> int:
-        return int(self.message(name).frame_id)
+        return self.codec(name).frame_id
 
     def name_of(self, frame_id: int) -> str | None:
-        m = self._by_id.get(frame_id)
-        return None if m is None else str(m.name)
+        c = self._by_id.get(frame_id)
+        return None if c is None else c.name
 
     def encode(self, name: str, signals: Mapping[str, Any]) -> can.Message:
-        """Encode ``signals`` (physical values) into a frame; range-checked by cantools.
+        """Encode ``signals`` (physical values) into a frame; range-checked as cantools'
+        strict encoding does.
 
         For an E2E message the ``crc`` signal is computed here (any given value is
         ignored); ``alive_counter`` and ``sync_counter`` must be given.
         """
-        msg = self.message(name)
+        mc = self.codec(name)
         values = dict(signals)
-        e2e = name in E2E_MESSAGES
-        if e2e:
+        if mc.e2e:
+            values.pop("crc", None)
+        data = mc.pack(values)
+        if data is None:
+            data = self._strict_encode(mc, values)
+        return can.Message(arbitration_id=mc.frame_id, data=data, is_extended_id=False)
+
+    @staticmethod
+    def _strict_encode(mc: MessageCodec, values: dict[str, Any]) -> bytes:
+        """cantools' strict encoding: what the fast path refused, encoded or refused with the
+        error that names the signal."""
+        if mc.e2e:
             values["crc"] = 0
         try:
-            data = bytearray(msg.encode(values, scaling=True, padding=False, strict=True))
-        except (cantools.database.errors.EncodeError, KeyError, ValueError) as exc:
-            raise ProtocolError(f"cannot encode {name}: {exc}") from None
-        if e2e:
+            data = bytearray(mc.message.encode(values, scaling=True, padding=False, strict=True))
+        except (
+            cantools.database.errors.EncodeError,
+            KeyError,
+            ValueError,
+            OverflowError,  # an infinite value
+            TypeError,  # a value that is not a number
+        ) as exc:
+            raise ProtocolError(f"cannot encode {mc.name}: {exc}") from None
+        if mc.e2e:
             data[7] = crc8_sae_j1850(data[:7])
-        return can.Message(arbitration_id=msg.frame_id, data=bytes(data), is_extended_id=False)
+        return bytes(data)
 
     def decode(self, frame: can.Message) -> tuple[str, dict[str, Any]]:
         """(message name, physical signal values) of a frame; no E2E check here.
@@ -215,18 +197,20 @@ class Codec:
         """
         if frame.is_extended_id:
             raise ProtocolError(f"extended id 0x{frame.arbitration_id:08X} is not in the contract")
-        msg = self._by_id.get(frame.arbitration_id)
-        if msg is None:
+        mc = self._by_id.get(frame.arbitration_id)
+        if mc is None:
             raise ProtocolError(f"unknown frame id 0x{frame.arbitration_id:03X}")
-        if len(frame.data) != msg.length:
+        if len(frame.data) != mc.length:
             raise ProtocolError(
-                f"{msg.name} must have {msg.length} data bytes, got {len(frame.data)}"
+                f"{mc.name} must have {mc.length} data bytes, got {len(frame.data)}"
             )
+        if mc.fast:
+            return mc.name, mc.unpack(frame.data)
         try:
-            values = msg.decode(bytes(frame.data), decode_choices=False, scaling=True)
+            values = mc.message.decode(bytes(frame.data), decode_choices=False, scaling=True)
         except (cantools.database.errors.DecodeError, ValueError, KeyError) as exc:
-            raise ProtocolError(f"cannot decode {msg.name}: {exc}") from None
-        return str(msg.name), dict(values)  # type: ignore[arg-type]
+            raise ProtocolError(f"cannot decode {mc.name}: {exc}") from None
+        return mc.name, dict(values)  # type: ignore[arg-type]
 
 
 class E2ESender:
@@ -240,6 +224,8 @@ class E2ESender:
         self.alive = 0
 
     def frame(self, signals: Mapping[str, Any], sync_counter: int) -> can.Message:
+        """The next frame: ``signals`` with this sender's alive counter and ``sync_counter``.
+        The alive counter rises only when the frame could be encoded."""
         values = dict(signals)
         values["sync_counter"] = int(sync_counter) & 0xFF
         values["alive_counter"] = self.alive

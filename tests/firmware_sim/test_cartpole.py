@@ -17,7 +17,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_sim.plants.cartpole import CartPole, CartPoleParams, wrap_angle
+from firmware_sim.plants.cartpole import CartPole, CartPoleParams
+from hil.protocol.units import wrap_angle
 
 P = CartPoleParams()
 M = P.cart_mass + P.rotor_mass

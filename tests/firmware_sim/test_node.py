@@ -478,59 +478,27 @@ def test_realtime_answer_carries_the_state_at_the_syncs_arrival(transport: str):
 
 
 @pytest.mark.parametrize("plant", ["cartpole", "p3at", "pendulum"])
-def test_the_fast_answer_encoding_is_the_codecs_bytes(plant: str):
-    """The node packs its answer without cantools' per-frame work: the same bytes as
-    ``E2ESender.frame`` for values across (and just beyond) every signal's range, the
-    samples of its plant included; out of range it raises the same ProtocolError."""
-    from hil.protocol import ProtocolError
-
-    bus = can.Bus(interface="virtual", channel=f"node-test-{next(_channels)}")
+def test_the_node_answers_through_the_codec_with_its_sender(plant: str):
+    """The node's answer is ``E2ESender.frame`` of its plant's sample: the bytes of a sender
+    of the same message with the same alive counter, the counter rising once per answer."""
+    channel = f"node-test-{next(_channels)}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    host = can.Bus(interface="virtual", channel=channel)
     try:
         node = NodeFirmware(bus, plant, seed=0)
-        name = node.task.measurement_message
-        assert node._answer_codec.ok and node._sync_codec.ok
-        reference = E2ESender(CODEC, name)
-        message = CODEC.message(name)
-        measured = [s for s in message.signals if s.name not in ("sync_counter", "alive_counter")]
-        rng = np.random.default_rng(1)
-        for k in range(3000):
-            if k % 3 == 0:
-                state = rng.uniform(-1, 1, len(node.true_state())) * 3
-                if plant == "cartpole":
-                    state[0] *= 0.15  # on the track
-                node.adapter.plant.reset(state)
-                signals = node.adapter.sample()
-            else:
-                signals = {
-                    s.name: float(rng.uniform(s.minimum, s.maximum))
-                    if k % 5
-                    else float(rng.choice([s.minimum, s.maximum]))
-                    for s in measured
-                    if s.name != "crc"
-                }
-            counter = int(rng.integers(0, 256))
-            try:
-                expected = reference.frame(signals, counter)
-            except ProtocolError:
-                with pytest.raises(ProtocolError):
-                    node._encode_answer(signals, counter)
-                reference.alive = (reference.alive + 1) & 0xFF  # frame() raised before it
-                node.sender.alive = reference.alive
-                continue
-            got = node._encode_answer(signals, counter)
-            assert got.arbitration_id == expected.arbitration_id and not got.is_extended_id
-            assert bytes(got.data) == bytes(expected.data), (k, signals)
-            assert node.sender.alive == reference.alive
-        for s in measured:
-            if s.name == "crc":
-                continue
-            beyond = {t.name: 0.0 for t in measured if t.name != "crc"}
-            beyond[s.name] = s.maximum + 2 * abs(s.scale)
-            with pytest.raises(ProtocolError):
-                node._encode_answer(beyond, 0)
-        for c in (0, 1, 127, 255):
-            sync = CODEC.encode("Sync", {"counter": c})
-            assert node._sync_codec.unpack(sync.data) == CODEC.decode(sync)[1]
-        assert node._sync_codec.unpack(b"\x01") is None
+        reference = E2ESender(CODEC, node.task.measurement_message)
+        for counter in (0, 1, 255, 7):
+            before = node.sender.alive
+            node.handle(CODEC.encode("Sync", {"counter": counter}))
+            got = host.recv(1.0)
+            while got is not None and got.arbitration_id != reference.codec.frame_id(
+                node.task.measurement_message
+            ):
+                got = host.recv(1.0)  # a heartbeat (every second Sync in lockstep)
+            assert got is not None and node.sender.alive == (before + 1) & 0xFF
+            reference.alive = before
+            expected = reference.frame(node.adapter.sample(), counter)
+            assert bytes(got.data) == bytes(expected.data)
     finally:
+        host.shutdown()
         bus.shutdown()

@@ -25,9 +25,9 @@ from hil.estimation import (
     P3atEstimator,
     P3atModel,
     make_estimator,
-    wrap_angle,
 )
 from hil.protocol import Codec
+from hil.protocol.units import wrap_angle
 from hil.tasks import P3AT
 
 PERIOD = 0.05

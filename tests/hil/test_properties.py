@@ -6,10 +6,13 @@ from __future__ import annotations
 
 import gzip
 import itertools
+import math
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import can
+import cantools
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -27,6 +30,7 @@ from strategies import (
 
 from hil.logs import LogError, extract, replay_frames
 from hil.protocol import (
+    E2E_MESSAGES,
     Codec,
     E2EReceiver,
     E2EStatus,
@@ -53,6 +57,80 @@ def test_encode_decode_encode_gives_the_same_bytes(case: tuple[str, dict[str, fl
     again = CODEC.encode(name, decoded)
     assert bytes(again.data) == bytes(frame.data)
     assert again.arbitration_id == frame.arbitration_id and not again.is_extended_id
+
+
+def _cantools_bytes(name: str, values: dict[str, Any]) -> bytes | type[Exception]:
+    """What cantools' strict encoding makes of ``values`` (the crc computed as the contract
+    says), or the kind of error it raises."""
+    msg = DB.get_message_by_name(name)
+    e2e = name in E2E_MESSAGES
+    try:
+        data = bytearray(
+            msg.encode({**values, **({"crc": 0} if e2e else {})}, scaling=True, strict=True)
+        )
+    except (cantools.database.errors.EncodeError, KeyError, ValueError, OverflowError, TypeError):
+        return ProtocolError
+    if e2e:
+        data[7] = crc8_sae_j1850(bytes(data[:7]))
+    return bytes(data)
+
+
+def _beyond(value: float, signal: Any, how: int) -> Any:
+    """``value`` moved out of the signal's range, to a float that is not a number, or to a
+    non-number (``how``: 0 just above the maximum, 1 just below the minimum, 2 far out, 3
+    nan, 4 inf, 5 a string, 6 None)."""
+    step = abs(signal.scale)
+    if how == 0:
+        return (signal.maximum if signal.maximum is not None else value) + 2 * step
+    if how == 1:
+        return (signal.minimum if signal.minimum is not None else value) - 2 * step
+    return [value * 1e12 + 1e12, math.nan, math.inf, "x", None][how - 2]
+
+
+@settings(FAST, max_examples=400)
+@given(dbc_message_values(), st.integers(0, 7), st.integers(0, 6), st.booleans())
+def test_the_codecs_fast_path_is_cantools_strict_encoding(
+    case: tuple[str, dict[str, float]], which: int, how: int, spoil: bool
+) -> None:
+    """``Codec.encode`` packs most messages without cantools (``MessageCodec.pack``): the same
+    bytes as cantools' strict encoding for any values a message can carry, and for values out
+    of range, not numbers, missing or unknown the same refusal (ProtocolError). ``decode``
+    gives cantools' values, in its order."""
+    name, values = case
+    if spoil:
+        msg = DB.get_message_by_name(name)
+        names = [s for s in msg.signals if s.name in values]
+        if names:
+            sig = names[which % len(names)]
+            if how == 6 and which % 2:
+                del values[sig.name]  # a signal missing
+            else:
+                values[sig.name] = _beyond(float(values[sig.name]), sig, how)
+        if which == 7:
+            values["no_such_signal"] = 1.0
+    expected = _cantools_bytes(name, values)
+    if expected is ProtocolError:
+        with pytest.raises(ProtocolError):
+            CODEC.encode(name, values)
+        return
+    frame = CODEC.encode(name, values)
+    assert bytes(frame.data) == expected
+    decoded_name, decoded = CODEC.decode(frame)
+    reference = DB.get_message_by_name(name).decode(expected, decode_choices=False)
+    assert decoded_name == name
+    assert list(decoded.items()) == list(reference.items())  # type: ignore[union-attr]
+
+
+def test_the_fast_path_covers_the_cycles_messages() -> None:
+    """Every message of the 20 Hz cycle (the Sync, each task's measurement and command) and
+    the Heartbeat takes the fast path; SimControl (multiplexed) takes cantools'."""
+    from hil.tasks import TASKS
+
+    cycle = {"Sync", "Heartbeat"} | {
+        n for t in TASKS.values() for n in (t.measurement_message, t.command_message)
+    }
+    assert {n for n in cycle if not CODEC.codec(n).fast} == set()
+    assert not CODEC.codec("SimControl").fast
 
 
 @FAST
