@@ -219,21 +219,32 @@ class Controller:
         self.stats.garbage_lines += 1
         self.rules.frame_error()
 
-    def _read(self, sync: int, deadline_ns: int) -> dict[str, float] | None:
-        """Wait until ``deadline_ns`` for the frame answering Sync ``sync``; every other
-        frame that comes meanwhile is recorded and handled."""
-        while True:
-            left = (deadline_ns - time.monotonic_ns()) / 1e9
+    def _read(
+        self, until_ns: int, sync: int | None, *, answer: bool, quiet_s: float | None = None
+    ) -> tuple[dict[str, float] | None, int]:
+        """The one loop over the reader: read until ``until_ns`` (monotonic), every frame
+        recorded and handled by :meth:`_on_frame`. With ``answer`` it ends at the valid answer
+        to Sync ``sync`` (its values are returned) or when the node's answer cannot come (a
+        reboot was seen); with ``quiet_s`` when that long passes without a frame. ``sync``
+        None: no Sync of this run is out, so a measurement frame answers someone else's and
+        is recorded only. A FAULT ends it (the bus failed, the node faulted or rebooted):
+        nothing read after it is acted on. Returns (the answer's values or None, the frames
+        read)."""
+        n = 0
+        while self.state is not LoopState.FAULT:
+            left = (until_ns - time.monotonic_ns()) / 1e9
             if left <= 0:
-                return None
-            got = self._next_frame(left)
+                break
+            got = self._next_frame(left if quiet_s is None else min(left, quiet_s))
             if got is None:
-                if self.state is LoopState.FAULT:
-                    return None  # the bus failed
+                if quiet_s is not None:
+                    break  # quiet for quiet_s (or an ack or unreadable line: counted)
                 continue  # an ack line, an unreadable line or a timeout: the deadline decides
+            n += 1
             values = self._on_frame(got, sync)
-            if values is not None or self._answer_ended:
-                return values
+            if answer and (values is not None or self._answer_ended):
+                return values, n
+        return None, n
 
     def _next_frame(self, timeout: float) -> can.Message | None:
         """One frame from the reader within ``timeout``; an unreadable line is counted, a
@@ -253,15 +264,10 @@ class Controller:
         arrives and the cycle never starts behind a queue. The last ``warm_before`` seconds
         run the cycle's work on a twin of the estimator and then spin (see :meth:`_warm`)."""
         warm_ns = int(self.config.warm_before * 1e9)
-        next_sync = self.counter
-        while self.state is not LoopState.FAULT:
-            left = start_ns - time.monotonic_ns()
-            if left <= warm_ns:
-                break
-            got = self._next_frame((left - warm_ns) / 1e9)
-            if got is not None:
-                self.stats.idle_frames += 1
-                self._on_frame(got, next_sync)  # no answer is due: counted as out of cycle
+        # no answer is due: a measurement frame now is late, counted as out of cycle
+        self.stats.idle_frames += self._read(start_ns - warm_ns, self.counter, answer=False)[1]
+        if self.state is LoopState.FAULT:
+            return
         if warm_ns > 0:
             self._warm()
             while time.monotonic_ns() < start_ns:
@@ -290,14 +296,18 @@ class Controller:
         except Exception:
             self._twin = None
 
-    def _on_frame(self, msg: can.Message, sync: int) -> dict[str, float] | None:
-        """Record and handle one frame; the values when it is the valid answer to ``sync``.
-        ``_answer_ended`` tells the caller to stop waiting (a reboot was seen)."""
+    def _on_frame(self, msg: can.Message, sync: int | None) -> dict[str, float] | None:
+        """Record and handle one frame, and count it where it belongs; the values when it is
+        the valid answer to ``sync`` (None: no Sync of this run is out, a measurement frame is
+        only recorded). ``_answer_ended`` tells the caller to stop waiting (a reboot was
+        seen)."""
         self._answer_ended = False
         if self.recorder is not None and not msg.is_error_frame:
             self.recorder.can_frame(msg, rx=True)
         if msg.arbitration_id != self.meas_id or msg.is_extended_id or msg.is_error_frame:
             self._take(msg)
+            return None
+        if sync is None:
             return None
         last_alive, lost = self.rx.last_alive, self.rx.lost
         status, values = self.rx.check(msg, expected_sync=sync)
@@ -326,7 +336,7 @@ class Controller:
         sync = self.counter
         self.counter = (self.counter + 1) & 0xFF
         sent = self._send(self.codec.encode("Sync", {"counter": sync}))
-        values = self._read(sync, deadline_ns) if sent else None
+        values = self._read(deadline_ns, sync, answer=True)[0] if sent else None
         measured = None
         if values is None:
             self.stats.missing += 1
@@ -520,31 +530,16 @@ class Controller:
             gc.unfreeze()
         return self.summary()
 
-    def _drain_queued(self, limit_s: float | None = None) -> int:
-        """Before the first Sync, consume the frames queued since the bus was opened: on a
-        busy bus (4,000 frames/s) the 0.1-0.3 s of start-up leave hundreds, which would make
-        the first cycles' answers late until the reader caught up (FAULT after 3). They are
-        recorded and heartbeats checked, as in any cycle; none is used as a measurement.
-        Ends when 2 ms pass without a frame or after ``limit_s`` (two periods by default: on
-        a bus that never falls silent the traffic is live by then, and a realtime plant is
-        not left running for long); a read error is left to the first cycle."""
-        if limit_s is None:
-            limit_s = 2 * self.config.period
-        end = time.monotonic_ns() + int(limit_s * 1e9)
-        n = 0
-        while time.monotonic_ns() < end:
-            try:
-                msg = self.reader.get(0.002)
-            except (Garbage, LinkError):
-                return n
-            if msg is None or msg.is_error_frame:
-                return n
-            n += 1
-            if self.recorder is not None:
-                self.recorder.can_frame(msg, rx=True)
-            if msg.arbitration_id != self.meas_id:
-                self._take(msg)
-        return n
+    def _drain_queued(self) -> int:
+        """Before the first Sync (of the run, or of an episode), read what queued since the
+        bus was opened or the rig was reset: on a busy bus (4,000 frames/s) the 0.1-0.3 s of
+        start-up leave hundreds, which would make the first cycles' answers late until the
+        reader caught up (FAULT after 3). Ends when 2 ms pass without a frame or after two
+        periods (on a bus that never falls silent the traffic is live by then, and a realtime
+        plant is not left running for long). No Sync of ours is out, so no frame is used as a
+        measurement."""
+        end = time.monotonic_ns() + int(2 * self.config.period * 1e9)
+        return self._read(end, None, answer=False, quiet_s=0.002)[1]
 
     def status_line(self, elapsed_ns: int) -> str:
         """One progress line: where the run is, the state, and the counters."""
