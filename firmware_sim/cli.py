@@ -26,7 +26,7 @@ from typing import Any
 
 from crpi.command import Parser, add_debug, add_version, run_command
 from firmware_sim.plants import PLANTS as _PLANT_SPECS
-from hil.protocol.transport import add_bus_options
+from hil.bus import add_bus_options, open_bus
 from hil.tasks import get_task
 
 #: Plant name -> one line of description (``firmware-sim plants``).
@@ -156,7 +156,7 @@ def _load(args: argparse.Namespace) -> int:
     import threading
 
     from firmware_sim.busload import BusLoad
-    from hil.protocol.transport import check_transport
+    from hil.bus import check_transport
 
     if args.interface is None:
         raise ValueError("firmware-sim load needs --interface (and --channel)")
@@ -168,7 +168,7 @@ def _load(args: argparse.Namespace) -> int:
     if args.max_seconds is not None and not 0 < args.max_seconds <= 1e9:
         raise ValueError(f"--max-seconds must be in (0, 1e9], got {args.max_seconds}")
     check_transport(args.interface, allow_network=args.allow_network)
-    bus = _open(args.interface, args.channel)
+    bus = open_bus(args.interface, args.channel)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -192,19 +192,6 @@ def _load(args: argparse.Namespace) -> int:
         bus.shutdown()
     print(json.dumps({"stopped": True, "bus_load": stats}), file=sys.stderr, flush=True)
     return 0
-
-
-def _open(interface: str, channel: str | None) -> Any:
-    """``can.Bus(interface, channel)``; ValueError saying what went wrong and what to check."""
-    import can
-
-    from hil.protocol.transport import bus_error_detail
-
-    try:
-        return can.Bus(interface=interface, channel=channel)
-    except (can.CanError, ValueError, ImportError, OSError, NotImplementedError, TypeError) as exc:
-        detail = bus_error_detail(interface, channel, exc)
-        raise ValueError(f"cannot open interface {interface!r}: {detail}") from None
 
 
 def _overrides(assignments: Sequence[str]) -> dict[str, str]:
@@ -280,7 +267,7 @@ def _serve(args: argparse.Namespace) -> int:
         raise ValueError(f"--max-seconds must be in (0, 1e9], got {args.max_seconds}")
     if args.seed is not None and args.seed < 0:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
-    from hil.protocol.transport import check_transport
+    from hil.bus import check_transport
 
     check_transport(args.interface, allow_network=args.allow_network)
     if args.bus_load is not None and not 0 < args.bus_load <= 20_000:
@@ -313,7 +300,7 @@ def _serve(args: argparse.Namespace) -> int:
         bus = pty_bus
         ready.update(interface="slcan", channel=pty_bus.slave_path)
     else:
-        bus = _open(args.interface, args.channel)
+        bus = open_bus(args.interface, args.channel)
         ready.update(interface=args.interface, channel=args.channel)
     try:
         node = NodeFirmware(

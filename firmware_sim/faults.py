@@ -453,16 +453,6 @@ def add_proxy_parser(sub: Any) -> None:
     p.add_argument("--max-seconds", type=float, help="stop by itself after this many seconds")
 
 
-def _open(interface: str, channel: str | None) -> can.BusABC:
-    kwargs: dict[str, Any] = {}
-    if interface == "slcan":
-        kwargs["sleep_after_open"] = 0  # an emulated adapter on a pty needs no settle time
-    try:
-        return can.Bus(interface=interface, channel=channel, **kwargs)
-    except (can.CanError, ValueError, ImportError, OSError) as exc:
-        raise ValueError(f"cannot open interface {interface!r} ({channel}): {exc}") from None
-
-
 def run_proxy(args: Any) -> int:
     """``firmware-sim proxy``: run until SIGINT / SIGTERM / --max-seconds; 0 when stopped."""
     import json
@@ -474,7 +464,9 @@ def run_proxy(args: Any) -> int:
         raise ValueError(f"--max-seconds must be > 0, got {args.max_seconds}")
     if args.b_channel is not None and args.b_interface is None:
         raise ValueError("--b-channel needs --b-interface")
-    a = _open(args.a_interface, args.a_channel)
+    from hil.bus import open_bus
+
+    a = open_bus(args.a_interface, args.a_channel)
     ready: dict[str, Any] = {"ready": True, "a": {"interface": args.a_interface}}
     ready["a"]["channel"] = args.a_channel
     try:
@@ -485,7 +477,7 @@ def run_proxy(args: Any) -> int:
             b: can.BusABC = pty
             ready["b"] = {"interface": "slcan", "channel": pty.slave_path}
         else:
-            b = _open(args.b_interface, args.b_channel)
+            b = open_bus(args.b_interface, args.b_channel)
             ready["b"] = {"interface": args.b_interface, "channel": args.b_channel}
     except BaseException:
         a.shutdown()

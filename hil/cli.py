@@ -126,7 +126,7 @@ def check_arguments(args: argparse.Namespace) -> None:
     if period is not None and not 0 < period <= MAX_PERIOD:
         raise ValueError(f"--period must be in (0, {MAX_PERIOD:g}] s, got {period}")
     if args.command in ("run", "collect", "learn"):
-        from hil.protocol.transport import check_transport, configured_interface
+        from hil.bus import check_transport, configured_interface
 
         check_transport(
             configured_interface(args.interface, args.channel),

@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
+from hil.bus import add_bus_options
 from hil.loop import Controller, LoopConfig
 from hil.protocol import SimCommand
-from hil.protocol.transport import add_bus_options
 from hil.tasks import Task, get_task
 
 LOCKSTEP_TIMEOUT = 5.0  # s: how long collect waits for an answer in lockstep

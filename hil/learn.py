@@ -42,9 +42,9 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from hil.bus import add_bus_options
 from hil.learning import Budget, EpisodeRequest, EpisodeResult, RecordedEpisode
 from hil.learning.api import WARMUP_CYCLES
-from hil.protocol.transport import add_bus_options
 from hil.tasks import TASKS, Task, get_task
 
 LEARN_JSON = "learn.json"

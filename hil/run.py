@@ -16,9 +16,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from hil.bus import add_bus_options, close_bus, open_bus
 from hil.loop import Controller, ExitCode, LoopConfig, install_signal_handlers
 from hil.loop.readers import READERS
-from hil.protocol.transport import add_bus_options, bus_error_detail
 from hil.tasks import TASKS, Task, get_task
 
 
@@ -43,31 +43,6 @@ def check_policy(policy: Any, task: Task) -> None:
         raise RunError(
             f"the policy has {policy.n_actions} actions but task {task.name} has {task.n_actions}"
         )
-
-
-def open_bus(interface: str | None, channel: str | None) -> Any:
-    """``can.Bus`` for ``--interface``/``--channel`` (python-can's own configuration when
-    neither is given); ConnectionError with what went wrong and what to check."""
-    import can
-
-    kwargs: dict[str, Any] = {}
-    asked = interface
-    if interface == "slcan":
-        # python-can's slcan with the buffered reader of hil.protocol.slcan (the same frames,
-        # a tenth of the CPU per frame); python-can tools reach it as interface fast_slcan.
-        interface = "fast_slcan"
-    if interface == "fast_slcan" and channel and channel.startswith("/dev/pts/"):
-        kwargs["sleep_after_open"] = 0  # an emulated adapter on a pty needs no settle time
-    try:
-        if interface is None and channel is None:
-            return can.Bus(**kwargs)  # python-can's own configuration (can.rc, env, can.conf)
-        return can.Bus(interface=interface, channel=channel, **kwargs)
-    except (can.CanError, ValueError, ImportError, OSError, NotImplementedError, TypeError) as exc:
-        detail = bus_error_detail(asked, channel, exc)
-        where = f" (interface {asked}, channel {channel})"
-        if asked is None and channel is None:
-            where = ""
-        raise ConnectionError(f"cannot open the CAN bus{where}: {detail}") from None
 
 
 def stage_start(controller: Controller, start: Any) -> None:
@@ -202,22 +177,6 @@ def execute(
     if recorder is not None:
         summary["record"] = str(recorder.close(summary))
     return summary
-
-
-def close_bus(bus: Any, log: Any = None) -> None:
-    """``bus.shutdown()``; a bus already gone (the adapter's pty closed by a dead emulator:
-    python-can's slcan writes ``C`` on shutdown and fails) is reported, never raised, so the
-    run still writes its summary and exits with its code."""
-    import can
-
-    try:
-        bus.shutdown()
-    except (can.CanError, OSError) as exc:
-        text = f"hil run: the bus did not close cleanly: {exc}"
-        if log is not None:
-            log(text)
-        else:
-            print(text, file=sys.stderr, flush=True)
 
 
 def policy_file(task: Task, given: Path | None) -> tuple[Path, str]:

@@ -476,7 +476,7 @@ def _call(cli: str, argv: list[str], capsys: pytest.CaptureFixture[str]) -> tupl
 def networked(monkeypatch: pytest.MonkeyPatch) -> None:
     """The network rows need a machine with a network: pretend one in a loopback-only
     namespace, so the rows say the same thing everywhere."""
-    import hil.protocol.transport as transport
+    import hil.bus.guard as transport
 
     monkeypatch.setattr(transport, "non_loopback_interfaces", lambda: ["eth0"])
 

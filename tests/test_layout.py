@@ -5,7 +5,7 @@
 - imports go one way: ``crpi`` imports nothing of ``hil`` or ``firmware_sim`` at module level;
   ``hil`` imports nothing of ``firmware_sim`` at module level (the demo and the policy build
   start the emulator, and import it only then); ``firmware_sim`` uses of ``hil`` only the
-  wire contract (``hil.protocol``) and the tasks (``hil.tasks``).
+  wire contract (``hil.protocol``), the bus (``hil.bus``) and the tasks (``hil.tasks``).
 """
 
 from __future__ import annotations
@@ -71,7 +71,7 @@ def test_imports_go_one_way(package: str, forbidden: tuple[str, ...]) -> None:
 
 
 def test_the_emulator_uses_only_the_contract_and_the_tasks_of_the_controller() -> None:
-    allowed = ("hil.protocol", "hil.tasks")
+    allowed = ("hil.protocol", "hil.bus", "hil.tasks")
     bad = [
         f"{p.relative_to(ROOT)} imports {m}"
         for p in sources("firmware_sim")

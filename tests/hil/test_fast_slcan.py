@@ -1,4 +1,4 @@
-"""``fast_slcan`` (hil.protocol.slcan.FastSlcanBus) against python-can's own ``slcan`` on the
+"""``fast_slcan`` (hil.bus.slcan.FastSlcanBus) against python-can's own ``slcan`` on the
 same byte streams, each written in random chunks to the master side of a real pty: the same
 frames, and the same unreadable lines, in the same order."""
 
@@ -14,8 +14,8 @@ import tty
 import can
 import pytest
 
+from hil.bus.slcan import MAX_LINE, FastSlcanBus
 from hil.loop.readers import DirectReader, Garbage
-from hil.protocol.slcan import MAX_LINE, FastSlcanBus
 
 END_ID = 0x7FE  # the stream's last frame: the reader stops there
 

@@ -15,7 +15,7 @@ import pytest
 
 import firmware_sim.cli
 import hil.cli
-from hil.protocol.transport import (
+from hil.bus import (
     NETWORK_INTERFACES,
     TransportError,
     check_transport,

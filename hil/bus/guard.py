@@ -22,13 +22,10 @@ import fcntl
 import socket
 import struct
 from collections.abc import Callable
-from typing import Any
 
 __all__ = [
     "NETWORK_INTERFACES",
     "TransportError",
-    "add_bus_options",
-    "bus_error_detail",
     "check_transport",
     "configured_interface",
     "non_loopback_interfaces",
@@ -107,60 +104,3 @@ def configured_interface(interface: str | None, channel: str | None) -> str | No
         return None  # opening the bus fails the same way and says so
     found = config.get("interface")
     return str(found) if found is not None else None
-
-
-ALLOW_NETWORK_HELP = (
-    "allow an interface that carries CAN frames over IP (udp_multicast, socketcand) although "
-    "this machine has a network besides loopback; CAN has no authentication, so any host "
-    "there could then put frames on this bus (docs/safety.md)"
-)
-
-
-def add_bus_options(parser: Any, *, interface_group: Any = None) -> None:
-    """The bus options every command that opens a bus takes (``hil run``, ``collect``,
-    ``learn``, ``firmware-sim serve``): ``--interface``, ``--channel`` and
-    ``--allow-network``, checked by :func:`check_transport`. ``interface_group`` puts
-    ``--interface`` into a mutually exclusive group (``serve``'s ``--slcan-pty``)."""
-    (interface_group or parser).add_argument(
-        "--interface", help="python-can interface, e.g. slcan, virtual, socketcan "
-        "[python-can's configuration]",
-    )  # fmt: skip
-    parser.add_argument("--channel", help="python-can channel, e.g. the pty firmware-sim printed")
-    parser.add_argument("--allow-network", action="store_true", help=ALLOW_NETWORK_HELP)
-
-
-def bus_error_detail(interface: str | None, channel: str | None, exc: BaseException) -> str:
-    """What went wrong when ``can.Bus(interface, channel)`` raised ``exc``, and what to do
-    about it, in one sentence: python-can's own messages name neither the interfaces it
-    knows nor what ``[Errno 97]`` means."""
-    import errno
-
-    import can
-
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    if interface is None and isinstance(exc, can.CanInterfaceNotImplementedError):
-        return (
-            "no bus was named: give --interface and --channel (the emulator: --interface "
-            "slcan --channel <the pty firmware-sim serve printed>), or configure python-can "
-            "(CAN_INTERFACE and CAN_CHANNEL, can.rc, ~/can.conf)"
-        )
-    known = sorted(can.interfaces.VALID_INTERFACES)
-    if interface is not None and interface not in known:
-        import difflib
-
-        near = difflib.get_close_matches(interface, known, n=1)
-        hint = f" (did you mean {near[0]}?)" if near else ""
-        return f"unknown interface {interface!r}{hint}; python-can knows {', '.join(known)}"
-    code = getattr(exc, "errno", None)
-    if interface == "socketcan" and code == errno.EAFNOSUPPORT:
-        return (
-            f"this kernel has no SocketCAN ({text}): on Linux load it with modprobe can "
-            "(and vcan for a virtual bus, docs/protocol.md); without kernel CAN use the "
-            "emulator's SLCAN pty (firmware-sim serve --slcan-pty, then --interface slcan "
-            "--channel <the pty it printed>)"
-        )
-    if interface == "socketcan" and code == errno.ENODEV:
-        return f"no CAN network device {channel!r} ({text}); ip -details link show lists them"
-    if isinstance(exc, TypeError) and channel is None and "channel" in text:
-        return f"interface {interface} needs --channel ({text})"
-    return text

@@ -26,7 +26,7 @@ python-can's own reader.
 It is registered with python-can under the interface name ``fast_slcan`` (the
 ``can.interface`` entry point in ``pyproject.toml``), so ``can.Bus(interface="fast_slcan",
 channel=...)``, ``can_logger -i fast_slcan`` and ``can_viewer -i fast_slcan`` use it. The
-``hil`` commands open ``--interface slcan`` with it too (:func:`hil.run.open_bus`).
+``hil`` commands open ``--interface slcan`` with it too (:func:`hil.bus.open_bus`).
 """
 
 from __future__ import annotations

@@ -1,0 +1,114 @@
+"""Opening and closing the bus every command uses, and the options that name it.
+
+Any python-can interface works through ``--interface``/``--channel`` (or python-can's own
+configuration: ``can.rc``, ``CAN_INTERFACE``/``CAN_CHANNEL``, ``~/can.conf``). ``slcan`` is
+opened as :class:`hil.bus.slcan.FastSlcanBus` (python-can's bus with a buffered reader, the
+same frames); an emulated adapter on a pty gets no settle time after opening. A bus that cannot
+be opened is one ``ConnectionError`` that says what to check (:func:`bus_error_detail`).
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+from hil.bus.guard import NETWORK_INTERFACES
+
+__all__ = ["ALLOW_NETWORK_HELP", "add_bus_options", "bus_error_detail", "close_bus", "open_bus"]
+
+
+def open_bus(interface: str | None, channel: str | None) -> Any:
+    """``can.Bus`` for ``--interface``/``--channel`` (python-can's own configuration when
+    neither is given); ConnectionError with what went wrong and what to check."""
+    import can
+
+    kwargs: dict[str, Any] = {}
+    asked = interface
+    if interface == "slcan":
+        interface = "fast_slcan"  # the same frames, a tenth of the CPU per frame
+    if interface == "fast_slcan" and channel and channel.startswith("/dev/pts/"):
+        kwargs["sleep_after_open"] = 0  # an emulated adapter on a pty needs no settle time
+    try:
+        if interface is None and channel is None:
+            return can.Bus(**kwargs)  # python-can's own configuration (can.rc, env, can.conf)
+        return can.Bus(interface=interface, channel=channel, **kwargs)
+    except (can.CanError, ValueError, ImportError, OSError, NotImplementedError, TypeError) as exc:
+        detail = bus_error_detail(asked, channel, exc)
+        where = f" (interface {asked}, channel {channel})"
+        if asked is None and channel is None:
+            where = ""
+        raise ConnectionError(f"cannot open the CAN bus{where}: {detail}") from None
+
+
+def close_bus(bus: Any, log: Any = None) -> None:
+    """``bus.shutdown()``; a bus already gone (the adapter's pty closed by a dead emulator:
+    python-can's slcan writes ``C`` on shutdown and fails) is reported, never raised, so the
+    run still writes its summary and exits with its code."""
+    import can
+
+    try:
+        bus.shutdown()
+    except (can.CanError, OSError) as exc:
+        text = f"the bus did not close cleanly: {exc}"
+        if log is not None:
+            log(text)
+        else:
+            print(text, file=sys.stderr, flush=True)
+
+
+ALLOW_NETWORK_HELP = (
+    "allow an interface that carries CAN frames over IP "
+    f"({', '.join(sorted(NETWORK_INTERFACES))}) although this machine has a network besides "
+    "loopback; CAN has no authentication, so any host there could then put frames on this "
+    "bus (docs/safety.md)"
+)
+
+
+def add_bus_options(parser: Any, *, interface_group: Any = None) -> None:
+    """The bus options every command that opens a bus takes (``hil run``, ``collect``,
+    ``learn``, ``firmware-sim serve``): ``--interface``, ``--channel`` and
+    ``--allow-network``, checked by :func:`check_transport`. ``interface_group`` puts
+    ``--interface`` into a mutually exclusive group (``serve``'s ``--slcan-pty``)."""
+    (interface_group or parser).add_argument(
+        "--interface", help="python-can interface, e.g. slcan, virtual, socketcan "
+        "[python-can's configuration]",
+    )  # fmt: skip
+    parser.add_argument("--channel", help="python-can channel, e.g. the pty firmware-sim printed")
+    parser.add_argument("--allow-network", action="store_true", help=ALLOW_NETWORK_HELP)
+
+
+def bus_error_detail(interface: str | None, channel: str | None, exc: BaseException) -> str:
+    """What went wrong when ``can.Bus(interface, channel)`` raised ``exc``, and what to do
+    about it, in one sentence: python-can's own messages name neither the interfaces it
+    knows nor what ``[Errno 97]`` means."""
+    import errno
+
+    import can
+
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    if interface is None and isinstance(exc, can.CanInterfaceNotImplementedError):
+        return (
+            "no bus was named: give --interface and --channel (the emulator: --interface "
+            "slcan --channel <the pty firmware-sim serve printed>), or configure python-can "
+            "(CAN_INTERFACE and CAN_CHANNEL, can.rc, ~/can.conf)"
+        )
+    known = sorted(can.interfaces.VALID_INTERFACES)
+    if interface is not None and interface not in known:
+        import difflib
+
+        near = difflib.get_close_matches(interface, known, n=1)
+        hint = f" (did you mean {near[0]}?)" if near else ""
+        return f"unknown interface {interface!r}{hint}; python-can knows {', '.join(known)}"
+    code = getattr(exc, "errno", None)
+    if interface == "socketcan" and code == errno.EAFNOSUPPORT:
+        return (
+            f"this kernel has no SocketCAN ({text}): on Linux load it with modprobe can "
+            "(and vcan for a virtual bus, docs/protocol.md); without kernel CAN use the "
+            "emulator's SLCAN pty (firmware-sim serve --slcan-pty, then --interface slcan "
+            "--channel <the pty it printed>)"
+        )
+    if interface == "socketcan" and code == errno.ENODEV:
+        return f"no CAN network device {channel!r} ({text}); ip -details link show lists them"
+    if isinstance(exc, TypeError) and channel is None and "channel" in text:
+        return f"interface {interface} needs --channel ({text})"
+    return text
