@@ -159,11 +159,12 @@ def one_run(
     **limits: Any,
 ) -> dict[str, Any]:
     from crpi import load_policy
+    from hil.bus import open_bus
     from hil.estimation import make_estimator
     from hil.loop import Controller, LoopConfig
     from hil.policies import shipped_policy_path
     from hil.recording import RunRecorder
-    from hil.run import MEASURED_SIGNALS, open_bus, stage_start
+    from hil.run import MEASURED_SIGNALS, stage_start
     from hil.tasks import get_task
 
     task = get_task(task_name)

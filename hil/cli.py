@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
         "recorded beside the runs) instead of loading the shipped ones",
     )
     demo.add_argument("--out", type=Path, help="the folder for both recordings [logs/<time>-demo]")
-    from hil.protocol.transport import add_bus_options
+    from hil.bus import add_bus_options
 
     add_bus_options(demo)  # --interface/--channel: nodes already on a bus, e.g. socketcan vcan0
     from hil.tasks import TASKS
@@ -135,7 +135,7 @@ def check_arguments(args: argparse.Namespace) -> None:
     if args.command in ("run", "collect", "learn") or (
         args.command == "demo" and args.interface is not None
     ):
-        from hil.protocol.transport import check_transport, configured_interface
+        from hil.bus import check_transport, configured_interface
 
         check_transport(
             configured_interface(args.interface, args.channel),

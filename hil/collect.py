@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
+from hil.bus import add_bus_options
 from hil.loop import Controller, LoopConfig
-from hil.protocol.transport import add_bus_options
+from hil.protocol import SimCommand
 from hil.tasks import Task, get_task
 
 LOCKSTEP_TIMEOUT = 5.0  # s: how long collect waits for an answer in lockstep
@@ -100,7 +101,8 @@ class Episodes:
         else:
             controller.send_frame(
                 controller.codec.encode(
-                    "SimControl", {"command": 0, "target_node": self.task.node_id}
+                    "SimControl",
+                    {"command": SimCommand.RESET_RANDOM, "target_node": self.task.node_id},
                 )
             )
         return True

@@ -16,9 +16,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from hil.bus import add_bus_options, close_bus, open_bus
 from hil.loop import Controller, ExitCode, LoopConfig, install_signal_handlers
 from hil.loop.readers import READERS
-from hil.protocol.transport import add_bus_options, bus_error_detail
 from hil.tasks import TASKS, Task, get_task
 
 
@@ -45,71 +45,19 @@ def check_policy(policy: Any, task: Task) -> None:
         )
 
 
-#: socketcan: the receive queue asked of the kernel for the controller's socket (its
-#: default, 208 KiB, holds some 250 frames: 60 ms of a bus at 4,000 frames/s). 4 MiB hold
-#: about 5,000, so a loop that was not scheduled for a moment loses no frame of a busy bus.
-SOCKETCAN_RECEIVE_BUFFER = 4 << 20
-
-
-def deepen_receive_queue(bus: Any, size: int = SOCKETCAN_RECEIVE_BUFFER) -> int:
-    """Ask the kernel for a receive queue of ``size`` bytes on a socketcan bus's socket
-    (``SO_RCVBUFFORCE`` where the process may, else ``SO_RCVBUF``, which the kernel caps at
-    ``net.core.rmem_max``); returns the size the kernel reports (it doubles what it grants,
-    for its own bookkeeping). Best effort: 0 when the bus has no socket."""
-    import socket
-
-    sock = getattr(bus, "socket", None)
-    if not isinstance(sock, socket.socket):
-        return 0
-    # Python's socket module does not name SO_RCVBUFFORCE; Linux's value is 33.
-    force = getattr(socket, "SO_RCVBUFFORCE", 33 if sys.platform.startswith("linux") else None)
-    try:
-        if force is None:
-            raise PermissionError
-        sock.setsockopt(socket.SOL_SOCKET, force, size)
-    except PermissionError:  # no CAP_NET_ADMIN: as much as net.core.rmem_max allows
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
-    return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
-
-
-def open_bus(interface: str | None, channel: str | None) -> Any:
-    """``can.Bus`` for ``--interface``/``--channel`` (python-can's own configuration when
-    neither is given); ConnectionError with what went wrong and what to check."""
-    import can
-
-    kwargs: dict[str, Any] = {}
-    asked = interface
-    if interface == "slcan":
-        # python-can's slcan with the buffered reader of hil.protocol.slcan (the same frames,
-        # a tenth of the CPU per frame); python-can tools reach it as interface fast_slcan.
-        interface = "fast_slcan"
-    if interface == "fast_slcan" and channel and channel.startswith("/dev/pts/"):
-        kwargs["sleep_after_open"] = 0  # an emulated adapter on a pty needs no settle time
-    try:
-        if interface is None and channel is None:
-            bus = can.Bus(**kwargs)  # python-can's own configuration (can.rc, env, can.conf)
-        else:
-            bus = can.Bus(interface=interface, channel=channel, **kwargs)
-    except (can.CanError, ValueError, ImportError, OSError, NotImplementedError, TypeError) as exc:
-        detail = bus_error_detail(asked, channel, exc)
-        where = f" (interface {asked}, channel {channel})"
-        if asked is None and channel is None:
-            where = ""
-        raise ConnectionError(f"cannot open the CAN bus{where}: {detail}") from None
-    if type(bus).__name__ == "SocketcanBus":  # python-can's socketcan (Linux only)
-        deepen_receive_queue(bus)
-    return bus
-
-
 def stage_start(controller: Controller, start: Any) -> None:
     """Emulator only: set the plant to ``start`` (cart-pole (x, x_dot, theta, theta_dot), or
-    a P3-AT pose (x, y, theta)) through SimControl 2 (stage the first two values) and 3 (the
-    last two, then reset). Commands 2 and 3 carry no target node: every emulated node on the
-    bus takes them; a real node ignores SimControl."""
+    a P3-AT pose (x, y, theta)) through SimControl ``stage_state_01`` (stage the first two
+    values) and ``reset_to_state`` (the last two, then reset). These two carry no target node:
+    every emulated node on the bus takes them; a real node ignores SimControl."""
+    from hil.protocol import SimCommand
+
     st = [float(v) for v in start] + [0.0] * (4 - len(start))
     enc = controller.codec.encode
-    controller.send_frame(enc("SimControl", {"command": 2, "state_0": st[0], "state_1": st[1]}))
-    controller.send_frame(enc("SimControl", {"command": 3, "state_2": st[2], "state_3": st[3]}))
+    stage = {"command": SimCommand.STAGE_STATE_01, "state_0": st[0], "state_1": st[1]}
+    reset = {"command": SimCommand.RESET_TO_STATE, "state_2": st[2], "state_3": st[3]}
+    controller.send_frame(enc("SimControl", stage))
+    controller.send_frame(enc("SimControl", reset))
 
 
 def parse_start(text: str, task: Task) -> list[float]:
@@ -229,22 +177,6 @@ def execute(
     if recorder is not None:
         summary["record"] = str(recorder.close(summary))
     return summary
-
-
-def close_bus(bus: Any, log: Any = None) -> None:
-    """``bus.shutdown()``; a bus already gone (the adapter's pty closed by a dead emulator:
-    python-can's slcan writes ``C`` on shutdown and fails) is reported, never raised, so the
-    run still writes its summary and exits with its code."""
-    import can
-
-    try:
-        bus.shutdown()
-    except (can.CanError, OSError) as exc:
-        text = f"hil run: the bus did not close cleanly: {exc}"
-        if log is not None:
-            log(text)
-        else:
-            print(text, file=sys.stderr, flush=True)
 
 
 def policy_file(task: Task, given: Path | None) -> tuple[Path, str]:

@@ -355,7 +355,7 @@ def test_the_controllers_receive_queue_is_deepened() -> None:
     import socket
     from types import SimpleNamespace
 
-    from hil.run import SOCKETCAN_RECEIVE_BUFFER, deepen_receive_queue
+    from hil.bus.open import SOCKETCAN_RECEIVE_BUFFER, deepen_receive_queue
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         before = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
