@@ -29,8 +29,6 @@ from hil.loop import Controller, LoopConfig
 from hil.protocol import SimCommand
 from hil.tasks import Task, get_task
 
-LOCKSTEP_TIMEOUT = 5.0  # s: how long collect waits for an answer in lockstep
-
 
 class RandomPolicy:
     """Uniformly random actions from a seeded generator."""
@@ -132,7 +130,6 @@ def collect(args: argparse.Namespace) -> int:
         period=task.period,
         mode=args.mode,
         status_interval=0,
-        lockstep_timeout=LOCKSTEP_TIMEOUT,
         outcome=False,
     )
     print(

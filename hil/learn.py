@@ -279,7 +279,6 @@ class CanRig:
             warmup_cycles=WARMUP_CYCLES,
             # Lockstep has no deadline (the plant waits for the Sync): a loaded machine must
             # not turn a slow answer into a fault that ends the learning run.
-            lockstep_timeout=LOCKSTEP_TIMEOUT,
         )
         return execute(
             self.task,
@@ -301,8 +300,6 @@ class CanRig:
             signals=self.signals is None,  # hil learn's own handler forwards them
         )
 
-
-LOCKSTEP_TIMEOUT = 5.0  # s
 
 SAMPLE_KEYS = ("states", "actions", "rewards", "next_states", "absorbing")
 

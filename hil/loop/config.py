@@ -98,6 +98,12 @@ class RecorderLike(Protocol):
     ) -> None: ...
 
 
+#: lockstep: how long a command waits for an answer (s). The plant waits for the Sync, so a
+#: generous bound costs only fault-detection time; an emulator stalled by a busy host (or
+#: slowed 20-30x in a VM under TCG) then never costs a stale cycle.
+LOCKSTEP_TIMEOUT = 5.0
+
+
 @dataclass
 class LoopConfig:
     period: float = 0.05
@@ -105,7 +111,7 @@ class LoopConfig:
     cycles: int | None = None
     duration: float | None = None
     deadline_fraction: float = 0.6  # realtime: wait for the answer until this part of the period
-    lockstep_timeout: float = 1.0  # lockstep: how long to wait for an answer
+    lockstep_timeout: float = LOCKSTEP_TIMEOUT  # lockstep: how long to wait for an answer
     max_missing: int = 2  # FAULT when no valid frame for more than this many cycles
     e2e_window: int = 100
     max_e2e_errors: int = 10  # FAULT when crc/sync errors in the window exceed this
