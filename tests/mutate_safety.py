@@ -178,6 +178,13 @@ def _interrupt(signum: int, frame: Any) -> None:
 
 
 def main(argv: list[str]) -> int:
+    if "-h" in argv or "--help" in argv:
+        print(__doc__)
+        return 0
+    flags = [a for a in argv if a.startswith("-") and a not in ("--all", "--tests")]
+    if flags:
+        print(f"error: unknown option {flags[0]} (--help says what there is)", file=sys.stderr)
+        return 2
     signal.signal(signal.SIGTERM, _interrupt)
     tests = ALL_TESTS if "--all" in argv else SAFETY_TESTS
     if "--tests" in argv:  # only these test files (comma-separated)

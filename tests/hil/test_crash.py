@@ -307,14 +307,14 @@ def write_slowly(fh, gen):
         time.sleep(0.0002)
     fh.write(b"end\n")
 
-def write(kind, gen):
+def write(kind, gen, where=folder):
     if kind == "slow":
-        atomic_write(folder / "slow.txt", lambda fh: write_slowly(fh, gen))
+        atomic_write(where / "slow.txt", lambda fh: write_slowly(fh, gen))
     elif kind == "summary":
-        write_json_atomic(folder / "summary.json", {"generation": gen, "end": "complete"})
+        write_json_atomic(where / "summary.json", {"generation": gen, "end": "complete"})
     else:
         policy.training = {**(policy.training or {}), "generation": gen}
-        policy.save(folder / "policy.npz")
+        policy.save(where / "policy.npz")
 
 KINDS = ("slow", "summary", "policy")
 
@@ -343,6 +343,15 @@ def read(kind):
         return data["generation"]
     return load_policy(path).training["generation"]
 
+# The kills land within 1.5 times one round of the three writes, timed here first (in a
+# folder of its own): on a loaded machine a round takes longer, and a fixed window would
+# then kill every writer before its first write completed.
+scratch = folder.parent / (folder.name + "-timing")
+scratch.mkdir(exist_ok=True)
+t0 = time.perf_counter()
+for kind in KINDS:
+    write(kind, 0, scratch)
+window = max(0.04, 1.5 * (time.perf_counter() - t0))
 rng = random.Random(seed)
 before, problems, mid_write, temps, seen = {}, [], 0, 0, set()
 for i in range(kills):
@@ -356,7 +365,7 @@ for i in range(kills):
         finally:
             os._exit(0)
     os.close(w)
-    time.sleep(rng.uniform(0.0, 0.04))
+    time.sleep(rng.uniform(0.0, window))
     os.kill(pid, signal.SIGKILL)
     os.waitpid(pid, 0)
     with os.fdopen(r) as fh:
@@ -391,7 +400,7 @@ for i in range(kills):
     mid_write += n > temps  # this kill left a temporary: it landed inside a write
     temps = n
 print(json.dumps({"kills": kills, "mid_write": mid_write, "leftover_temporaries": temps,
-                  "written": sorted(seen), "problems": problems}))
+                  "written": sorted(seen), "window_s": round(window, 4), "problems": problems}))
 """
 
 
