@@ -215,6 +215,8 @@ class CanRig:
         return self.folder / "episodes" / f"{index:04d}-{kind}"
 
     def run_episode(self, request: EpisodeRequest) -> EpisodeResult:
+        if self.signals is not None:
+            self.signals.check()  # one that came during the training before this episode
         index = self.index
         self.index += 1
         start: np.ndarray | None = None
@@ -511,9 +513,12 @@ class Signals:
     """SIGINT and SIGTERM for the whole of ``hil learn``, in one handler.
 
     During an episode the running controller is asked to stop (it finishes its cycle and
-    sends the stop command); at the operator's prompt and between episodes :class:`Stopped`
-    is raised at once, except inside :meth:`bookkeeping`, where it is raised when the block
-    ends, so that ``learn.json`` and ``best.npz`` are always written together."""
+    sends the stop command); at the operator's prompt :class:`Stopped` is raised at once.
+    Between episodes it is raised at the next safe point: when the training in progress ends
+    (an exception raised inside joblib's worker management or a thread's start leaves
+    them half made: seen as "cannot join thread before it is started" and as a Stopped that
+    escaped every handler), at the next episode's start, and when a :meth:`bookkeeping`
+    block ends, so that ``learn.json`` and ``best.npz`` are always written together."""
 
     def __init__(self) -> None:
         self.previous: dict[int, Any] = {}
@@ -522,6 +527,7 @@ class Signals:
         self.prompting = False  # waiting for the operator's Enter
         self._critical = 0
         self._raised = False
+        self._told = False  # the deferred stop was announced
 
     def handler(self, signum: int, frame: Any) -> None:
         from hil.loop import ExitCode
@@ -532,9 +538,17 @@ class Signals:
         if self.controller is not None and not self.prompting:
             self.controller.request_stop(ExitCode(code))
             return
-        if self._critical == 0 and not self._raised:
+        if self.prompting and self._critical == 0 and not self._raised:
             self._raised = True
-            raise Stopped(code, "interrupted")
+            raise Stopped(code, "interrupted")  # the operator's prompt: nothing else runs
+        if not self._told and not self._raised:
+            self._told = True
+            print(
+                "hil learn: stopping once the work in progress (a training, or writing the "
+                "run folder) ends",
+                file=sys.stderr,
+                flush=True,
+            )
 
     def check(self) -> None:
         """Raise :class:`Stopped` if a signal came (once: the stop is then under way)."""
