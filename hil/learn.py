@@ -779,7 +779,7 @@ def learn_command(args: argparse.Namespace) -> int:
     error: BaseException | None = None
     signals.install()
     try:
-        result = learn(
+        outcome = learn(
             rig,
             learner,
             budget,
@@ -789,6 +789,8 @@ def learn_command(args: argparse.Namespace) -> int:
             on_episode=on_episode,
             on_iteration=on_iteration,
         )
+        signals.check()  # one that came during the last training: the run was interrupted
+        result = outcome
     except Stopped as exc:
         with signals.bookkeeping():
             lf.status = "interrupted" if exc.exit_code in (130, 143) else "stopped"
