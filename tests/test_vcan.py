@@ -198,10 +198,24 @@ def align_near_ties(want: list[Line], got: list[Line], tolerance_us: int = 2) ->
     return out
 
 
+def candump_may_lag(r: Run, request: pytest.FixtureRequest) -> None:
+    """A realtime run under TCG: candump is a process slowed as much as the loop, and over a
+    run of some length its socket's queue overflows (seen: 492 of 601 cycles in candump's
+    log). Expected to fail there, as the realtime checks are; a lockstep run must hold."""
+    if r.kind == "realtime" and r.accel == "tcg" and not STRICT_REALTIME:
+        request.applymarker(
+            pytest.mark.xfail(reason="candump under TCG may drop frames of a realtime run",
+                              strict=False)
+        )  # fmt: skip
+
+
 @SLOW
 @ALL
-def test_candump_matches_the_can_log_frame_for_frame(rid: str, runs: dict[str, Run]) -> None:
+def test_candump_matches_the_can_log_frame_for_frame(
+    rid: str, runs: dict[str, Run], request: pytest.FixtureRequest
+) -> None:
     r = runs[rid]
+    candump_may_lag(r, request)
     ours, dump = read_lines(r.can_log), by_kernel_time(read_lines(r.candump))
     sent = [ln.frame for ln in ours if ln.rx is False]
     assert sent and any(ln.rx for ln in ours)
@@ -229,7 +243,11 @@ def test_candump_matches_the_can_log_frame_for_frame(rid: str, runs: dict[str, R
 @SLOW
 @ALL
 def test_hil_replay_reads_the_candump_log_as_the_can_log(
-    rid: str, runs: dict[str, Run], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    rid: str,
+    runs: dict[str, Run],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    request: pytest.FixtureRequest,
 ) -> None:
     """``hil replay`` reads candump's log as it is; in the bus's order (by kernel time) its
     cycles are the can.log's: the same Syncs and commands, the same measurement wherever the
@@ -240,6 +258,7 @@ def test_hil_replay_reads_the_candump_log_as_the_can_log(
     from hil.logs import load_cycles
 
     r = runs[rid]
+    candump_may_lag(r, request)
     name = r.task.name
     out = tmp_path / "candump.rrd"
     assert main(["replay", str(r.candump), "--out", str(out), "--task", name]) == 0
@@ -269,13 +288,16 @@ def test_hil_replay_reads_the_candump_log_as_the_can_log(
 
 @SLOW
 @ALL
-def test_cantools_decodes_the_candump_log_with_the_dbc(rid: str, runs: dict[str, Run]) -> None:
+def test_cantools_decodes_the_candump_log_with_the_dbc(
+    rid: str, runs: dict[str, Run], request: pytest.FixtureRequest
+) -> None:
     """cantools alone (no code of ours but the DBC): every frame candump saw is a message of
     the DBC (or the foreign load), decodes, and its crc checks; the run's frames of each
     message are as many as in the can.log."""
     import cantools
 
     r = runs[rid]
+    candump_may_lag(r, request)
     db = cantools.database.load_file(str(DBC_PATH))
     by_id = {m.frame_id: m for m in db.messages}
     for ln in read_lines(r.candump):
