@@ -21,6 +21,20 @@ import crpi  # noqa: E402
 from firmware_sim.plants.pendulum import collect_random_episodes  # noqa: E402
 
 
+def kernel_has_can() -> bool:
+    """Whether this kernel has SocketCAN (AF_CAN opens); other errors are raised."""
+    import errno
+    import socket
+
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except OSError as exc:
+        if exc.errno == errno.EAFNOSUPPORT:
+            return False
+        raise
+    return True
+
+
 def has_vcan0() -> bool:
     """A socketcan interface named vcan0 on this host (the kernel has CAN and it is up)."""
     import socket

@@ -8,13 +8,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import errno
 import io
 import json
 import os
 import select
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -255,13 +253,9 @@ def test_serve_on_an_unknown_interface_lists_the_valid_ones(capsys) -> None:
 
 
 def _kernel_has_can() -> bool:
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-    except OSError as exc:
-        if exc.errno == errno.EAFNOSUPPORT:
-            return False
-        raise
-    return True
+    from conftest import kernel_has_can
+
+    return kernel_has_can()
 
 
 @pytest.mark.skipif(_kernel_has_can(), reason="this kernel has SocketCAN: the message for a "

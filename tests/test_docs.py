@@ -254,16 +254,9 @@ def needs_kernel_can(tokens: list[str]) -> bool:
 
 
 def kernel_has_can() -> bool:
-    import errno
-    import socket
+    from conftest import kernel_has_can as has_can
 
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-    except OSError as exc:
-        if exc.errno == errno.EAFNOSUPPORT:
-            return False
-        raise
-    return True
+    return has_can()
 
 
 def _sketch(block: Block) -> str | None:
