@@ -17,33 +17,10 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:  # so the suite also runs without PYTHONPATH=.
     sys.path.insert(0, str(REPO_ROOT))
 
+from hosts import REQUIRE_VCAN, has_vcan0  # noqa: E402
+
 import crpi  # noqa: E402
 from firmware_sim.plants.pendulum import collect_random_episodes  # noqa: E402
-
-
-def kernel_has_can() -> bool:
-    """Whether this kernel has SocketCAN (AF_CAN opens); other errors are raised."""
-    import errno
-    import socket
-
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-    except OSError as exc:
-        if exc.errno == errno.EAFNOSUPPORT:
-            return False
-        raise
-    return True
-
-
-def has_vcan0() -> bool:
-    """A socketcan interface named vcan0 on this host (the kernel has CAN and it is up)."""
-    import socket
-
-    return hasattr(socket, "AF_CAN") and os.path.exists("/sys/class/net/vcan0")
-
-
-#: Set by scripts/vcan_ci.sh inside its VM: there, a missing vcan0 is a failure, not a skip.
-REQUIRE_VCAN = os.environ.get("CRPI_REQUIRE_VCAN") == "1"
 
 
 def pytest_runtest_setup(item: pytest.Item) -> None:

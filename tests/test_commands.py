@@ -253,7 +253,7 @@ def test_serve_on_an_unknown_interface_lists_the_valid_ones(capsys) -> None:
 
 
 def _kernel_has_can() -> bool:
-    from conftest import kernel_has_can
+    from hosts import kernel_has_can
 
     return kernel_has_can()
 

@@ -254,7 +254,7 @@ def needs_kernel_can(tokens: list[str]) -> bool:
 
 
 def kernel_has_can() -> bool:
-    from conftest import kernel_has_can as has_can
+    from hosts import kernel_has_can as has_can
 
     return has_can()
 

@@ -75,7 +75,7 @@ STRICT_REALTIME = os.environ.get("CRPI_VCAN_STRICT_REALTIME") == "1"
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Run]]:
     """The runs in ``CRPI_VCAN_RUNS``, or made now where vcan0 is up."""
-    from conftest import REQUIRE_VCAN, has_vcan0
+    from hosts import REQUIRE_VCAN, has_vcan0
 
     kept = os.environ.get("CRPI_VCAN_RUNS")
     if kept:
