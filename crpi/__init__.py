@@ -22,7 +22,7 @@ from crpi.fcm import FCMResult, fuzzy_cmeans
 from crpi.graph import GraphKernel, laplacian, smallest_eigenvectors
 from crpi.lspi import LSPIResult, lspi, lstdq
 from crpi.policy import Policy, load_policy
-from crpi.samples import Samples
+from crpi.samples import SAMPLE_FIELDS, Samples
 from crpi.scaling import StateScaler
 from crpi.subsampling import SUBSAMPLERS, make_subsampler
 from crpi.train import CRPI, DEFAULTS, METHODS, TrainInfo, train
@@ -31,6 +31,7 @@ __all__ = [
     "CRPI",
     "DEFAULTS",
     "METHODS",
+    "SAMPLE_FIELDS",
     "SUBSAMPLERS",
     "CRPIError",
     "ConvergenceWarning",

@@ -13,9 +13,11 @@ from crpi._io import MAX_MAGNITUDE, atomic_savez, load_npz
 from crpi._validation import as_2d_float, check_finite
 from crpi.errors import DataError, PolicyFileError
 
-__all__ = ["MAX_ACTIONS", "Samples"]
+__all__ = ["MAX_ACTIONS", "SAMPLE_FIELDS", "Samples"]
 
-_REQUIRED = ("states", "actions", "rewards", "next_states", "absorbing")
+#: The arrays of a :class:`Samples`, in the order of its constructor.
+SAMPLE_FIELDS = ("states", "actions", "rewards", "next_states", "absorbing")
+_REQUIRED = SAMPLE_FIELDS
 
 #: The largest action set accepted. LSTDQ solves an (n_actions * F)^2 system, so already 64
 #: actions with 100 features ask for a 330 MB matrix; the tasks here have 3 and 5 actions.

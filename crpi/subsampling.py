@@ -76,6 +76,9 @@ class Subsampler:
     """Base class: ``fit(x)`` sets ``subset_indices_``."""
 
     name: ClassVar[str] = ""
+    #: Whether a refit starts from the previous fit (``warm_start``): a learner that refits
+    #: on growing data keeps one instance of such a subsampler across its iterations.
+    warm_starts: ClassVar[bool] = False
     subset_indices_: NDArray[np.int64]
 
     def fit(self, x: ArrayLike, *, scaler: StateScaler | None = None) -> Subsampler:
@@ -125,6 +128,7 @@ class _ClusteringSubsampler(Subsampler):
     are the centres the fit started from (in its own frame), None for a cold start.
     """
 
+    warm_starts = True
     n_clusters: int
     warm_start: bool
     cluster_centers_: NDArray[np.float64]
