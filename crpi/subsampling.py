@@ -1,9 +1,15 @@
 """Choosing the subset of states on which the graph is built.
 
 Every subsampler works on states that are already scaled (see :class:`crpi.StateScaler`)
-and follows scikit-learn's conventions: hyperparameters in ``__init__`` (``get_params`` and
-``set_params``, so ``sklearn.base.clone`` works), ``fit(x)`` returns ``self`` and sets
-``subset_indices_`` (indices into ``x``, distinct, in a stable order).
+and is a scikit-learn estimator (``sklearn.base.BaseEstimator``): hyperparameters in
+``__init__`` (so ``get_params``, ``set_params`` and ``sklearn.base.clone`` work), ``fit(x)``
+returns ``self`` and sets ``subset_indices_`` (indices into ``x``, distinct, in a stable
+order).
+
+A subsampler is also a learning method of :class:`crpi.CRPI`: its class names the method
+(``method``, e.g. ``"crpi-kmeans"``) and builds itself from the trainer's settings
+(:meth:`Subsampler.from_settings`), so a new method is its class and its line in
+``SUBSAMPLERS``; ``crpi.METHODS`` lists it from there.
 
 The clustering subsamplers warm-start a refit from their previous centres. Those centres
 are in the units of the previous fit's ``x``; when the states of successive fits are scaled
@@ -27,11 +33,13 @@ fcm           fuzzy C-means centres (:func:`crpi.fcm.fuzzy_cmeans`, Algorithm 3)
 from __future__ import annotations
 
 import inspect
-from typing import TYPE_CHECKING, Any, ClassVar
+from collections.abc import Iterator, Mapping
+from typing import TYPE_CHECKING, Any, ClassVar, Self
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
+from sklearn.base import BaseEstimator
 from sklearn.cluster import KMeans, MiniBatchKMeans
 from sklearn.metrics import pairwise_distances_argmin
 
@@ -43,6 +51,7 @@ if TYPE_CHECKING:
     from crpi.scaling import StateScaler
 
 __all__ = [
+    "METHODS",
     "SUBSAMPLERS",
     "FCMSubsampler",
     "KMeansSubsampler",
@@ -72,16 +81,37 @@ def _frame(scaler: StateScaler | None, d: int) -> tuple[NDArray[np.float64], NDA
     return offset, scale
 
 
-class Subsampler:
-    """Base class: ``fit(x)`` sets ``subset_indices_``."""
+class Subsampler(BaseEstimator):
+    """Base class: ``fit(x)`` sets ``subset_indices_``.
+
+    A subclass sets ``name`` (its key in ``SUBSAMPLERS``), ``method`` (the
+    :class:`crpi.CRPI` method it serves) and ``trainer_settings``, and implements
+    ``_select``.
+    """
 
     name: ClassVar[str] = ""
+    #: The learning method of :class:`crpi.CRPI` that builds its subset with this class.
+    method: ClassVar[str] = ""
+    #: The trainer's settings (keys of ``crpi.DEFAULTS``) this class is built from, each
+    #: with the ``__init__`` parameter it becomes (see :meth:`from_settings`); they are also
+    #: recorded in the policy's ``params``.
+    trainer_settings: ClassVar[Mapping[str, str]] = {}
     #: Whether a refit starts from the previous fit (``warm_start``): a learner that refits
     #: on growing data keeps one instance of such a subsampler across its iterations.
     warm_starts: ClassVar[bool] = False
     subset_indices_: NDArray[np.int64]
 
-    def fit(self, x: ArrayLike, *, scaler: StateScaler | None = None) -> Subsampler:
+    @classmethod
+    def from_settings(cls, settings: Mapping[str, Any], seed: int | None) -> Self:
+        """The subsampler :class:`crpi.CRPI` builds when it is given none: each of
+        ``trainer_settings`` taken from the checked ``settings``, and ``seed`` when
+        ``__init__`` has that parameter."""
+        params = {param: settings[key] for key, param in cls.trainer_settings.items()}
+        if "seed" in inspect.signature(cls).parameters:
+            params["seed"] = seed
+        return cls(**params)
+
+    def fit(self, x: ArrayLike, *, scaler: StateScaler | None = None) -> Self:
         """Select the subset of the scaled states ``x``; ``scaler`` is the fitted
         :class:`~crpi.StateScaler` that produced them (only the clustering subsamplers use
         it, to carry their centres from one fit's frame to the next)."""
@@ -93,31 +123,13 @@ class Subsampler:
     def _select(self, x: NDArray[np.float64]) -> NDArray[np.int64]:
         raise NotImplementedError
 
-    @classmethod
-    def _param_names(cls) -> list[str]:
-        sig = inspect.signature(cls.__init__)
-        return [
-            p.name
-            for p in sig.parameters.values()
-            if p.name != "self" and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)
-        ]
-
-    def get_params(self, deep: bool = True) -> dict[str, Any]:
-        """The ``__init__`` parameters (scikit-learn's convention; there are no nested
-        estimators, so ``deep`` changes nothing)."""
-        return {k: getattr(self, k) for k in self._param_names()}
-
-    def set_params(self, **params: Any) -> Subsampler:
-        """Set ``__init__`` parameters by name; returns ``self``."""
-        names = self._param_names()
-        for key, value in params.items():
-            if key not in names:
-                raise DataError(
-                    f"invalid parameter {key!r} for {type(self).__name__}; "
-                    f"valid: {', '.join(names)}"
-                )
-            setattr(self, key, value)
-        return self
+    def set_params(self, **params: Any) -> Self:
+        """Set ``__init__`` parameters by name (``BaseEstimator.set_params``); returns
+        ``self``. An unknown name is a :class:`~crpi.DataError` that lists the valid ones."""
+        try:
+            return super().set_params(**params)
+        except ValueError as exc:
+            raise DataError(str(exc)) from None
 
 
 class _ClusteringSubsampler(Subsampler):
@@ -129,6 +141,7 @@ class _ClusteringSubsampler(Subsampler):
     """
 
     warm_starts = True
+    trainer_settings: ClassVar[Mapping[str, str]] = {"n_subset": "n_clusters"}
     n_clusters: int
     warm_start: bool
     cluster_centers_: NDArray[np.float64]
@@ -162,6 +175,8 @@ class RandomSubsampler(Subsampler):
     """A uniform random subset of ``n_subset`` distinct samples (all when fewer)."""
 
     name = "random"
+    method = "rpi-random"
+    trainer_settings: ClassVar[Mapping[str, str]] = {"n_subset": "n_subset"}
 
     def __init__(self, n_subset: int = 100, *, seed: int | np.random.Generator | None = None):
         self.n_subset = n_subset
@@ -185,6 +200,8 @@ class TrajectorySubsampler(Subsampler):
     """
 
     name = "trajectory"
+    method = "rpi-trajectory"
+    trainer_settings: ClassVar[Mapping[str, str]] = {"delta": "delta"}
 
     def __init__(
         self, delta: float = 0.1, *, max_subset: int = 5000, chunk_size: int = 16384
@@ -244,6 +261,7 @@ class KMeansSubsampler(_ClusteringSubsampler):
     """
 
     name = "kmeans"
+    method = "crpi-kmeans"
 
     def __init__(
         self,
@@ -321,6 +339,7 @@ class FCMSubsampler(_ClusteringSubsampler):
     """
 
     name = "fcm"
+    method = "crpi-fcm"
 
     def __init__(
         self,
@@ -371,14 +390,45 @@ class FCMSubsampler(_ClusteringSubsampler):
         return nearest_samples(x, self.cluster_centers_)
 
 
+#: The subsamplers by name, one line each; ``crpi.METHODS`` lists their methods in this order.
 SUBSAMPLERS: dict[str, type[Subsampler]] = {
-    cls.name: cls
-    for cls in (RandomSubsampler, TrajectorySubsampler, KMeansSubsampler, FCMSubsampler)
+    KMeansSubsampler.name: KMeansSubsampler,
+    FCMSubsampler.name: FCMSubsampler,
+    RandomSubsampler.name: RandomSubsampler,
+    TrajectorySubsampler.name: TrajectorySubsampler,
 }
 
 
+class _Methods(Mapping[str, str | None]):
+    """``crpi.METHODS``: each learning method of :class:`crpi.CRPI` and the name of the
+    subsampler it builds its subset with; ``lspi-rbf`` (no subset, None) comes last. The
+    table is read from ``SUBSAMPLERS`` at every look-up, so a subsampler registered there is
+    a method at once."""
+
+    def _table(self) -> dict[str, str | None]:
+        table: dict[str, str | None] = {cls.method: name for name, cls in SUBSAMPLERS.items()}
+        table["lspi-rbf"] = None
+        return table
+
+    def __getitem__(self, method: str) -> str | None:
+        return self._table()[method]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._table())
+
+    def __len__(self) -> int:
+        return len(self._table())
+
+    def __repr__(self) -> str:
+        return repr(self._table())
+
+
+METHODS: Mapping[str, str | None] = _Methods()
+
+
 def make_subsampler(name: str, **params: Any) -> Subsampler:
-    """Build a subsampler by name (``random``, ``trajectory``, ``kmeans``, ``fcm``)."""
+    """Build a subsampler by its name in ``SUBSAMPLERS`` (``kmeans``, ``fcm``, ``random``,
+    ``trajectory``)."""
     try:
         cls = SUBSAMPLERS[name]
     except KeyError:
