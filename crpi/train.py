@@ -12,16 +12,18 @@ lspi-rbf           LSPI's hand-made Gaussian RBF grid, no graph
 
 :class:`CRPI` is the scikit-learn style estimator (``CRPI(method, ...).fit(samples)``,
 then ``policy_`` and ``info_``, a :class:`TrainInfo`); :func:`train` is a thin wrapper over
-it that returns ``(policy, info dict)``. Defaults (``DEFAULTS``) are the settings measured
-best on the LSPI inverted pendulum in ``docs/RESULTS.md``; every one can be overridden.
+it that returns ``(policy, info dict)``. The defaults of ``CRPI.__init__`` (``DEFAULTS``) are
+the settings measured best on the LSPI inverted pendulum in ``docs/RESULTS.md``; every one can
+be overridden. The methods are ``METHODS``: ``lspi-rbf`` and one per subsampler registered in
+``crpi.subsampling.SUBSAMPLERS``.
 """
 
 from __future__ import annotations
 
+import inspect
 import time
 import warnings
 from collections.abc import Mapping
-from dataclasses import MISSING, dataclass, fields
 from typing import TYPE_CHECKING, Any, ClassVar, Self
 
 import numpy as np
@@ -29,52 +31,18 @@ from numpy.typing import ArrayLike, NDArray
 from sklearn.base import BaseEstimator
 from sklearn.exceptions import NotFittedError
 
-from crpi._validation import choice, positive_float, positive_int
-from crpi.basis import EXTENSIONS, Basis, PVFBasis, RBFBasis
+from crpi._settings import as_samples, check_samples, check_settings
+from crpi._validation import choice
+from crpi.basis import Basis, PVFBasis, RBFBasis
 from crpi.errors import ConvergenceWarning, DataError
-from crpi.graph import LAPLACIANS
 from crpi.lspi import lspi
 from crpi.policy import Policy
 from crpi.samples import Samples
 from crpi.scaling import StateScaler
-from crpi.subsampling import Subsampler, make_subsampler
+from crpi.subsampling import METHODS, SUBSAMPLERS, Subsampler
+from crpi.train_info import TrainInfo
 
 __all__ = ["CRPI", "DEFAULTS", "METHODS", "TrainInfo", "train"]
-
-METHODS: dict[str, str | None] = {
-    "crpi-kmeans": "kmeans",
-    "crpi-fcm": "fcm",
-    "rpi-random": "random",
-    "rpi-trajectory": "trajectory",
-    "lspi-rbf": None,
-}
-
-DEFAULTS: dict[str, Any] = {
-    "n_subset": 100,
-    "n_neighbors": 25,
-    "n_features": 20,
-    "sigma": None,
-    "laplacian": "normalized",
-    "extension": "knn",
-    "delta": 0.1,
-    "gamma": 0.95,
-    "ridge": 1e-6,
-    "max_iter": 20,
-    "tol": 1e-5,
-    "constant": True,
-    "scale": "std",
-    "rbf": "grid",
-    "add_absorbing": False,
-}
-
-
-def _subset_params(name: str, p: dict[str, Any], seed: int | None) -> dict[str, Any]:
-    if name == "random":
-        return {"n_subset": p["n_subset"], "seed": seed}
-    if name == "trajectory":
-        return {"delta": p["delta"]}
-    return {"n_clusters": p["n_subset"], "seed": seed}
-
 
 # Samples per chunk when the features of all samples are evaluated and when LSTDQ's sums are
 # accumulated: the working memory beside the two feature arrays stays bounded for any N.
@@ -118,120 +86,6 @@ def _features(
         phi[:, f] = 1.0
         phi_next[:, f] = 1.0
     return phi, phi_next
-
-
-RBF_GRIDS = ("grid", "lspi-pendulum")
-
-
-def as_samples(X: Any) -> Samples:
-    """``X`` of :meth:`CRPI.fit` as :class:`Samples`: itself, or built from a mapping of its
-    arrays; anything else is a DataError that says what arrived."""
-    from scipy import sparse
-
-    if isinstance(X, Samples):
-        return X
-    if isinstance(X, Mapping) and not sparse.issparse(X):  # a dok matrix is a dict
-        keys = ("states", "actions", "rewards", "next_states", "absorbing")
-        missing = [k for k in keys if k not in X]
-        if missing:
-            raise DataError(
-                f"X as a mapping needs the arrays {', '.join(keys)}; it lacks {', '.join(missing)}"
-            )
-        episode = X["episode"] if "episode" in X else None
-        return Samples(
-            X["states"], X["actions"], X["rewards"], X["next_states"], X["absorbing"], episode
-        )
-    what = type(X).__name__
-    shape = getattr(X, "shape", None)
-    if shape is not None:
-        kind = "a scipy sparse matrix" if sparse.issparse(X) else "an array"
-        what = f"{kind} of dtype {getattr(X, 'dtype', '?')} and shape {tuple(shape)}"
-    raise DataError(
-        f"X must be transitions, a crpi.Samples or a mapping of its arrays (states, actions, "
-        f"rewards, next_states, absorbing), got {what}: a bare array holds no actions, "
-        "rewards or next states"
-    )
-
-
-def _check_samples(samples: Any) -> Samples:
-    if not isinstance(samples, Samples):
-        raise DataError(f"samples must be crpi.Samples, got {type(samples).__name__}")
-    return samples
-
-
-def _check_flag(name: str, value: Any) -> None:
-    ok = isinstance(value, bool | np.bool_) or (
-        isinstance(value, int | np.integer) and value in (0, 1)
-    )
-    if not ok:
-        raise DataError(f"{name} must be True or False, got {value!r}")
-
-
-def _check_scale(scale: Any, d: int) -> None:
-    """The checks of :meth:`StateScaler.fit` on the setting alone (nothing is computed)."""
-    if isinstance(scale, str):
-        if scale not in ("std", "none"):
-            raise DataError(f"scale must be 'std', 'none' or an array, got {scale!r}")
-        return
-    try:
-        factors = np.asarray(scale, dtype=np.float64).ravel()
-    except (TypeError, ValueError):
-        factors = np.empty(0)
-    if factors.shape != (d,) or not np.all(np.isfinite(factors)) or np.any(factors <= 0):
-        raise DataError(
-            f"scale must be 'std', 'none' or {d} positive finite factors for {d}-D states, "
-            f"got {scale!r}"
-        )
-
-
-@dataclass(frozen=True, kw_only=True)
-class TrainInfo:
-    """What one fit did: :attr:`CRPI.info_`, and the record behind ``train()``'s info dict.
-
-    ``as_dict()`` is that dict (JSON-safe, the keys and order ``train()`` has always
-    returned, also stored as ``Policy.training``). ``subset_size``, ``subsample_s`` and
-    ``basis_s`` are None for ``lspi-rbf``, which has no subset and no graph; ``as_dict()``
-    then leaves the two timings out. Times are in seconds, rounded to the microsecond.
-    """
-
-    method: str
-    samples: int
-    subset_size: int | None
-    features: int  # basis features plus the constant column, if any
-    lspi_iterations: int
-    converged: bool
-    seconds: float  # the whole fit after the checks
-    features_s: float
-    lspi_s: float
-    subsample_s: float | None = None  # scaling and subsampling
-    basis_s: float | None = None  # graph, Laplacian and eigenvectors
-
-    def as_dict(self) -> dict[str, Any]:
-        """The info dict of ``train()``."""
-        out: dict[str, Any] = {
-            "method": self.method,
-            "samples": self.samples,
-            "subset_size": self.subset_size,
-            "features": self.features,
-            "lspi_iterations": self.lspi_iterations,
-            "converged": self.converged,
-            "seconds": self.seconds,
-        }
-        for key in ("subsample_s", "basis_s", "features_s", "lspi_s"):
-            value = getattr(self, key)
-            if value is not None:
-                out[key] = value
-        return out
-
-    @classmethod
-    def from_dict(cls, info: Mapping[str, Any]) -> TrainInfo:
-        """The record of an info dict (``train()``'s, or a loaded policy's ``training``);
-        other keys are ignored."""
-        names = [f.name for f in fields(cls)]
-        missing = [f.name for f in fields(cls) if f.default is MISSING and f.name not in info]
-        if missing:
-            raise DataError(f"the training info lacks {', '.join(missing)}")
-        return cls(**{k: info[k] for k in names if k in info})
 
 
 class CRPI(BaseEstimator):
@@ -388,47 +242,6 @@ class CRPI(BaseEstimator):
                 )
             raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
-    def _checked(self, samples: Any) -> dict[str, Any]:
-        """Every setting checked, nothing computed: the ``DEFAULTS`` keys with their values
-        (sigma as a float when given)."""
-        _check_samples(samples)
-        method = choice("method", self.method, tuple(METHODS))
-        p = {key: getattr(self, key) for key in DEFAULTS}
-        positive_int("n_subset", p["n_subset"], minimum=2)
-        positive_int("n_neighbors", p["n_neighbors"])
-        positive_int("n_features", p["n_features"])
-        choice("laplacian", p["laplacian"], LAPLACIANS)
-        choice("extension", p["extension"], EXTENSIONS)
-        positive_float("delta", p["delta"])
-        positive_float("ridge", p["ridge"], allow_zero=True)
-        if p["sigma"] is not None:
-            p["sigma"] = positive_float("sigma", p["sigma"])
-        if positive_float("gamma", p["gamma"], allow_zero=True) >= 1.0:
-            raise DataError(f"gamma must be in [0, 1), got {p['gamma']!r}")
-        positive_int("max_iter", p["max_iter"])
-        positive_float("tol", p["tol"], allow_zero=True)
-        _check_flag("constant", p["constant"])
-        _check_flag("add_absorbing", p["add_absorbing"])
-        _check_scale(p["scale"], samples.state_dim)
-        choice("rbf", p["rbf"], RBF_GRIDS)
-        if method == "lspi-rbf" and p["rbf"] == "lspi-pendulum" and samples.state_dim != 2:
-            raise DataError("the lspi-pendulum RBF grid is for 2-D states (angle, rate)")
-        if self.seed is not None:
-            positive_int("seed", self.seed, minimum=0)
-        if self.task is not None and not isinstance(self.task, str):
-            raise DataError(f"task must be a string or None, got {self.task!r}")
-        sub, sub_name = self.subsampler, METHODS[method]
-        if sub is not None:
-            if not isinstance(sub, Subsampler):
-                raise DataError(
-                    f"subsampler must be a crpi Subsampler or None, got {type(sub).__name__}"
-                )
-            if sub_name is None:
-                raise DataError(f"method {method} builds no subset: subsampler must be None")
-            if sub.name != sub_name:
-                raise DataError(f"method {method} needs a {sub_name} subsampler, got {sub.name}")
-        return p
-
     def fit(self, X: Samples | Mapping[str, ArrayLike], y: None = None) -> Self:
         """Learn the policy from the transitions ``X``; returns ``self``.
 
@@ -453,7 +266,7 @@ class CRPI(BaseEstimator):
     def _fit(self, samples: Samples, *, stacklevel: int) -> Self:
         """``fit``; LSPI's warnings are attributed ``stacklevel`` frames up (3: the caller
         of the public function that called this)."""
-        p = self._checked(samples)
+        p = check_settings(self, samples, DEFAULTS)
         method, seed = self.method, self.seed
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
@@ -472,9 +285,10 @@ class CRPI(BaseEstimator):
         else:
             scaler = StateScaler(p["scale"]).fit(samples.states)
             z = scaler.transform(samples.states)
+            kind = SUBSAMPLERS[sub_name]
             subsampler = self.subsampler
             if subsampler is None:
-                subsampler = make_subsampler(sub_name, **_subset_params(sub_name, p, seed))
+                subsampler = kind.from_settings(p, seed)
             subsampler.fit(z, scaler=scaler)
             subset = samples.states[subsampler.subset_indices_]
             if p["add_absorbing"] and samples.absorbing.any():
@@ -496,22 +310,10 @@ class CRPI(BaseEstimator):
             )
             timings["basis_s"] = time.perf_counter() - t0 - timings["subsample_s"]
             subset_size = int(subset.shape[0])
-            used = {
-                k: p[k]
-                for k in (
-                    "n_subset",
-                    "n_neighbors",
-                    "laplacian",
-                    "extension",
-                    "scale",
-                    "add_absorbing",
-                )
-            }
+            graph = ("n_neighbors", "laplacian", "extension", "scale", "add_absorbing")
+            used = {k: p[k] for k in (*kind.trainer_settings, *graph)}
             used["n_features"] = n_feat
             used["sigma"] = p["sigma"]  # None: the median rule (the value taken is in the basis)
-            if sub_name == "trajectory":
-                used["delta"] = p["delta"]
-                used.pop("n_subset")
             if not isinstance(used["scale"], str):
                 used["scale"] = [float(v) for v in np.ravel(used["scale"])]
 
@@ -567,6 +369,16 @@ class CRPI(BaseEstimator):
         return self
 
 
+#: The trainer's settings and their defaults, read from ``CRPI.__init__`` (its keyword
+#: parameters but ``seed``, ``subsampler`` and ``task``): the keys :func:`train` takes as
+#: overrides, with the values measured best on the LSPI inverted pendulum in docs/RESULTS.md.
+DEFAULTS: dict[str, Any] = {
+    name: param.default
+    for name, param in inspect.signature(CRPI.__init__).parameters.items()
+    if param.kind is param.KEYWORD_ONLY and name not in ("seed", "subsampler", "task")
+}
+
+
 def train(
     samples: Samples,
     method: str = "crpi-kmeans",
@@ -607,7 +419,7 @@ def train(
     samples, subset_size, features, lspi_iterations, converged, seconds, and the timing of
     each stage.
     """
-    _check_samples(samples)
+    check_samples(samples)
     choice("method", method, tuple(METHODS))
     unknown = set(overrides) - set(DEFAULTS)
     if unknown:
