@@ -17,7 +17,6 @@ __all__ = ["MAX_ACTIONS", "SAMPLE_FIELDS", "Samples"]
 
 #: The arrays of a :class:`Samples`, in the order of its constructor.
 SAMPLE_FIELDS = ("states", "actions", "rewards", "next_states", "absorbing")
-_REQUIRED = SAMPLE_FIELDS
 
 #: The largest action set accepted. LSTDQ solves an (n_actions * F)^2 system, so already 64
 #: actions with 100 features ask for a 330 MB matrix; the tasks here have 3 and 5 actions.
@@ -196,12 +195,8 @@ class Samples:
             episodes.append(ep + offset)
             offset += int(ep.max()) + 1
         return cls(
-            np.concatenate([p.states for p in parts]),
-            np.concatenate([p.actions for p in parts]),
-            np.concatenate([p.rewards for p in parts]),
-            np.concatenate([p.next_states for p in parts]),
-            np.concatenate([p.absorbing for p in parts]),
-            np.concatenate(episodes),
+            **{k: np.concatenate([getattr(p, k) for p in parts]) for k in SAMPLE_FIELDS},
+            episode=np.concatenate(episodes),
             n_actions=max(p.n_actions for p in parts),
         )
 
@@ -209,13 +204,7 @@ class Samples:
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write an ``.npz`` with the arrays ``states, actions, rewards, next_states,
         absorbing`` (and ``episode`` when present), atomically."""
-        arrays: dict[str, NDArray[Any]] = {
-            "states": self.states,
-            "actions": self.actions,
-            "rewards": self.rewards,
-            "next_states": self.next_states,
-            "absorbing": self.absorbing,
-        }
+        arrays: dict[str, NDArray[Any]] = {k: getattr(self, k) for k in SAMPLE_FIELDS}
         if self.episode is not None:
             arrays["episode"] = self.episode
         return atomic_savez(path, arrays)
@@ -232,7 +221,7 @@ class Samples:
             The arrays are there but do not form valid samples.
         """
         arrays = load_npz(path, "samples")
-        missing = [k for k in _REQUIRED if k not in arrays]
+        missing = [k for k in SAMPLE_FIELDS if k not in arrays]
         if missing:
             raise PolicyFileError(
                 f"samples file {path} lacks the array(s) {', '.join(missing)}; "
@@ -240,12 +229,8 @@ class Samples:
             )
         try:
             return cls(
-                arrays["states"],
-                arrays["actions"],
-                arrays["rewards"],
-                arrays["next_states"],
-                arrays["absorbing"],
-                arrays.get("episode"),
+                **{k: arrays[k] for k in SAMPLE_FIELDS},
+                episode=arrays.get("episode"),
                 n_actions=n_actions,
             )
         except DataError as exc:
