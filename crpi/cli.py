@@ -1,7 +1,9 @@
 """The ``crpi`` command: train a policy from samples, and inspect a policy file.
 
 Errors on bad input print one line, ``error: ...``, on stderr and exit with code 2; give
-``--debug`` for the traceback.
+``--debug`` for the traceback. Learning from CAN logs needs the controller's filter and
+tasks: it is ``hil train --from-logs`` and ``hil extract``, and ``crpi train --from-logs`` or
+``crpi extract`` is an argparse error (exit 2) that names the hil command.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from crpi.command import (
     EXIT_BAD_INPUT,
@@ -21,19 +24,27 @@ from crpi.command import (
     error_line,
     run_command,
 )
-from crpi.train_options import (
-    EXTRACT_DESCRIPTION,
-    METHOD_HELP,
-    add_extract_options,
-    add_train_options,
-    check_out,
-    train_and_print,
-)
-
-_METHOD_HELP = METHOD_HELP  # the old name
-_check_out = check_out
+from crpi.train_options import METHOD_HELP, add_train_options, check_out, train_and_print
 
 __all__ = ["EXIT_BAD_INPUT", "EXIT_OK", "add_train_options", "error_line", "main"]
+
+
+class _Refer(argparse.Action):
+    """An argument that belongs to a ``hil`` command: given, it is an argparse error (exit 2,
+    the usage) whose message ``to`` names the command to run."""
+
+    def __init__(self, *args: Any, to: str, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.to = to
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: Any,
+        option_string: str | None = None,
+    ) -> None:
+        parser.error(self.to)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,41 +60,40 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser(
         "train",
-        help="learn a policy from a samples file or CAN logs",
+        help="learn a policy from a samples file",
         description="Learn a policy from transitions and write it as a policy .npz. Prints "
         "one JSON line: method, samples, subset_size, features, lspi_iterations, converged, "
-        "seconds.",
+        "seconds. To learn from CAN logs, use `hil train --from-logs`.",
         epilog=METHOD_HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    source = tr.add_mutually_exclusive_group(required=True)
-    source.add_argument(
+    tr.add_argument(
         "--samples",
+        required=True,
         type=Path,
         metavar="FILE.npz",
         help="transitions: states, actions, rewards, next_states, absorbing [, episode]",
     )
-    source.add_argument(
+    tr.add_argument(
         "--from-logs",
-        nargs="+",
-        type=Path,
-        metavar="PATH",
-        help="CAN logs or run folders recorded by hil run/collect or can_logger: the same as "
-        "`hil train --from-logs` (the controller package does the log work; this command "
-        "imports it only then, the crpi library never). The states are rebuilt with the "
-        "controller's own filter, and the task's train_settings are the defaults. A hil "
-        "learn folder (one holding learn.json) is rebuilt with its recorded settings "
-        "instead, which gives the run's final policy exactly; only --method may then be given",
+        nargs="*",
+        action=_Refer,
+        help=argparse.SUPPRESS,
+        to="crpi train learns from a samples file (--samples); to learn from CAN logs or run "
+        "folders, run `hil train --from-logs PATH [PATH ...] --out POLICY.npz`",
     )
     add_train_options(tr)
 
-    ex = sub.add_parser(
-        "extract",
-        help="turn CAN logs into a samples file",
-        description="The same as `hil extract` (the controller package does the work; this "
-        "command imports it only then, the crpi library never). " + EXTRACT_DESCRIPTION,
+    ex = sub.add_parser("extract", add_help=False)  # not listed in the help
+    ex.add_argument(
+        "arguments",
+        nargs=argparse.REMAINDER,
+        action=_Refer,
+        help=argparse.SUPPRESS,
+        to="crpi has no extract command: turning CAN logs into samples needs the "
+        "controller's filter and tasks; run `hil extract --from-logs PATH [PATH ...] "
+        "--out SAMPLES.npz`",
     )
-    add_extract_options(ex)
 
     info = sub.add_parser(
         "info", help="describe a policy file", description="Print a policy file's metadata as JSON."
@@ -95,19 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
 def _cmd_train(args: argparse.Namespace) -> int:
     from crpi.samples import Samples
 
-    if args.from_logs is not None:
-        from hil.train import train_from_logs  # the controller's log replay: only here
-
-        return train_from_logs(args)
     check_out(args.out)
     samples = Samples.load(args.samples, n_actions=args.n_actions)
     return train_and_print(samples, args)
-
-
-def _cmd_extract(args: argparse.Namespace) -> int:
-    from hil.train import extract_command  # the controller's log replay: imported only here
-
-    return extract_command(args)
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
@@ -121,8 +121,6 @@ def _cmd_info(args: argparse.Namespace) -> int:
 def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "train":
         return _cmd_train(args)
-    if args.command == "extract":
-        return _cmd_extract(args)
     return _cmd_info(args)
 
 

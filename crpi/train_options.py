@@ -1,6 +1,6 @@
 """The training options and the train-and-report step that ``crpi train`` and ``hil train``
-share: the same flags, defaults, help and JSON line, written once. Imports nothing of ours but
-``crpi``."""
+share: the same flags, defaults, help and JSON line, written once; and ``hil extract``'s
+options. Imports nothing of ours but ``crpi``."""
 
 from __future__ import annotations
 
@@ -119,8 +119,8 @@ def add_train_options(
     )
     parser.add_argument(
         "--task",
-        help="task name to record in the policy file; with --from-logs, the task the logs "
-        "must be of (default: read from the logs)",
+        help="task name to record in the policy file; hil train: the task the logs must be "
+        "of (default: read from the logs)",
     )
     parser.add_argument("--seed", type=int, metavar="S", help="random seed for the subsampling")
     parser.add_argument(
@@ -142,7 +142,7 @@ EXTRACT_DESCRIPTION = (
 
 
 def add_extract_options(parser: argparse.ArgumentParser) -> None:
-    """The options of ``crpi extract`` / ``hil extract``."""
+    """The options of ``hil extract``."""
     parser.add_argument("--from-logs", nargs="+", type=Path, required=True, metavar="PATH")
     parser.add_argument("--task", help="the task the logs must be of [read from the logs]")
     parser.add_argument("--out", required=True, type=Path, metavar="SAMPLES.npz")

@@ -2,9 +2,8 @@
 
 The CAN logs are replayed through the controller's own filter and task code (``hil.logs``),
 so the states a policy is trained on are the states the loop computes online. The learning
-itself is ``crpi`` (``crpi.train_options``: ``crpi train``'s settings and JSON line); the
-library never imports this module, and ``crpi train --from-logs`` / ``crpi extract`` are kept
-as the same commands, whose CLI imports it only when they run.
+itself is ``crpi`` (``crpi.train_options``: ``crpi train``'s settings and JSON line); crpi
+never imports this module.
 
 By default the logs are learned from as ``hil learn`` learns from its episodes: with the
 task's own learner (``--learner task``), which for the cart-pole fits a model of the rig to the

@@ -297,79 +297,79 @@ ROWS: list[tuple[str, str, list[str], str]] = [
         ["train", "--samples", "{samples.npz}", "--out", "{dir}/no/p.npz"],
         "does not exist",
     ),
-    # crpi extract / train --from-logs, hil replay: the log reader
-    ("log-missing", "crpi", ["extract", "--from-logs", "{dir}/nope.log", *P], "no such file"),
-    ("log-empty", "crpi", ["extract", "--from-logs", "{empty.log}", *P], "no frame of any task"),
-    ("log-binary", "crpi", ["extract", "--from-logs", "{binary.log}", *P], "not a readable"),
-    ("log-words", "crpi", ["extract", "--from-logs", "{words.log}", *P], "not a canutils line"),
+    # hil extract / train --from-logs, hil replay: the log reader
+    ("log-missing", "hil", ["extract", "--from-logs", "{dir}/nope.log", *P], "no such file"),
+    ("log-empty", "hil", ["extract", "--from-logs", "{empty.log}", *P], "no frame of any task"),
+    ("log-binary", "hil", ["extract", "--from-logs", "{binary.log}", *P], "not a readable"),
+    ("log-words", "hil", ["extract", "--from-logs", "{words.log}", *P], "not a canutils line"),
     (
         "log-only-unknown-ids",
-        "crpi",
+        "hil",
         ["extract", "--from-logs", "{unknown_ids.log}", *P],
         "no frame of any task",
     ),
     (
         "log-gz-not-gzip",
-        "crpi",
+        "hil",
         ["extract", "--from-logs", "{not_gzip.log.gz}", *P],
         "not a readable .gz CAN log",
     ),
     *[
         (
             f"log-garbage-{ext}",
-            "crpi",
+            "hil",
             ["extract", "--from-logs", f"{{garbage.{ext}}}", *P],
             "error",
         )
         for ext in ("asc", "blf", "csv", "trc", "mf4", "db")
     ],
-    ("log-trc-words", "crpi", ["extract", "--from-logs", "{words.trc}", *P], "no frame"),
+    ("log-trc-words", "hil", ["extract", "--from-logs", "{words.trc}", *P], "no frame"),
     (
         "log-is-a-samples-file",
-        "crpi",
+        "hil",
         ["extract", "--from-logs", "{samples.npz}", *P],
         "not a CAN log python-can reads",
     ),
     (
         "log-npz-named-log",
-        "crpi",
+        "hil",
         ["extract", "--from-logs", "{samples_as.log}", *P],
         "not a readable .log CAN log",
     ),
-    ("log-folder-without-logs", "crpi", ["extract", "--from-logs", "{no_logs}", *P], "no CAN log"),
+    ("log-folder-without-logs", "hil", ["extract", "--from-logs", "{no_logs}", *P], "no CAN log"),
     (
         "log-of-the-other-task",
-        "crpi",
+        "hil",
         ["train", "--from-logs", "{cart.log}", "--task", "p3at", *P],
         "of task cartpole, not p3at",
     ),
     (
         "logs-of-two-tasks",
-        "crpi",
+        "hil",
         ["extract", "--from-logs", "{cart.log}", "{p3at.log}", *P],
         "mix tasks",
     ),
     (
         "run-json-not-json",
-        "crpi",
+        "hil",
         ["extract", "--from-logs", "{run_json_broken}", *P],
         "not a readable run description",
     ),
     (
         "run-json-not-an-object",
-        "crpi",
+        "hil",
         ["extract", "--from-logs", "{run_json_list}", *P],
         "not a run description",
     ),
     (
         "run-json-disagrees-with-frames",
-        "crpi",
+        "hil",
         ["extract", "--from-logs", "{run_json_other_task}", *P],
         "says task p3at but the log holds cartpole",
     ),
     (
         "run-json-unknown-task",
-        "crpi",
+        "hil",
         ["extract", "--from-logs", "{run_json_unknown_task}", *P],
         "unknown task 'robot'",
     ),
@@ -586,7 +586,7 @@ def test_the_cli_warns_about_a_cut_log_in_one_line_and_goes_on(
 ) -> None:
     out = tmp_path / "s.npz"
     rc, stdout, err = _call(
-        "crpi", ["extract", "--from-logs", str(files["cut.log.gz"]), "--out", str(out)], capsys
+        "hil", ["extract", "--from-logs", str(files["cut.log.gz"]), "--out", str(out)], capsys
     )
     assert rc == 0 and out.is_file()
     assert err.strip().splitlines() == [f"warning: logs: cut_files = ['{files['cut.log.gz']}']"]

@@ -2,10 +2,11 @@
 
 - the task is the one extension point: outside ``hil/tasks/`` and ``firmware_sim/plants/`` no
   module holds a string that names a task (the registries and the DBC's value table do);
-- imports go one way: ``crpi`` imports nothing of ``hil`` or ``firmware_sim`` at module level;
-  ``hil`` imports nothing of ``firmware_sim`` at module level (the demo and the policy build
-  start the emulator, and import it only then); ``firmware_sim`` uses of ``hil`` only the
-  wire contract (``hil.protocol``), the bus (``hil.bus``) and the tasks (``hil.tasks``).
+- imports go one way: ``crpi`` imports nothing of ``hil`` or ``firmware_sim``, not even inside
+  a function; ``hil`` imports nothing of ``firmware_sim`` at module level (the demo and the
+  policy build start the emulator, and import it only then); ``firmware_sim`` uses of ``hil``
+  only the wire contract (``hil.protocol``), the bus (``hil.bus``) and the tasks
+  (``hil.tasks``).
 """
 
 from __future__ import annotations
@@ -67,6 +68,23 @@ def test_imports_go_one_way(package: str, forbidden: tuple[str, ...]) -> None:
         for m in module_level_imports(p)
         if m.split(".")[0] in forbidden
     ]
+    assert not bad, "\n".join(bad)
+
+
+def test_crpi_imports_nothing_of_ours_even_inside_a_function() -> None:
+    bad = []
+    for path in sources("crpi"):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names = [node.module]
+            bad += [
+                f"{path.relative_to(ROOT)}:{node.lineno} imports {m}"
+                for m in names
+                if m.split(".")[0] in ("hil", "firmware_sim")
+            ]
     assert not bad, "\n".join(bad)
 
 

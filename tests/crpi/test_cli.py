@@ -91,6 +91,22 @@ BAD_INPUTS = {
         ["train", "--samples", "samples.npz", "--sigma", "wide", "--out", "p.npz"],
         True,
     ),
+    # The log replay is hil's: crpi refuses it, naming the hil command (REFERRED below).
+    "train-from-logs": (["train", "--from-logs", "run", "--out", "p.npz"], True),
+    "train-samples-and-from-logs": (
+        ["train", "--samples", "samples.npz", "--from-logs", "run", "--out", "p.npz"],
+        True,
+    ),
+    "extract": (["extract", "--from-logs", "run", "--out", "s.npz"], True),
+    "extract-bare": (["extract"], True),
+}
+
+#: The refusals above, with the hil command each must name.
+REFERRED = {
+    "train-from-logs": "`hil train --from-logs",
+    "train-samples-and-from-logs": "`hil train --from-logs",
+    "extract": "`hil extract --from-logs",
+    "extract-bare": "`hil extract --from-logs",
 }
 
 HELP = {
@@ -188,10 +204,38 @@ def test_bad_input_exits_2_with_a_one_line_error_and_no_traceback(runs, case):
         assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
+@pytest.mark.parametrize("case", list(REFERRED))
+def test_the_log_commands_are_refused_naming_the_hil_command(runs, case, workdir):
+    proc = runs[case]
+    prog = "crpi " + BAD_INPUTS[case][0][0]
+    assert proc.stderr.startswith(f"usage: {prog}"), proc.stderr
+    assert f"{prog}: error: " in proc.stderr and REFERRED[case] in proc.stderr, proc.stderr
+    assert not (workdir / "p.npz").exists() and not (workdir / "s.npz").exists()
+
+
 def test_help_lists_the_commands(runs):
     proc = runs["help"]
     assert proc.returncode == 0
     assert "train" in proc.stdout and "info" in proc.stdout
+    assert "extract" not in proc.stdout
+    usage = runs["train-help"].stdout.split("\n\n", 1)[0]
+    assert usage.startswith("usage: crpi train") and "--from-logs" not in usage
+
+
+def test_no_document_names_the_log_commands_of_crpi():
+    """Learning from CAN logs is ``hil train --from-logs`` and ``hil extract``."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    docs = [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+    texts = {doc.name: " ".join(doc.read_text(encoding="utf-8").split()) for doc in docs}
+    hits = [
+        f"{name}: {phrase}"
+        for name, text in texts.items()
+        for phrase in ("crpi extract", "crpi train --from-logs")
+        if phrase in text
+    ]
+    assert len(texts) > 5 and not hits, "\n".join(hits)
 
 
 def test_train_help_lists_every_method_and_option(runs):

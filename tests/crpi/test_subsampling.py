@@ -326,7 +326,7 @@ def test_subsamplers_clone_and_set_params_like_scikit_learn(name):
     value = 0.25 if name == "trajectory" else 7
     assert twin.set_params(**{first: value}) is twin
     assert getattr(twin, first) == value and getattr(sub, first) != value
-    with pytest.raises(crpi.DataError, match="Invalid parameter .n_clusterz."):
+    with pytest.raises(crpi.DataError, match="Invalid parameter 'n_clusterz'"):
         twin.set_params(n_clusterz=3)
 
 

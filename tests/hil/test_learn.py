@@ -89,7 +89,7 @@ def test_learn_records_every_episode_and_rebuilds_its_policy(tmp_path, env):
     # The same through the command line a user runs on the folder.
     again = tmp_path / "again.npz"
     proc = subprocess.run(
-        [sys.executable, "-m", "crpi.cli", "train", "--from-logs", str(root), "--out", str(again)],
+        [sys.executable, "-m", "hil.cli", "train", "--from-logs", str(root), "--out", str(again)],
         capture_output=True, text=True, env=env, timeout=240,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -97,7 +97,7 @@ def test_learn_records_every_episode_and_rebuilds_its_policy(tmp_path, env):
     assert np.array_equal(load_policy(again).weights, saved.weights)
     # Other training settings would not rebuild the run: they are refused.
     proc = subprocess.run(
-        [sys.executable, "-m", "crpi.cli", "train", "--from-logs", str(root), "--out", str(again),
+        [sys.executable, "-m", "hil.cli", "train", "--from-logs", str(root), "--out", str(again),
          "--n-subset", "50"],
         capture_output=True, text=True, env=env, timeout=240,
     )  # fmt: skip

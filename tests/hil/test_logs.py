@@ -1,4 +1,4 @@
-"""Training from CAN logs: hil collect -> crpi train --from-logs -> hil run, over the SLCAN pty,
+"""Training from CAN logs: hil collect -> hil train --from-logs -> hil run, over the SLCAN pty,
 and the log replay's honesty about its input."""
 
 from __future__ import annotations
@@ -136,7 +136,7 @@ def small_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_extract_writes_samples_and_reports(small_log: Path, tmp_path: Path, cli_env) -> None:
     out = tmp_path / "s.npz"
-    proc = cli("crpi.cli", "extract", "--from-logs", str(small_log), "--out", str(out), env=cli_env)
+    proc = cli("hil.cli", "extract", "--from-logs", str(small_log), "--out", str(out), env=cli_env)
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
     assert report["task"] == "cartpole" and report["episodes"] == 60
@@ -275,7 +275,7 @@ def test_collect_train_from_logs_run_reaches_the_p3at_path(
     # At most 10 steps each; an episode that enters the band ends sooner.
     assert got["collect"]["episodes"] == 500 and 4900 <= got["collect"]["samples"] <= 5000
     policy = tmp_path / "policy.npz"
-    train = cli("crpi.cli", "train", "--from-logs", str(logs), "--out", str(policy), env=env)
+    train = cli("hil.cli", "train", "--from-logs", str(logs), "--out", str(policy), env=env)
     assert train.returncode == 0, train.stderr
     info = json.loads(train.stdout)
     assert info["task"] == "p3at" and info["logs"]["episodes"] == 500
