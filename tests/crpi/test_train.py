@@ -5,12 +5,14 @@ from __future__ import annotations
 import importlib
 import json
 import warnings
+from collections.abc import Mapping
+from typing import ClassVar
 
 import numpy as np
 import pytest
 
 import crpi
-from crpi.subsampling import FCMSubsampler, KMeansSubsampler
+from crpi.subsampling import SUBSAMPLERS, FCMSubsampler, KMeansSubsampler, Subsampler
 from firmware_sim.plants.pendulum import balance_steps, collect_random_episodes
 
 
@@ -504,3 +506,64 @@ def test_lstdq_ridge_is_a_direct_solve_of_a_plus_ridge_i(pendulum_samples):
     )
     np.testing.assert_allclose(a2, a_mat, rtol=1e-10, atol=1e-9)
     np.testing.assert_allclose(b2, b_vec, rtol=1e-10, atol=1e-9)
+
+
+# -------------------------------------------------- a new method: one class, one registry line
+class EveryKthSubsampler(Subsampler):
+    """Every k-th sample in sample order, k the smallest step that keeps at most
+    ``n_subset`` of them."""
+
+    name = "every-kth"
+    method = "rpi-every-kth"
+    trainer_settings: ClassVar[Mapping[str, str]] = {"n_subset": "n_subset"}
+
+    def __init__(self, n_subset: int = 100) -> None:
+        self.n_subset = n_subset
+
+    def _select(self, x: np.ndarray) -> np.ndarray:
+        step = -(-x.shape[0] // self.n_subset)
+        return np.arange(0, x.shape[0], step, dtype=np.int64)
+
+
+def test_a_new_subsampler_is_a_method_with_one_class_and_one_registry_line(
+    pendulum_samples, tmp_path, capsys
+):
+    import crpi.cli
+
+    n = len(pendulum_samples)
+    kept = np.arange(0, n, -(-n // 40))
+    pendulum_samples.save(tmp_path / "samples.npz")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(SUBSAMPLERS, EveryKthSubsampler.name, EveryKthSubsampler)  # the line
+        assert crpi.METHODS["rpi-every-kth"] == "every-kth"
+        assert list(crpi.METHODS)[-2:] == ["rpi-every-kth", "lspi-rbf"]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", crpi.ConvergenceWarning)
+            est = crpi.CRPI("rpi-every-kth", n_subset=40, n_features=10).fit(pendulum_samples)
+            policy, info = crpi.train(pendulum_samples, "rpi-every-kth", n_subset=40)
+            code = crpi.cli.main(
+                ["train", "--samples", str(tmp_path / "samples.npz"), "--method",
+                 "rpi-every-kth", "--n-subset", "40", "--out", str(tmp_path / "p.npz")]
+            )  # fmt: skip
+        # Built from the trainer's n_subset, fitted, and the graph is on its subset.
+        assert type(est.subsampler_) is EveryKthSubsampler and est.subsampler_.n_subset == 40
+        np.testing.assert_array_equal(est.subsampler_.subset_indices_, kept)
+        assert est.info_.subset_size == kept.size and est.policy_.weights.shape == (3, 11)
+        basis = est.basis_
+        np.testing.assert_allclose(
+            basis.kernel.vertices, basis.scaler.transform(pendulum_samples.states[kept])
+        )
+        assert est.policy_.params["n_subset"] == 40 and "delta" not in est.policy_.params
+        # train() and the command take it the same way.
+        assert info["method"] == policy.method == "rpi-every-kth"
+        assert info["subset_size"] == kept.size
+        assert code == 0, capsys.readouterr().err
+        assert json.loads(capsys.readouterr().out)["subset_size"] == kept.size
+        saved = crpi.load_policy(tmp_path / "p.npz")
+        np.testing.assert_array_equal(saved.weights, policy.weights)
+        for state in pendulum_samples.states[:20]:
+            assert est.policy_.act(state) in range(3)
+    # Unregistered, it is no method any more.
+    assert "rpi-every-kth" not in crpi.METHODS
+    with pytest.raises(crpi.DataError, match="method must be one of"):
+        crpi.train(pendulum_samples, "rpi-every-kth")
