@@ -53,11 +53,12 @@ class Parser(argparse.ArgumentParser):
 
     argparse checks the required arguments before it reports the ones it did not know, and a
     subcommand hands what it did not know up to the top-level parser, which reports it with
-    its own usage: ``hil run --polcy x.npz`` said "the following arguments are required:
-    --policy". Here each parser first parses with nothing required; any argument left over is
-    an error of *that* parser (its usage, the argument, the flag it resembles). Only then is
-    the real parse made. Subparsers made with ``add_subparsers().add_parser`` are of this
-    class too (argparse makes them of the parent's class).
+    its own usage: plain argparse answers ``hil run --polcy x.npz`` with "the following
+    arguments are required: --policy". Here each parser first parses with nothing required;
+    any argument left over is an error of *that* parser (its usage, the argument, the flag it
+    resembles). Only then is the real parse made. Subparsers made with
+    ``add_subparsers().add_parser`` are of this class too (argparse makes them of the
+    parent's class).
     """
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:

@@ -97,8 +97,8 @@ class CRPI(BaseEstimator):
     ``sklearn.base.clone`` work, also on a ``subsampler`` given as a parameter:
     ``subsampler__n_clusters`` and so on). ``fit`` checks every setting before any
     scaling, clustering or graph work and raises :class:`~crpi.DataError` (a ValueError)
-    naming the bad one. The defaults are ``DEFAULTS``: the settings measured best on the
-    LSPI inverted pendulum in ``docs/RESULTS.md``.
+    naming the bad one. The defaults are the settings measured best on the LSPI inverted
+    pendulum in ``docs/RESULTS.md``; ``DEFAULTS`` is read from this signature.
 
     Parameters
     ----------
@@ -142,7 +142,8 @@ class CRPI(BaseEstimator):
         FCM one warm-starts from the centres it found on the previous fit (the paper's
         episode-to-episode warm start), moved from that fit's scaled units into this
         fit's (the scaler is refitted on every fit). ``clone`` gives an unfitted copy.
-        None builds a new one from ``n_subset``/``delta`` and ``seed`` on every fit.
+        None builds a new one on every fit (``Subsampler.from_settings``: from its
+        ``trainer_settings``, ``n_subset`` or ``delta``, and ``seed``).
     task : str or None, default None
         The task name recorded in the policy file.
 
