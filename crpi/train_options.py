@@ -50,6 +50,7 @@ def add_train_options(
 
     ``defaults`` replaces the ``[default]`` said in the help of those settings (``hil
     train``: the task's ``train_settings``, which apply there instead of crpi's)."""
+    from crpi._settings import RBF_GRIDS
     from crpi.basis import EXTENSIONS
     from crpi.graph import LAPLACIANS
     from crpi.train import DEFAULTS, METHODS
@@ -109,7 +110,7 @@ def add_train_options(
     )
     parser.add_argument(
         "--rbf",
-        choices=("grid", "lspi-pendulum"),
+        choices=RBF_GRIDS,
         help=f"lspi-rbf: the RBF centres [{shown['rbf']}]",
     )
     parser.add_argument(
