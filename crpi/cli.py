@@ -24,7 +24,7 @@ from crpi.command import (
     error_line,
     run_command,
 )
-from crpi.train_options import METHOD_HELP, add_train_options, check_out, train_and_print
+from crpi.train_options import add_train_options, check_out, method_help, train_and_print
 
 __all__ = ["EXIT_BAD_INPUT", "EXIT_OK", "add_train_options", "error_line", "main"]
 
@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Learn a policy from transitions and write it as a policy .npz. Prints "
         "one JSON line: method, samples, subset_size, features, lspi_iterations, converged, "
         "seconds. To learn from CAN logs, use `hil train --from-logs`.",
-        epilog=METHOD_HELP,
+        epilog=method_help(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     tr.add_argument(

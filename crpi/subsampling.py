@@ -92,6 +92,8 @@ class Subsampler(BaseEstimator):
     name: ClassVar[str] = ""
     #: The learning method of :class:`crpi.CRPI` that builds its subset with this class.
     method: ClassVar[str] = ""
+    #: One line on the method for ``--help`` (``crpi train``, ``hil train``).
+    summary: ClassVar[str] = ""
     #: The trainer's settings (keys of ``crpi.DEFAULTS``) this class is built from, each
     #: with the ``__init__`` parameter it becomes (see :meth:`from_settings`); they are also
     #: recorded in the policy's ``params``.
@@ -176,6 +178,7 @@ class RandomSubsampler(Subsampler):
 
     name = "random"
     method = "rpi-random"
+    summary = "RPI: graph on a uniform random subset of K samples"
     trainer_settings: ClassVar[Mapping[str, str]] = {"n_subset": "n_subset"}
 
     def __init__(self, n_subset: int = 100, *, seed: int | np.random.Generator | None = None):
@@ -201,6 +204,7 @@ class TrajectorySubsampler(Subsampler):
 
     name = "trajectory"
     method = "rpi-trajectory"
+    summary = "RPI: graph on the trajectory delta-net (--delta)"
     trainer_settings: ClassVar[Mapping[str, str]] = {"delta": "delta"}
 
     def __init__(
@@ -262,6 +266,7 @@ class KMeansSubsampler(_ClusteringSubsampler):
 
     name = "kmeans"
     method = "crpi-kmeans"
+    summary = "CRPI: graph on the samples nearest K-means centres (default)"
 
     def __init__(
         self,
@@ -340,6 +345,7 @@ class FCMSubsampler(_ClusteringSubsampler):
 
     name = "fcm"
     method = "crpi-fcm"
+    summary = "CRPI: graph on the samples nearest fuzzy C-means centres"
 
     def __init__(
         self,

@@ -15,21 +15,23 @@ from crpi.command import EXIT_OK
 
 __all__ = [
     "EXTRACT_DESCRIPTION",
-    "METHOD_HELP",
     "add_extract_options",
     "add_train_options",
     "check_out",
+    "method_help",
     "train_and_print",
 ]
 
-METHOD_HELP = """\
-methods:
-  crpi-kmeans     CRPI: graph on the samples nearest K-means centres (default)
-  crpi-fcm        CRPI: graph on the samples nearest fuzzy C-means centres
-  rpi-random      RPI: graph on a uniform random subset of K samples
-  rpi-trajectory  RPI: graph on the trajectory delta-net (--delta)
-  lspi-rbf        LSPI with a hand-made Gaussian RBF grid (no graph)
-"""
+
+def method_help() -> str:
+    """The ``methods:`` epilog of the train commands, one line per method of
+    ``crpi.METHODS`` (a subsampler's ``summary``), read when the parser is built."""
+    from crpi.subsampling import SUBSAMPLERS
+
+    lines = {cls.method: cls.summary for cls in SUBSAMPLERS.values()}
+    lines["lspi-rbf"] = "LSPI with a hand-made Gaussian RBF grid (no graph)"
+    width = max(len(m) for m in lines) + 2
+    return "methods:\n" + "".join(f"  {m:<{width}}{s}\n" for m, s in lines.items())
 
 
 def _scale_arg(text: str) -> str | list[float]:

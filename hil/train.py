@@ -27,10 +27,10 @@ from typing import Any
 
 from crpi.train_options import (
     EXTRACT_DESCRIPTION,
-    METHOD_HELP,
     add_extract_options,
     add_train_options,
     check_out,
+    method_help,
     train_and_print,
 )
 from hil.tasks import get_task
@@ -186,7 +186,7 @@ def add_parsers(sub: Any) -> None:
         "on the samples alone with the task's train_settings as the defaults. A hil learn "
         "folder given alone is rebuilt with the settings it recorded (only --method may be "
         "given). Prints one JSON line: what was learned, from what, and how long it took.",
-        epilog=METHOD_HELP,
+        epilog=method_help(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     tr.add_argument("--from-logs", nargs="+", type=Path, required=True, metavar="PATH")

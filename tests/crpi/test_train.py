@@ -515,6 +515,7 @@ class EveryKthSubsampler(Subsampler):
 
     name = "every-kth"
     method = "rpi-every-kth"
+    summary = "RPI: graph on every k-th sample"
     trainer_settings: ClassVar[Mapping[str, str]] = {"n_subset": "n_subset"}
 
     def __init__(self, n_subset: int = 100) -> None:
@@ -563,6 +564,10 @@ def test_a_new_subsampler_is_a_method_with_one_class_and_one_registry_line(
         np.testing.assert_array_equal(saved.weights, policy.weights)
         for state in pendulum_samples.states[:20]:
             assert est.policy_.act(state) in range(3)
+        # --help lists it with its summary.
+        with pytest.raises(SystemExit):
+            crpi.cli.main(["train", "--help"])
+        assert "rpi-every-kth   RPI: graph on every k-th sample" in capsys.readouterr().out
     # Unregistered, it is no method any more.
     assert "rpi-every-kth" not in crpi.METHODS
     with pytest.raises(crpi.DataError, match="method must be one of"):
