@@ -5,8 +5,7 @@
 Records ``--cycles`` cart-pole cycles into a temporary folder (removed after) and prints one
 JSON object: the microseconds per ``cycle()`` and per cycle's three ``can_frame()`` calls,
 warm-up and close times, rrd bytes per cycle, and the resident memory's growth. It writes
-nothing into docs/RESULTS.md; docs/recording.md quotes its figures. ``python -m hil.recording
-bench`` is the old name of this command and runs it.
+nothing into docs/RESULTS.md; docs/recording.md quotes its figures.
 """
 
 from __future__ import annotations
@@ -117,9 +116,9 @@ def bench(
     }
 
 
-def main(argv: Sequence[str] | None = None, *, prog: str = "python -m benchmarks.recording") -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog=prog, description="measure the cost of RunRecorder.cycle()"
+        prog="python -m benchmarks.recording", description="measure the cost of RunRecorder.cycle()"
     )
     parser.add_argument(
         "--cycles", type=int, default=2000, help="cycles to record (72000: an hour at 20 Hz)"

@@ -5,7 +5,9 @@
 - imports go one way: ``crpi`` imports nothing of ``hil`` or ``firmware_sim`` at module level;
   ``hil`` imports nothing of ``firmware_sim`` at module level (the demo and the policy build
   start the emulator, and import it only then); ``firmware_sim`` uses of ``hil`` only the
-  wire contract (``hil.protocol``), the bus (``hil.bus``) and the tasks (``hil.tasks``).
+  wire contract (``hil.protocol``), the bus (``hil.bus``) and the tasks (``hil.tasks``);
+  nothing in ``crpi`` or ``hil`` imports ``benchmarks``, not even inside a function (an
+  installed package has no ``benchmarks``).
 """
 
 from __future__ import annotations
@@ -78,4 +80,22 @@ def test_the_emulator_uses_only_the_contract_and_the_tasks_of_the_controller() -
         for m in module_level_imports(p)
         if m.split(".")[0] == "hil" and not m.startswith(allowed)
     ]
+    assert not bad, "\n".join(bad)
+
+
+@pytest.mark.parametrize("package", ["crpi", "hil"])
+def test_the_library_and_the_controller_never_import_the_benchmarks(package: str) -> None:
+    bad = []
+    for path in sources(package):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names = [node.module]
+            bad += [
+                f"{path.relative_to(ROOT)}:{node.lineno} imports {m}"
+                for m in names
+                if m.split(".")[0] == "benchmarks"
+            ]
     assert not bad, "\n".join(bad)

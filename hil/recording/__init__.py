@@ -33,9 +33,9 @@ Layout, one module per job; each imports only those listed before it:
   ``summary.json``, and the two recordings above driven per cycle) and
   :func:`default_run_folder`.
 
-Everything is re-exported here; import it from ``hil.recording``. The cost of
+The public names are re-exported here; import them from ``hil.recording``. The cost of
 :meth:`RunRecorder.cycle` is measured by ``python -m benchmarks.recording`` (from a source
-checkout; ``python -m hil.recording bench`` is the old form and still works there).
+checkout).
 """
 
 from hil.recording.atomic_json import write_json_atomic
@@ -46,23 +46,6 @@ from hil.recording.run_folder import (
     RunRecorder,
     default_run_folder,
 )
-
-# isort: split
-# The other names of the former single module hil/recording.py, importable from here as
-# before. Nothing in the project imports them; rebinding one here does not change the module
-# that uses it.
-from hil.recording.atomic_json import _json_default as _json_default
-from hil.recording.canlog import _CANUTILS_LINE as _CANUTILS_LINE
-from hil.recording.canlog import _TEXT_READERS as _TEXT_READERS
-from hil.recording.rerun_view import APPLICATION_ID as APPLICATION_ID
-from hil.recording.rerun_view import _Column as _Column
-from hil.recording.rerun_view import _task_layout as _task_layout
-from hil.recording.run_folder import _NAME_RE as _NAME_RE
-from hil.recording.run_folder import _check_name as _check_name
-from hil.recording.run_folder import _check_names as _check_names
-from hil.recording.run_folder import _crpi_hil_version as _crpi_hil_version
-from hil.recording.run_folder import _fsync_path as _fsync_path
-from hil.recording.run_folder import _make_run_folder as _make_run_folder
 
 __all__ = [
     "CAN_FORMATS",
