@@ -164,7 +164,7 @@ def one_run(
     from hil.loop import Controller, LoopConfig
     from hil.policies import shipped_policy_path
     from hil.recording import RunRecorder
-    from hil.run import MEASURED_SIGNALS, stage_start
+    from hil.run import stage_start
     from hil.tasks import get_task
 
     task = get_task(task_name)
@@ -173,7 +173,7 @@ def one_run(
     with _serve(task.name, mode, interface, channel, env, bus_load) as node:
         policy = load_policy(shipped_policy_path(task.name))
         est = make_estimator(task.name)
-        rec = RunRecorder(folder, task.name, list(est.state_names), MEASURED_SIGNALS[task.name])
+        rec = RunRecorder(folder, task.name, list(est.state_names), list(task.measured_signals))
         rec.warm_up()
         bus = open_bus(interface, node.channel)
         sender, done = None, threading.Event()

@@ -85,16 +85,6 @@ def request_realtime() -> str:
     return "running with SCHED_FIFO priority 50"
 
 
-class _MeasuredSignals(dict[str, list[str]]):
-    """Task name -> its measured signals (kept for older callers; ``Task.measured_signals``)."""
-
-    def __missing__(self, name: str) -> list[str]:
-        return list(get_task(name).measured_signals)
-
-
-MEASURED_SIGNALS: dict[str, list[str]] = _MeasuredSignals()
-
-
 def execute(
     task: Task,
     policy: Any,

@@ -41,7 +41,6 @@ from hil.estimation import make_estimator, signals_of
 from hil.loop import Controller, ExitCode, LoopConfig
 from hil.protocol import NODE_IDS, Codec, NodeState, crc8_sae_j1850
 from hil.recording import RunRecorder, read_can_log
-from hil.run import MEASURED_SIGNALS
 from hil.tasks import P3AT, Task
 
 CODEC = Codec()
@@ -244,7 +243,7 @@ class Rig:
         estimator = make_estimator(task.name)
         self.folder = folder
         self.recorder = TapRecorder(
-            folder, task.name, list(estimator.state_names), MEASURED_SIGNALS[task.name]
+            folder, task.name, list(estimator.state_names), list(task.measured_signals)
         )
         self.recorder.warm_up()
         self.logs: list[str] = []
@@ -569,7 +568,7 @@ def slcan_controller(
     bus: can.BusABC, folder: Path, **config: Any
 ) -> tuple[Controller, TapRecorder]:
     est = make_estimator(TASK.name)
-    rec = TapRecorder(folder, TASK.name, list(est.state_names), MEASURED_SIGNALS[TASK.name])
+    rec = TapRecorder(folder, TASK.name, list(est.state_names), list(TASK.measured_signals))
     rec.warm_up()
     c = Controller(
         bus,
