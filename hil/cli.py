@@ -9,6 +9,7 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from crpi.command import Parser, add_debug, add_version, run_command
 from crpi.command import error_line as _error_line
@@ -17,6 +18,21 @@ from crpi.command import error_line as _error_line
 #: run, and small enough that nanosecond deadlines stay exact integers.
 MAX_NUMBER = 1e9
 MAX_PERIOD = 10.0
+
+
+class _PureSimulation(argparse.Action):
+    """An option that is refused, with an argparse error (exit 2) that says where to go."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: str | Sequence[Any] | None,
+        option_string: str | None = None,
+    ) -> None:
+        from hil.demo import PURE_SIMULATION
+
+        parser.error(f"{option_string} is not an option of hil demo: {PURE_SIMULATION}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,8 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
         "which), 2 bad arguments, 130/143 stopped by SIGINT/SIGTERM (the stop command was "
         "sent)\n\n"
         "--pendulum instead runs the LSPI inverted pendulum over CAN from scratch: explore "
-        "on a fresh emulator, train CRPI from the CAN log, run 3000 cycles. --runs (or "
-        "--episodes alone) compares CRPI with RPI on that pendulum in pure simulation.",
+        "on a fresh emulator, train CRPI from the CAN log, run 3000 cycles. The comparison of "
+        "CRPI with RPI on that pendulum in pure simulation is python -m benchmarks.pendulum.",
     )
     demo.add_argument(
         "--lockstep",
@@ -88,18 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
                 f"{t.demo_from_logs_episodes} random episodes (--episodes) from a fresh emulator, "
                 f"hil train --from-logs, then a {t.demo_cycles}-cycle hil run, all recorded",
             )
-    demo.add_argument(
-        "--episodes",
-        type=int,
-        help="with --pendulum: the episodes to collect [100]; with --runs (or alone): random "
-        "training episodes per run of the pure-simulation comparison [100]",
-    )
-    demo.add_argument(
-        "--runs",
-        type=int,
-        help="instead: CRPI against RPI on the LSPI inverted pendulum in pure simulation, "
-        "this many independent learning runs [5]",
-    )
+    demo.add_argument("--episodes", type=int, help="with --pendulum: the episodes to collect [100]")
+    # Not an option of hil demo: named here to say where the comparison it asks for is.
+    demo.add_argument("--runs", nargs="?", action=_PureSimulation, help=argparse.SUPPRESS)
     from hil.collect import add_parser as add_collect
     from hil.run import add_parser
 

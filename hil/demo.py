@@ -19,8 +19,10 @@ there for its task (``firmware-sim serve --plant P --interface ... --channel ...
 same mode), whose plant is first staged at rest at the origin through SimControl (a node
 that has served for a while has let its pole fall).
 
-``--pendulum`` (or the old ``--episodes``/``--runs`` flags) runs the learning comparison on
-the LSPI inverted pendulum that ``hil demo`` was before the CAN loop existed.
+``--pendulum`` runs the LSPI inverted pendulum over CAN from scratch instead
+(:func:`run_from_logs_demo`: ``hil collect``, ``hil train --from-logs``, ``hil run``). The
+comparison of CRPI with RPI on that pendulum in pure simulation is ``python -m
+benchmarks.pendulum``.
 """
 
 from __future__ import annotations
@@ -28,7 +30,6 @@ from __future__ import annotations
 import json
 import sys
 import time
-import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,11 @@ from typing import Any
 import numpy as np
 
 INTERRUPTED = (130, 143)  # hil.loop.ExitCode.INTERRUPTED, TERMINATED
+#: Where the comparison of CRPI with RPI in pure simulation is (``hil demo`` runs over CAN).
+PURE_SIMULATION = (
+    "the comparison of CRPI with RPI on the LSPI pendulum in pure simulation is "
+    "python -m benchmarks.pendulum --runs R --episodes N (from the source checkout)"
+)
 
 
 def demo_tasks() -> list[Any]:
@@ -366,93 +372,24 @@ def demo_ok(res: dict[str, Any]) -> bool:
     )
 
 
-# ---------------------------------------------------------------------- the pendulum mode
-def run_pendulum_demo(
-    *,
-    episodes: int = 100,
-    runs: int = 5,
-    seed: int = 0,
-    max_steps: int = 3000,
-    progress: bool = True,
-) -> dict[str, Any]:
-    """CRPI (K-means) against RPI (random subset) on the LSPI inverted pendulum, in pure
-    simulation: how long each learned policy balances."""
-    from tqdm import tqdm
-
-    from crpi import Samples, train
-    from firmware_sim.plants.pendulum import balance_steps, collect_random_episodes
-
-    results: dict[str, Any] = {
-        "task": "lspi-pendulum",
-        "episodes": episodes,
-        "runs": runs,
-        "max_steps": max_steps,
-        "methods": {},
-    }
-    t0 = time.perf_counter()
-    for method in ("crpi-kmeans", "rpi-random"):
-        policies = []
-        sizes = []
-        for r in tqdm(
-            range(runs), desc=f"training {method}", disable=not progress, unit="run", leave=False
-        ):
-            rng = np.random.default_rng(seed + r)
-            samples = Samples(**collect_random_episodes(episodes, rng))
-            sizes.append(len(samples))
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                policy, _ = train(samples, method, seed=seed + r)
-            policies.append(policy.act)
-        steps = balance_steps(policies, np.random.default_rng(seed + 10_000), max_steps=max_steps)
-        results["methods"][method] = {
-            "balanced_steps": steps.tolist(),
-            "median_steps": float(np.median(steps)),
-            "success_rate": float(np.mean(steps >= max_steps)),
-            "mean_samples": float(np.mean(sizes)),
-        }
-    results["seconds"] = round(time.perf_counter() - t0, 2)
-    return results
-
-
-def format_pendulum_summary(res: dict[str, Any]) -> str:
-    lines = [
-        f"LSPI inverted pendulum: {res['runs']} learning runs, {res['episodes']} random "
-        f"episodes each, balancing capped at {res['max_steps']} steps (0.1 s each)",
-    ]
-    for method, r in res["methods"].items():
-        lines.append(
-            f"  {method:12s} median {r['median_steps']:6.0f} steps, "
-            f"{100 * r['success_rate']:5.1f}% of runs balance {res['max_steps']} steps "
-            f"(~{r['mean_samples']:.0f} samples per run)"
-        )
-    lines.append(f"  took {res['seconds']:.1f} s")
-    return "\n".join(lines)
-
-
 def main_demo(args: Any) -> int:
     from hil.tasks import TASKS
 
     from_logs = [t for t in TASKS.values() if getattr(args, f"demo_{t.name}", False)]
+    if args.episodes is not None and not from_logs:
+        raise ValueError(
+            "--episodes goes with "
+            + " or ".join(f"--{t.name}" for t in TASKS.values() if t.demo_from_logs_episodes)
+            + f" (the episodes it collects); {PURE_SIMULATION}"
+        )
     interface, channel = getattr(args, "interface", None), getattr(args, "channel", None)
     if channel is not None and interface is None:
         raise ValueError("--channel needs --interface")
-    pure = args.runs is not None or (args.episodes is not None and not from_logs)
-    if interface is not None and (pure or from_logs):
+    if interface is not None and from_logs:
         raise ValueError(
-            "--interface runs the main demo against nodes on that bus; the pendulum modes "
-            "start their own emulators"
+            f"--interface runs the main demo against nodes on that bus; --{from_logs[0].name} "
+            "starts its own emulators"
         )
-    if pure:
-        # The older form: CRPI against RPI on the LSPI pendulum in pure simulation.
-        episodes = 100 if args.episodes is None else args.episodes
-        runs = 5 if args.runs is None else args.runs
-        if episodes < 1 or runs < 1:
-            raise ValueError("--episodes and --runs must be at least 1")
-        res = run_pendulum_demo(
-            episodes=episodes, runs=runs, seed=args.seed, progress=not args.quiet
-        )
-        print(json.dumps(res) if args.json else format_pendulum_summary(res), flush=True)
-        return 0
     log = (lambda text: None) if args.quiet else None
     if from_logs:
         task = from_logs[0]

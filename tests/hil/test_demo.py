@@ -28,39 +28,27 @@ def run_hil(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess
     )
 
 
-def test_demo_json_reports_every_run(cli_env: dict[str, str]) -> None:
-    proc = run_hil(["demo", "--runs", "2", "--episodes", "40", "--json", "--quiet"], cli_env)
-    assert proc.returncode == 0, proc.stderr
-    res = json.loads(proc.stdout)
-    assert set(res["methods"]) == {"crpi-kmeans", "rpi-random"}
-    for r in res["methods"].values():
-        assert len(r["balanced_steps"]) == 2
-        assert all(0 <= s <= res["max_steps"] for s in r["balanced_steps"])
-        assert 0.0 <= r["success_rate"] <= 1.0
-        assert r["mean_samples"] > 40  # every episode contributes at least one transition
-
-
-def test_demo_summary_is_readable(cli_env: dict[str, str]) -> None:
-    proc = run_hil(["demo", "--runs", "1", "--episodes", "30", "--quiet"], cli_env)
-    assert proc.returncode == 0, proc.stderr
-    assert "crpi-kmeans" in proc.stdout and "median" in proc.stdout
-
-
-@pytest.mark.parametrize("args", [["demo", "--runs", "0"], ["demo", "--episodes", "-3"]])
-def test_demo_bad_arguments_exit_2_without_traceback(
+@pytest.mark.parametrize(
+    "args",
+    [["--runs", "2"], ["--runs"], ["--runs=1", "--episodes", "40", "--json"], ["--episodes", "40"]],
+)
+def test_the_pure_simulation_comparison_is_refused_and_named(
     args: list[str], cli_env: dict[str, str]
 ) -> None:
-    proc = run_hil(args, cli_env)
-    assert proc.returncode == 2
-    assert proc.stderr.startswith("error:")
+    # CRPI against RPI on the pendulum in pure simulation is benchmarks.pendulum's job.
+    proc = run_hil(["demo", *args], cli_env)
+    assert proc.returncode == 2, proc.stderr
+    assert "python -m benchmarks.pendulum" in proc.stderr and proc.stdout == ""
     assert "Traceback" not in proc.stderr
 
 
 def test_help_explains_demo(cli_env: dict[str, str]) -> None:
     proc = run_hil(["demo", "--help"], cli_env)
     assert proc.returncode == 0
-    for words in ("firmware-sim serve", "--lockstep", "P3-AT", "exit codes", "inverted pendulum"):
+    for words in ("firmware-sim serve", "--lockstep", "P3-AT", "exit codes", "inverted pendulum",
+                  "python -m benchmarks.pendulum"):  # fmt: skip
         assert words in proc.stdout, words
+    assert "--runs" not in proc.stdout
 
 
 def rrd_state_rows(path: Path, task: str) -> dict[str, int]:
@@ -129,7 +117,8 @@ def test_demo_train_learns_policies_that_do_the_job(
 
 
 @pytest.mark.parametrize(
-    "args", [["--cartpole-seconds", "0"], ["--p3at-seconds", "-1"], ["--episodes", "0"]]
+    "args",
+    [["--cartpole-seconds", "0"], ["--p3at-seconds", "-1"], ["--pendulum", "--episodes", "0"]],
 )
 def test_demo_bad_run_lengths_exit_2(args: list[str], cli_env: dict[str, str]) -> None:
     proc = run_hil(["demo", *args], cli_env)
@@ -221,7 +210,7 @@ def test_demo_over_a_given_bus_runs_against_the_nodes_already_there(tmp_path: Pa
     "args, says",
     [
         (["--channel", "vcan0"], "--channel needs --interface"),
-        (["--interface", "virtual", "--runs", "1"], "pendulum modes"),
+        (["--interface", "virtual", "--pendulum"], "starts its own emulators"),
     ],
 )
 def test_demo_bus_options_refuse_what_they_cannot_do(
