@@ -98,7 +98,7 @@ BREAKAGES: dict[str, tuple[str, list[tuple[str, str]]]] = {
         ],
     ),
     "10-stale-answers-not-counted": (
-        "hil/loop/controller.py",
+        "hil/loop/inbound.py",
         [
             (
                 "if status in (E2EStatus.BAD_CRC, E2EStatus.WRONG_SYNC, E2EStatus.WRONG_LENGTH):",
@@ -107,7 +107,7 @@ BREAKAGES: dict[str, tuple[str, list[tuple[str, str]]]] = {
         ],
     ),
     "11-unreadable-lines-not-counted": (
-        "hil/loop/controller.py",
+        "hil/loop/inbound.py",
         [
             (
                 "        self.stats.garbage_lines += 1\n        self.rules.frame_error()\n",
@@ -123,8 +123,8 @@ BREAKAGES: dict[str, tuple[str, list[tuple[str, str]]]] = {
         "hil/cli.py",
         [
             (
-                'if args.command in ("run", "collect", "learn"):',
-                'if args.command in ("run", "collect"):',
+                'if args.command in ("run", "collect", "learn") or (',
+                'if args.command in ("run", "collect") or (',
             )
         ],
     ),
