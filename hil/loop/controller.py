@@ -315,7 +315,7 @@ class Controller(Inbound):
                 self._stop_request = ExitCode.OK
         else:
             # What queued while the rig was reset (an operator may take minutes on a busy
-            # bus) is consumed now, as before the first Sync, so the next answer is not late.
+            # bus) is consumed now, as it is before the first Sync, so the next answer is not late.
             self.stats.drained_at_start += self._drain_queued()
         self._rebase = True  # a reset or a wait for the operator: restart the schedule
 

@@ -1,4 +1,4 @@
-"""Faults on the bus (issue 7, docs/safety.md "Faults on the bus").
+"""Faults on the bus (docs/safety.md "Faults on the bus").
 
 Each test runs the real controller against the emulated node over a real python-can bus: two
 ``virtual`` channels joined by :class:`firmware_sim.faults.FaultProxy` in this process, or the
