@@ -105,7 +105,7 @@ def pty_echo(n: int) -> dict[str, Any]:
 
 
 def emulator_rtt(n: int) -> dict[str, Any]:
-    from firmware_sim.process import ServeProcess
+    from hil.emulator import ServeProcess
     from hil.protocol import Codec
 
     codec = Codec()
@@ -232,7 +232,7 @@ def lockstep(n: int) -> dict[str, Any]:
     import can
 
     from crpi import load_policy
-    from firmware_sim.process import ServeProcess
+    from hil.emulator import ServeProcess
     from hil.estimation import make_estimator
     from hil.loop import Controller, LoopConfig
     from hil.policies import shipped_policy_path

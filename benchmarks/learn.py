@@ -154,7 +154,7 @@ def cartpole_variant(
     variant: int, work: Path, *, extra: list[str], methods: list[str]
 ) -> dict[str, Any]:
     """``hil learn`` with each method on one variant, then its 3 checks."""
-    from firmware_sim.process import ServeProcess
+    from hil.emulator import ServeProcess
 
     out: dict[str, Any] = {
         "variant": variant,
@@ -194,7 +194,7 @@ def cartpole_variant(
 
 def from_logs_variant(variant: int, episodes: int, work: Path) -> dict[str, Any]:
     """Collect ``episodes`` with can_logger recording, train from its file, check."""
-    from firmware_sim.process import ServeProcess
+    from hil.emulator import ServeProcess
 
     folder = work / f"from-logs-v{variant}"
     folder.mkdir(parents=True, exist_ok=True)
@@ -284,7 +284,7 @@ def p3at_variant(variant: int, work: Path, *, extra: list[str], poses: int) -> d
     feasibility search on the variant's noise-free emulator (in process)."""
     from benchmarks.learn_sim_p3at import feasibility, pose_table, repeated_runs
     from crpi import load_policy
-    from firmware_sim.process import ServeProcess
+    from hil.emulator import ServeProcess
     from hil.learning.policies import FixedAction
     from hil.tasks import P3AT
 

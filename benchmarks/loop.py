@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks._report import ROOT, emit, machine, update_section, write_json
-from firmware_sim.process import ServeProcess
+from hil.emulator import ServeProcess
 
 
 def _hog(stop_at: float) -> None:  # pragma: no cover - runs in a child process

@@ -551,8 +551,8 @@ def lockstep_virtual(cycles: int) -> dict[str, Any]:
 
 
 def lockstep_slcan(cycles: int) -> dict[str, Any]:
-    from firmware_sim.process import ServeProcess
     from hil.bus import open_bus
+    from hil.emulator import ServeProcess
 
     env = {**os.environ, "PYTHONPATH": str(ROOT), "CI": os.environ.get("CI", "true")}
     with ServeProcess.slcan("p3at", mode="lockstep", env=env, ready_timeout=30) as node:

@@ -318,7 +318,7 @@ def soak(
     rrd_batch: int = 200,
     reader: str = "direct",
 ) -> dict[str, Any]:
-    from firmware_sim.process import ServeProcess
+    from hil.emulator import ServeProcess
 
     seconds = minutes * 60
     warm = min(60.0, seconds / 4) if warmup is None else warmup

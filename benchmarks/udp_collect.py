@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from firmware_sim.process import ServeProcess
+from hil.emulator import ServeProcess
 
 # can_logger stops on SIGINT (KeyboardInterrupt). A SIGINT that is ignored here, as it is in
 # a job a shell started in the background, would be ignored by can_logger too (an ignored

@@ -78,7 +78,7 @@ def demo_policy(
     import subprocess
     import tempfile
 
-    from firmware_sim.process import ServeProcess
+    from hil.emulator import ServeProcess
     from hil.learn import emulator_command
 
     root = Path(folder) if folder is not None else Path(tempfile.mkdtemp()) / f"{task_name}-learn"
@@ -117,7 +117,7 @@ def run_task(
     """One recorded run of ``task_name`` against a fresh emulator process, or, with
     ``interface``, against the node already serving on that bus (its plant staged at rest
     at the origin first)."""
-    from firmware_sim.process import ServeProcess
+    from hil.emulator import ServeProcess
     from hil.loop import LoopConfig
     from hil.run import check_policy, execute
     from hil.tasks import get_task
@@ -226,7 +226,7 @@ def run_from_logs_demo(
     import subprocess
 
     import crpi
-    from firmware_sim.process import ServeProcess
+    from hil.emulator import ServeProcess
     from hil.tasks import get_task
 
     task = get_task(task_name)

@@ -27,7 +27,7 @@ from rerun.chunk import RrdReader
 import crpi.cli
 import firmware_sim.cli
 import hil.cli
-from firmware_sim.process import ServeProcess
+from hil.emulator import ServeProcess
 from hil.policies import shipped_policy_path
 
 CLIS = {

@@ -18,7 +18,7 @@ import pytest
 
 from firmware_sim.node import NodeFirmware
 from firmware_sim.plants import PLANTS
-from firmware_sim.process import ServeProcess
+from hil.emulator import ServeProcess
 from hil.learning.policies import FixedAction
 from hil.loop import LoopConfig
 from hil.protocol import Codec, E2EReceiver, E2ESender, E2EStatus, NodeState

@@ -44,8 +44,8 @@ def collect_log(task_name: str, folder: Path, *, seed: int = SEED) -> dict[str, 
     """Record the task's exploration episodes against the emulator into ``folder``."""
     import os
 
-    from firmware_sim.process import ServeProcess
     from hil.collect import Episodes, RandomPolicy
+    from hil.emulator import ServeProcess
     from hil.loop import LoopConfig
     from hil.run import execute
     from hil.tasks import get_task
@@ -116,7 +116,7 @@ def build(task_name: str, out: Path, examples: Path, *, seed: int = SEED) -> dic
     import numpy as np
 
     import crpi
-    from firmware_sim.process import ServeProcess
+    from hil.emulator import ServeProcess
     from hil.learn import emulator_command, rebuild
     from hil.tasks import get_task
 

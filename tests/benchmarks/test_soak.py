@@ -15,7 +15,7 @@ import pytest
 
 from benchmarks import soak
 from firmware_sim.busload import BUS_LOAD_IDS
-from firmware_sim.process import ServeProcess
+from hil.emulator import ServeProcess
 from hil.protocol import Codec
 
 CONTRACT_IDS = {m.frame_id for m in Codec().db.messages}

@@ -12,7 +12,7 @@ from collections.abc import Iterator
 import can
 import pytest
 
-from firmware_sim.process import ServeProcess
+from hil.emulator import ServeProcess
 from hil.protocol import Codec, E2EReceiver, E2ESender, E2EStatus
 
 CODEC = Codec()

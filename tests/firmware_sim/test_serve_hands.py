@@ -18,7 +18,7 @@ import can
 import pytest
 
 from firmware_sim.hands import RESIDUAL_SPEED
-from firmware_sim.process import ServeProcess
+from hil.emulator import ServeProcess
 from hil.protocol import Codec, E2EReceiver, E2ESender, E2EStatus, signal_scale
 from hil.tasks import get_task
 

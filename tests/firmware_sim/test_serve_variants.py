@@ -19,7 +19,7 @@ from firmware_sim.node import NodeFirmware
 from firmware_sim.plants.cartpole import CartPole, CartPoleParams
 from firmware_sim.plants.p3at import P3atParams
 from firmware_sim.plants.params import params_dict
-from firmware_sim.process import ServeProcess, plant_args
+from hil.emulator import ServeProcess, plant_args
 from hil.protocol import Codec, E2EReceiver, E2ESender, E2EStatus
 
 CODEC = Codec()

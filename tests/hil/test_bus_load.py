@@ -22,7 +22,7 @@ import pytest
 from crpi import load_policy
 from firmware_sim.busload import BUS_LOAD_IDS, BusLoad
 from firmware_sim.node import NodeFirmware
-from firmware_sim.process import ServeProcess
+from hil.emulator import ServeProcess
 from hil.loop import Controller, LoopConfig
 from hil.policies import shipped_policy_path
 from hil.recording.canlog import read_can_log

@@ -17,7 +17,7 @@ from typing import Any
 
 import pytest
 
-from firmware_sim.process import ServeProcess
+from hil.emulator import ServeProcess
 from hil.loop import ExitCode
 from hil.policies import shipped_policy_path
 from hil.protocol import Codec

@@ -36,7 +36,7 @@ import pytest
 
 from firmware_sim.faults import FaultProxy, FaultSettings
 from firmware_sim.node import NodeFirmware
-from firmware_sim.process import ServeProcess
+from hil.emulator import ServeProcess
 from hil.estimation import make_estimator, signals_of
 from hil.loop import Controller, ExitCode, LoopConfig
 from hil.protocol import NODE_IDS, Codec, NodeState, crc8_sae_j1850

@@ -21,7 +21,7 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim.process import ServeProcess
+from hil.emulator import ServeProcess
 from hil.protocol import Codec
 
 

@@ -32,8 +32,8 @@ import numpy as np
 import pytest
 
 from firmware_sim.node import NodeFirmware
-from firmware_sim.process import ServeProcess
 from firmware_sim.slcan import SlcanPtyBus
+from hil.emulator import ServeProcess
 from hil.logs import extract, replay_frames
 from hil.protocol import Codec, signal_scale
 from hil.recording import read_can_log

@@ -16,7 +16,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from crpi import load_policy
-from firmware_sim.process import ServeProcess
+from hil.emulator import ServeProcess
 from hil.logs import LogError, extract, replay_frames
 from hil.policies import shipped_policy_path
 from hil.recording import read_can_log

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_sim.process import ServeProcess
+from hil.emulator import ServeProcess
 from hil.recording import read_can_log
 from hil.tasks import PENDULUM
 

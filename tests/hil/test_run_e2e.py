@@ -14,7 +14,7 @@ from pathlib import Path
 
 import crpi
 from firmware_sim.envs import random_episodes
-from firmware_sim.process import ServeProcess
+from hil.emulator import ServeProcess
 
 
 def p3at_policy(path: Path) -> Path:

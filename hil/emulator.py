@@ -1,5 +1,8 @@
-"""``firmware-sim serve`` in a subprocess: how the controller's demo, the benchmarks and the
-tests start the emulator and wait for its ready line."""
+"""The emulator as a process: ``firmware-sim serve`` started by its command line, and its
+JSON ready line read back. This is how ``hil demo``, ``python -m hil.policies.build``, the
+benchmarks and the tests start the emulator. The controller knows the emulator's command line
+and its ready line, the same contract a person at a terminal has, and imports none of its
+code (``tests/test_layout.py``)."""
 
 from __future__ import annotations
 
