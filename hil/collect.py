@@ -25,91 +25,32 @@ from typing import Any
 import numpy as np
 
 from hil.bus import add_bus_options
-from hil.loop import Controller, LoopConfig
-from hil.protocol import SimCommand
+from hil.episodes import Episodes, Stopped
+from hil.learning.policies import RandomPolicy
+from hil.loop import LoopConfig
 from hil.tasks import Task, get_task
 
 
-class RandomPolicy:
-    """Uniformly random actions from a seeded generator."""
-
-    def __init__(self, n_actions: int, seed: int | None = None) -> None:
-        self.n_actions = n_actions
-        self.state_dim = 0  # not checked: it fits every task
-        self.task = None
-        self.rng = np.random.default_rng(seed)
-
-    def act(self, state: Any) -> int:
-        return int(self.rng.integers(self.n_actions))
-
-
-class Episodes:
-    """The episode hook of :class:`hil.loop.Controller` for exploration."""
-
-    def __init__(
-        self,
-        task: Task,
-        n_episodes: int,
-        *,
-        manual_reset: bool = False,
-        progress: bool = True,
-        prompt: Any = None,
-    ) -> None:
-        from tqdm import tqdm
-
-        self.task = task
-        self.n_episodes = n_episodes
-        self.manual_reset = manual_reset
-        self.started = 0
-        self.steps_total = 0
-        self.lengths: list[int] = []
-        self.prompt = prompt or self._ask
-        self.bar = tqdm(
-            total=n_episodes, unit="episode", disable=not progress, file=sys.stderr, leave=True
-        )
-
-    @staticmethod
-    def _ask(text: str) -> None:
-        from tqdm import tqdm
-
-        tqdm.write(text, file=sys.stderr)  # on a line of its own: the bar is cleared for it
-        sys.stderr.flush()
-        input()
-
-    def done(self, state: np.ndarray, steps: int) -> bool:
-        limit = self.task.max_episode_steps
-        over = bool(self.task.absorbing(state)) or (limit is not None and steps >= limit)
-        if over:
-            self.lengths.append(steps)
-            self.steps_total += steps
-            self.bar.update(1)
-            self.bar.set_postfix(samples=self.steps_total)
-        return over
-
-    def begin(self, controller: Controller) -> bool:
-        if self.started >= self.n_episodes:
-            return False
-        self.started += 1
-        if self.manual_reset:
-            controller.send_stop()
-            self.prompt(
-                f"hil collect: episode {self.started} of {self.n_episodes}: put the rig in its "
-                "start position, then press Enter"
-            )
-        else:
-            controller.send_frame(
-                controller.codec.encode(
-                    "SimControl",
-                    {"command": SimCommand.RESET_RANDOM, "target_node": self.task.node_id},
-                )
-            )
-        return True
-
-    def close(self) -> None:
-        self.bar.close()
+def exploration(
+    task: Task, count: int, *, manual_reset: bool = False, on_end: Any = None
+) -> Episodes:
+    """The episode hook of ``hil collect``: ``count`` episodes from the task's exploration
+    starts (a SimControl reset, or the operator), each until absorbing or
+    ``Task.max_episode_steps`` actions."""
+    return Episodes(
+        task,
+        count,
+        max_steps=task.max_episode_steps,
+        header=lambda n: f"hil collect: episode {n} of {count}",
+        manual=manual_reset,
+        instructions="put the rig in its start position",
+        on_end=on_end,
+    )
 
 
 def collect(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
     from hil.recording import default_run_folder
     from hil.run import RunError, ended_line, execute, mode_text
 
@@ -119,12 +60,13 @@ def collect(args: argparse.Namespace) -> int:
     if args.manual_reset and not sys.stdin.isatty():
         print("hil collect: --manual-reset reads the confirmations from stdin", file=sys.stderr)
     record = Path(args.record) if args.record else default_run_folder(f"{task.name}-explore")
-    episodes = Episodes(
-        task, args.episodes, manual_reset=args.manual_reset, progress=not args.quiet
-    )
-    # In lockstep the emulator answers when it is scheduled: a host busy with other work can
-    # stall it past the loop's default 1 s, which would cut an episode in two in the log.
-    # Waiting longer costs nothing there (hil learn waits as long).
+    bar = tqdm(total=args.episodes, unit="episode", disable=args.quiet, file=sys.stderr, leave=True)
+
+    def progress(steps: int) -> None:
+        bar.update(1)
+        bar.set_postfix(samples=sum(episodes.lengths))
+
+    episodes = exploration(task, args.episodes, manual_reset=args.manual_reset, on_end=progress)
     # A random policy balances nothing: the task's outcome is left out of the summary.
     config = LoopConfig(
         period=task.period,
@@ -148,14 +90,17 @@ def collect(args: argparse.Namespace) -> int:
             metadata={"collect": True, "episodes": args.episodes, "seed": args.seed},
             episodes=episodes,
         )
+    except Stopped as exc:  # stdin closed at the operator's prompt
+        print(f"error: {exc}", file=sys.stderr)
+        return exc.exit_code
     finally:
-        episodes.close()
+        bar.close()
     if "error" in summary:
         print(f"error: {summary['error']}", file=sys.stderr)
         return int(summary["exit_code"])
     summary["collect"] = {
         "episodes": len(episodes.lengths),
-        "samples": episodes.steps_total,
+        "samples": sum(episodes.lengths),
         "mean_length": float(np.mean(episodes.lengths)) if episodes.lengths else 0.0,
     }
     line = ended_line("hil collect", summary)

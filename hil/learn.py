@@ -35,7 +35,7 @@ import json
 import signal
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TextIO
@@ -43,6 +43,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from hil.bus import add_bus_options
+from hil.episodes import Episodes, Stopped, ask_operator, say
 from hil.learning import Budget, EpisodeRequest, EpisodeResult, RecordedEpisode
 from hil.learning.api import WARMUP_CYCLES
 from hil.tasks import TASKS, Task, get_task
@@ -54,132 +55,6 @@ FORMAT = 1
 
 class LearnError(ValueError):
     """Bad input to ``hil learn``: ``error: ...`` and exit code 2."""
-
-
-class Stopped(BaseException):
-    """An episode ended the learning run: a fault, a lost bus or a signal. Like
-    KeyboardInterrupt it is a stop, not an error: it passes through the controller's run
-    (which sends the stop command on its way out) without being taken for an unexpected
-    error there."""
-
-    def __init__(self, exit_code: int, reason: str) -> None:
-        super().__init__(reason)
-        self.exit_code = exit_code
-
-
-# --manual-reset: the most starts the check refuses in a row before hil learn gives up.
-MAX_START_REFUSALS = 20
-
-
-class _OneEpisode:
-    """The episode hook of :class:`hil.loop.Controller` for one episode of ``hil learn``.
-
-    With ``manual``, the start the operator set is checked (``check_start``, the task's
-    ``start_problems``); a refused start is asked for again within the same controller run
-    (``begin`` is called again), so the episode's CAN log holds the refused warm-ups too,
-    every command of them with enable = 0: they give no sample (``hil.logs`` pairs cycles
-    only after an enabled command, and starts its filter again at the stop command sent
-    before each prompt, as the loop does). ``cycles_refused`` is how many cycles of the run
-    came before the accepted start: they are not rig time of the episode."""
-
-    def __init__(
-        self,
-        task: Task,
-        request: EpisodeRequest,
-        start: np.ndarray | None,
-        *,
-        manual: bool,
-        prompt: Callable[[str], None],
-        header: str,
-        signals: Signals | None = None,
-    ) -> None:
-        self.signals = signals
-        self.task = task
-        self.request = request
-        self.start = start
-        self.manual = manual
-        self.prompt = prompt
-        self.header = header
-        self.started = False
-        self.steps = 0
-        self.absorbed = False
-        self.ended = False
-        self.refusals = 0  # starts the check refused
-        self.cycles_refused = 0  # cycles of the run before the accepted start's warm-up
-        self._refused: str | None = None  # why the last start was refused, until re-asked
-
-    def begin(self, controller: Any) -> bool:
-        if self._refused is not None:  # the start check refused: the operator sets it again
-            why, self._refused = self._refused, None
-            if self.refusals >= MAX_START_REFUSALS:
-                raise Stopped(
-                    3,
-                    f"the start was refused {self.refusals} times in a row (the last time: {why})",
-                )
-            self.cycles_refused = int(controller.stats.cycles)
-            self._ask_operator(controller, f"{self.header}: {why}: set it again, then press Enter")
-            return True
-        if self.started:
-            return False  # one episode per run
-        self.started = True
-        if self.signals is not None:
-            self.signals.controller = controller
-        if self.manual:
-            instructions = self.task.reset_instructions(self.start)
-            self._ask_operator(controller, f"{self.header}: {instructions}, then press Enter")
-        else:
-            assert self.start is not None
-            from hil.run import stage_start
-
-            stage_start(controller, self.start)
-        return True
-
-    def _ask_operator(self, controller: Any, text: str) -> None:
-        """The stop command, then the prompt (a signal meanwhile stops at once)."""
-        controller.send_stop()
-        if self.signals is not None:
-            self.signals.check()  # a signal before the prompt: no prompt
-            self.signals.prompting = True
-        try:
-            self.prompt(text)
-        finally:
-            if self.signals is not None:
-                self.signals.prompting = False
-
-    def check_start(self, first: np.ndarray, state: np.ndarray) -> bool:
-        """The start the operator set, at the end of the warm-up (see the class doc): the
-        emulator's staged starts are not checked."""
-        if not self.manual:
-            return True
-        problems = self.task.start_problems(first, state)
-        if not problems:
-            return True
-        self.refusals += 1
-        self._refused = "; ".join(problems)
-        return False
-
-    def done(self, state: np.ndarray, steps: int) -> bool:
-        absorbed = bool(self.task.absorbing(state))
-        if absorbed or steps >= self.request.max_steps:
-            self.steps, self.absorbed, self.ended = int(steps), absorbed, True
-            return True
-        return False
-
-
-def say(text: str) -> None:
-    """One line on stderr, on a line of its own: the progress bar (tqdm, on stderr too) is
-    cleared for it and drawn again below it."""
-    from tqdm import tqdm
-
-    tqdm.write(text, file=sys.stderr)
-    sys.stderr.flush()
-
-
-def _ask(text: str, stdin: TextIO) -> None:
-    say(text)
-    line = stdin.readline()
-    if line == "":
-        raise Stopped(2, "stdin closed while waiting for the operator (--manual-reset)")
 
 
 class CanRig:
@@ -225,13 +100,15 @@ class CanRig:
         elif not self.manual_reset:
             start = self.task.person_start(np.random.default_rng([self.seed, 7, index]))
         header = f"hil learn: episode {index + 1} ({request.label or request.kind})"
-        hook = _OneEpisode(
+        manual = self.manual_reset
+        hook = Episodes(
             self.task,
-            request,
-            start,
-            manual=self.manual_reset,
-            prompt=lambda text: _ask(text, self.stdin),
-            header=header,
+            max_steps=request.max_steps,
+            header=lambda n: header,
+            manual=manual,
+            check=manual,
+            start=start,
+            prompt=lambda text: ask_operator(text, self.stdin),
             signals=self.signals,
         )
         folder = self.episode_folder(index, request.kind)
@@ -266,7 +143,7 @@ class CanRig:
     def _execute(
         self,
         request: EpisodeRequest,
-        hook: _OneEpisode,
+        hook: Episodes,
         folder: Path,
         index: int,
         start: np.ndarray | None,

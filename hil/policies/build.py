@@ -45,14 +45,15 @@ def collect_log(task_name: str, folder: Path, *, seed: int = SEED) -> dict[str, 
     import os
 
     from firmware_sim.process import ServeProcess
-    from hil.collect import Episodes, RandomPolicy
+    from hil.collect import exploration
+    from hil.learning.policies import RandomPolicy
     from hil.loop import LoopConfig
     from hil.run import execute
     from hil.tasks import get_task
 
     task = get_task(task_name)
     env = {**os.environ, "PYTHONPATH": str(ROOT), "CI": os.environ.get("CI", "true")}
-    episodes = Episodes(task, task.explore_episodes, progress=False)
+    episodes = exploration(task, task.explore_episodes)
     with ServeProcess.slcan(task.name, mode="lockstep", seed=seed, env=env) as node:
         summary = execute(
             task,
