@@ -44,7 +44,15 @@ import numpy as np
 
 from hil.bus import add_bus_options
 from hil.episodes import Episodes, Stopped, ask_operator, say
-from hil.learning import Budget, EpisodeRequest, EpisodeResult, RecordedEpisode
+from hil.learning import (
+    DEFAULT_STRATEGY,
+    STRATEGIES,
+    Budget,
+    EpisodeRequest,
+    EpisodeResult,
+    RecordedEpisode,
+    strategy_name,
+)
 from hil.learning.api import WARMUP_CYCLES
 from hil.tasks import TASKS, Task, get_task
 
@@ -180,11 +188,9 @@ class CanRig:
         )
 
 
-SAMPLE_KEYS = ("states", "actions", "rewards", "next_states", "absorbing")
-
-
 def episode_samples(task: Task, folder: Path) -> dict[str, np.ndarray]:
     """The samples of one episode, replayed from its CAN log (empty if it never acted)."""
+    from crpi import SAMPLE_FIELDS
     from hil.logs import LogError, extract
 
     try:
@@ -200,7 +206,7 @@ def episode_samples(task: Task, folder: Path) -> dict[str, np.ndarray]:
             "next_states": np.empty((0, d)),
             "absorbing": np.empty(0, dtype=bool),
         }
-    return {k: arrays[k] for k in SAMPLE_KEYS}
+    return {k: arrays[k] for k in SAMPLE_FIELDS}
 
 
 def episode_trace(task: Task, folder: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -332,35 +338,20 @@ class LearnFolder:
         return lf, history
 
 
-DEFAULT_STRATEGY = "dyna"
-STRATEGIES = ("dyna", "plain")
-
-
 def make_learner_from(settings: dict[str, Any]) -> Any:
-    """The learner a run's settings describe (``settings["learner"]["strategy"]``)."""
+    """The learner a run's settings describe (``settings["learner"]``: its ``strategy``, an
+    alias included, and its options)."""
+    from hil.learning import make_learner
+
     options = dict(settings.get("learner") or {})
     strategy = options.pop("strategy", DEFAULT_STRATEGY)
-    task = get_task(settings["task"])
-    common = {
-        "method": settings["method"],
-        "seed": int(settings["seed"]),
-        "goal_cycles": int(settings["goal_cycles"]),
-    }
-    if strategy == "plain":
-        from hil.learning.plain import PlainLearner
-
-        return PlainLearner(task, **common, **options)
-    if strategy == "dyna":
-        from hil.learning import make_learner
-
-        try:
-            return make_learner(
-                task, common["method"], seed=common["seed"],
-                goal_cycles=common["goal_cycles"], **options,
-            )  # fmt: skip
-        except ValueError as exc:
-            raise LearnError(str(exc)) from None
-    raise LearnError(f"unknown learning strategy {strategy!r}")
+    try:
+        return make_learner(
+            settings["task"], settings["method"], seed=int(settings["seed"]),
+            goal_cycles=int(settings["goal_cycles"]), strategy=strategy, **options,
+        )  # fmt: skip
+    except ValueError as exc:
+        raise LearnError(str(exc)) from None
 
 
 def rebuild(root: Path, *, method: str | None = None) -> tuple[Any, dict[str, Any]]:
@@ -496,6 +487,8 @@ def _resume_settings(args: argparse.Namespace, lf: LearnFolder, task: Task) -> d
     for option, key in RESUME_FIXED.items():
         given = getattr(args, option)
         recorded = settings[key[0]].get(key[1]) if isinstance(key, tuple) else settings[key]
+        if option == "strategy" and recorded is not None:
+            recorded = strategy_name(recorded)  # a run recorded under an alias
         if given is not None and given != recorded:
             flag = "--" + option.replace("_", "-")
             raise LearnError(
@@ -767,10 +760,12 @@ def add_parser(sub: Any) -> None:
     )
     p.add_argument(
         "--strategy",
-        choices=STRATEGIES,
-        help="how episodes and retraining alternate (docs/learn.md): plain = explore with "
-        "the current policy plus random actions, retrain on the rig's samples "
-        f"[{DEFAULT_STRATEGY}]",
+        type=strategy_name,
+        choices=tuple(STRATEGIES),
+        help="how episodes and retraining alternate (docs/learn.md): task = the task's own "
+        "learner (Task.learner_entry); plain = explore with the current policy plus random "
+        "actions, retrain on the rig's samples alone (any task); dyna is another name for "
+        f"task [{DEFAULT_STRATEGY}]",
     )
     p.add_argument("--seed", type=int, help="seed of the learner (and of the drawn starts) [0]")
     p.add_argument("--record", help="the run folder [logs/<time>-<task>-learn/]")

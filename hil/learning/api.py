@@ -24,6 +24,10 @@ WARMUP_CYCLES = 3
 
 
 class PolicyLike(Protocol):
+    """A policy: the action index for a (filtered) policy state. What the loop runs and what
+    an episode request carries (``crpi.Policy``, the shipped policies, the learners' small
+    policies of :mod:`hil.learning.policies`)."""
+
     def act(self, state: Any) -> int: ...
 
 

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from crpi import SAMPLE_FIELDS
 from hil.learning.api import WARMUP_CYCLES, EpisodeRequest, EpisodeResult
 from hil.learning.cartpole_model import (
     CartPoleConstants,
@@ -51,6 +52,7 @@ from hil.learning.model import (
     fit_linear_model,
     synthetic_episodes,
 )
+from hil.learning.plain import warm_startable
 from hil.learning.policies import EpsilonPolicy, RandomPolicy
 
 __all__ = ["DEFAULTS", "CartPoleLearner", "EpsilonPolicy", "RandomPolicy"]
@@ -112,15 +114,14 @@ _MODELS_KINDS = ("greybox", "arx", "linear", "none")
 
 
 def _samples_of(episodes: Sequence[RecordedEpisode]) -> dict[str, NDArray[Any]]:
-    keys = ("states", "actions", "rewards", "next_states", "absorbing")
-    parts: dict[str, list[NDArray[Any]]] = {k: [] for k in keys}
+    parts: dict[str, list[NDArray[Any]]] = {k: [] for k in SAMPLE_FIELDS}
     ep: list[NDArray[np.int64]] = []
     for i, e in enumerate(episodes):
         s = e.result.samples
         n = len(s.get("actions", ()))
         if n == 0:
             continue
-        for k in keys:
+        for k in SAMPLE_FIELDS:
             parts[k].append(np.asarray(s[k]))
         ep.append(np.full(n, i, dtype=np.int64))
     if not ep:
@@ -502,9 +503,7 @@ class CartPoleLearner:
     ) -> tuple[int | str, Any, dict[str, Any], int, list[dict[str, Any]] | None]:
         """Train the CRPI candidates on ``data``; the one the models rank best, or the
         champion when none ranks above it (the first candidate when there is no model)."""
-        from crpi import Samples
-        from crpi.subsampling import make_subsampler
-        from crpi.train import METHODS
+        from crpi import Samples, make_subsampler
 
         o, task = self.options, self.task
         samples = Samples(**data, n_actions=task.n_actions)
@@ -513,7 +512,7 @@ class CartPoleLearner:
             kw["n_subset"] = max(2, min(int(kw["n_subset"]), len(samples) // 2))
             kw["n_neighbors"] = max(1, min(int(kw.get("n_neighbors", 20)), kw["n_subset"] - 1))
         n_cand = max(1, int(o["candidates"]))
-        sub_name = METHODS[self.method]
+        sub_name = warm_startable(self.method)
         jobs = []
         for c in range(n_cand):
             tseed = (
@@ -522,7 +521,7 @@ class CartPoleLearner:
                 else int(self._rng(iteration, _TRAIN, c).integers(2**31))
             )
             sub = None
-            if o["warm_start"] and sub_name in ("kmeans", "fcm"):
+            if o["warm_start"] and sub_name is not None:
                 sub = self._subsamplers.get(c)
                 k = kw.get("n_subset", 100)
                 if sub is None or sub.get_params().get("n_clusters") != k:

@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from crpi import SAMPLE_FIELDS
+
 __all__ = [
     "ArxModel",
     "ArxPlant",
@@ -126,9 +128,7 @@ def synthetic_episodes(
     s = starts(rng, n_episodes)
     alive = np.ones(n_episodes, dtype=bool)
     ids = np.arange(n_episodes)
-    out: dict[str, list[NDArray[Any]]] = {
-        k: [] for k in ("states", "actions", "rewards", "next_states", "absorbing", "episode")
-    }
+    out: dict[str, list[NDArray[Any]]] = {k: [] for k in (*SAMPLE_FIELDS, "episode")}
     for _ in range(max_steps):
         idx = np.flatnonzero(alive)
         if idx.size == 0:
@@ -365,7 +365,7 @@ def filtered_episodes(
     alive = ~absorbing(x)
     balanced = np.zeros(n_episodes, dtype=np.int64)
     reach = np.abs(x[:, 0])
-    keys = ("states", "actions", "rewards", "next_states", "absorbing", "episode")
+    keys = (*SAMPLE_FIELDS, "episode")
     out: dict[str, list[NDArray[Any]]] = {k: [] for k in keys}
     for _ in range(max_steps):
         idx = all_idx[alive]

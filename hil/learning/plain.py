@@ -15,7 +15,18 @@ from hil.learning.loop import RecordedEpisode
 from hil.learning.policies import EpsilonPolicy, RandomPolicy
 from hil.tasks import Task
 
-__all__ = ["PlainLearner", "samples_of"]
+__all__ = ["PlainLearner", "samples_of", "warm_startable"]
+
+
+def warm_startable(method: str) -> str | None:
+    """The subsampler of ``crpi.train`` method ``method`` if a refit of it starts from its
+    previous fit (``crpi.Subsampler.warm_starts``: the clustering ones), else None. A learner
+    keeps one such subsampler across its iterations."""
+    from crpi import SUBSAMPLERS
+    from crpi.train import METHODS
+
+    name = METHODS[method]
+    return name if name is not None and SUBSAMPLERS[name].warm_starts else None
 
 
 def samples_of(task: Task, episodes: Sequence[RecordedEpisode]) -> Any:
@@ -85,9 +96,7 @@ class PlainLearner:
     def fit(
         self, iteration: int, episodes: Sequence[RecordedEpisode]
     ) -> tuple[Any, dict[str, Any]]:
-        from crpi import train
-        from crpi.subsampling import make_subsampler
-        from crpi.train import METHODS
+        from crpi import make_subsampler, train
 
         samples = samples_of(self.task, episodes)
         settings = dict(self.train_settings)
@@ -95,8 +104,8 @@ class PlainLearner:
         settings["n_subset"] = k
         settings["n_neighbors"] = min(int(settings.get("n_neighbors", 10)), k - 1)
         settings["n_features"] = min(int(settings.get("n_features", 20)), k)
-        sub_name = METHODS[self.method]
-        if sub_name in ("kmeans", "fcm"):
+        sub_name = warm_startable(self.method)
+        if sub_name is not None:
             if self.subsampler is None or getattr(self.subsampler, "n_clusters", k) != k:
                 self.subsampler = make_subsampler(sub_name, n_clusters=k, seed=self.seed)
         else:

@@ -12,6 +12,8 @@ from typing import Any, Protocol
 import can
 import numpy as np
 
+from hil.learning.api import PolicyLike
+
 __all__ = [
     "EpisodeHook",
     "EstimatorLike",
@@ -79,10 +81,6 @@ class StartCheck(Protocol):
     """The optional start check of an :class:`EpisodeHook`."""
 
     def check_start(self, first: np.ndarray, state: np.ndarray) -> bool: ...
-
-
-class PolicyLike(Protocol):
-    def act(self, state: Any) -> int: ...
 
 
 class RecorderLike(Protocol):

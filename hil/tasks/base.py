@@ -137,14 +137,6 @@ class Task:
         """A fresh tracker of the run's outcome (``summary.json``'s ``outcome``)."""
         return self.outcome_kind(self, self.period if period is None else period)
 
-    def make_learner(
-        self, method: str, *, seed: int = 0, goal_cycles: int | None = None, **options: Any
-    ) -> Any:
-        """``hil learn``'s learning strategy for this task (``hil.learning``); ``goal_cycles``
-        is ``--goal-cycles`` (a task whose goal is not a number of cycles ignores it)."""
-        make = load_entry(self.learner_entry)
-        return make(self, method, seed=seed, goal_cycles=goal_cycles, **options)
-
     # ``hil learn``'s episodes, the same for every learning strategy of the task.
     def evaluation_episode(self, goal_cycles: int, cap: int) -> tuple[int, Any]:
         """(steps, start) of an evaluation episode: ``start`` None is a person-like start."""
