@@ -1,0 +1,375 @@
+"""``hil learn``: learn a controller on the rig itself, from a few dozen resets.
+
+It alternates episodes on the rig, retraining with CRPI and evaluation episodes of the greedy
+policy (hil.learning.learn), until an evaluation meets the task's goal or the budget
+(resets, rig minutes) is spent. Every episode, evaluation included, is one reset:
+
+* --manual-reset (a real rig): before each episode the stop command goes out (enable 0),
+  one line on stderr says what to set and ends with "press Enter", one line is read from
+  stdin, then the loop reads 3 frames at rest (3 periods; the filter's warm-up) and acts on
+  the 4th. The start is checked first: outside the task's person-like box where it was left,
+  or still moving at the end of the warm-up, one line says why and asks again (nothing
+  enabled goes out; not an episode, not a reset; the 20th refusal in a row stops the run);
+* otherwise (the emulator): the start is staged through SimControl (commands 2 and 3) and
+  set; a start the learner does not ask for is drawn from Task.person_start, what a person
+  could set by hand, never from the wide exploration box.
+
+Each episode is one recorded controller run (episodes/NNNN-<kind>/: can.log, rerun run.rrd,
+run.json, summary.json); the learner trains on the samples replayed from those CAN logs
+(hil.logs), exactly what crpi train --from-logs reads, so that the
+final policy can be rebuilt from the folder (crpi train --from-logs DIR). learn.json holds the
+settings, one row per iteration and one per episode, rewritten atomically after each
+episode; best.npz is the best policy so far. --resume DIR continues a stopped run with its
+recorded settings (docs/learn.md).
+
+Exit codes: 0 the goal was reached, 1 the budget ran out first (the best policy so far is
+written all the same), 2 bad input, 3 a safety check stopped an episode (or the operator's
+start was refused 20 times in a row), 4 no bus, 5 the bus was lost, 130 SIGINT, 143 SIGTERM
+(the stop command was sent, the folder is consistent).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from hil.bus import add_bus_options
+from hil.episodes import Stopped, say
+from hil.learn.folder import (
+    BEST,
+    LearnError,
+    LearnFolder,
+    copy_atomic,
+    episode_row,
+    make_learner_from,
+    set_aside_cut_episodes,
+)
+from hil.learn.rig import CanRig
+from hil.learn.signals import Signals
+from hil.learning import (
+    DEFAULT_STRATEGY,
+    STRATEGIES,
+    Budget,
+    RecordedEpisode,
+    strategy_name,
+)
+from hil.tasks import TASKS, Task, get_task
+
+__all__ = ["add_parser", "emulator_command", "learn_command"]
+
+
+def emulator_command(
+    task: str, channel: str, record: Path, out: Path, *, seed: int, extra: Sequence[str] = ()
+) -> list[str]:
+    """The ``hil learn`` command line against an emulator's SLCAN pty in lockstep, quiet:
+    what ``hil demo --train``, ``hil.policies.build`` and ``benchmarks.learn`` run."""
+    return [
+        sys.executable, "-m", "hil.cli", "learn", "--task", task, "--interface", "slcan",
+        "--channel", channel, "--mode", "lockstep", "--seed", str(seed), "--record",
+        str(record), "--out", str(out), "--quiet", *extra,
+    ]  # fmt: skip
+
+
+def _check(args: argparse.Namespace, task: Task) -> None:
+    if args.max_resets is not None and args.max_resets < 1:
+        raise LearnError(f"--max-resets must be >= 1, got {args.max_resets}")
+    if args.max_minutes is not None and not args.max_minutes > 0:
+        raise LearnError(f"--max-minutes must be > 0, got {args.max_minutes}")
+    if args.goal_cycles is not None and args.goal_cycles < 1:
+        raise LearnError(f"--goal-cycles must be >= 1, got {args.goal_cycles}")
+    if args.interface is None and args.channel is None:
+        import can
+
+        cfg = can.util.load_config()
+        if not cfg.get("interface") or cfg.get("channel") is None:
+            raise LearnError(
+                "no bus: give --interface and --channel (or configure python-can: "
+                "CAN_INTERFACE/CAN_CHANNEL, can.rc)"
+            )
+    elif args.channel is None and args.interface not in ("virtual",):
+        raise LearnError(f"--channel is needed with --interface {args.interface}")
+    out = Path(args.out)
+    if out.is_dir():
+        raise LearnError(f"--out {out} is a folder; name the policy file to write")
+    if not out.parent.is_dir():
+        raise LearnError(f"the folder of --out {out} does not exist")
+
+
+# Options whose value a resumed run takes from its learn.json: given again, they must agree.
+RESUME_FIXED: dict[str, str | tuple[str, str]] = {
+    "method": "method",
+    "seed": "seed",
+    "goal_cycles": "goal_cycles",
+    "strategy": ("learner", "strategy"),
+}
+
+
+def _resume_settings(args: argparse.Namespace, lf: LearnFolder, task: Task) -> dict[str, Any]:
+    settings = lf.settings
+    if settings["task"] != task.name:
+        raise LearnError(
+            f"--resume {lf.root} is a learning run of task {settings['task']}, not {task.name}"
+        )
+    for option, key in RESUME_FIXED.items():
+        given = getattr(args, option)
+        recorded = settings[key[0]].get(key[1]) if isinstance(key, tuple) else settings[key]
+        if option == "strategy" and recorded is not None:
+            recorded = strategy_name(recorded)  # a run recorded under an alias
+        if given is not None and given != recorded:
+            flag = "--" + option.replace("_", "-")
+            raise LearnError(
+                f"{flag} {given} differs from the run being resumed ({recorded}); "
+                f"a resumed run keeps its settings (leave {flag} out)"
+            )
+    if args.manual_reset and not settings["manual_reset"]:
+        raise LearnError("--manual-reset: the run being resumed used the emulator's resets")
+    for key, value in (("max_resets", args.max_resets), ("max_minutes", args.max_minutes)):
+        if value is not None:  # a resumed run may be given a larger budget
+            settings[key] = value
+    settings["interface"], settings["channel"] = args.interface, args.channel
+    settings["mode"] = args.mode
+    return settings
+
+
+def learn_command(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from hil.learning import learn
+    from hil.recording import default_run_folder, write_json_atomic
+
+    task = get_task(args.task)
+    _check(args, task)
+    if args.resume is not None:
+        root = Path(args.resume)
+        lf, history = LearnFolder.load(root)
+        settings = _resume_settings(args, lf, task)
+        while lf.iterations and lf.iterations[-1].get("evaluation") is None:
+            lf.iterations.pop()  # a fit the budget left unevaluated: evaluated now
+            lf.best_iteration = lf.iterations[-1]["best_iteration"] if lf.iterations else None
+    else:
+        root = Path(args.record) if args.record else default_run_folder(f"{task.name}-learn")
+        if root.exists() and any(root.iterdir()):
+            raise LearnError(f"--record {root} exists and is not empty (use --resume to continue)")
+        settings = {
+            "task": task.name,
+            "method": args.method or "crpi-kmeans",
+            "seed": 0 if args.seed is None else int(args.seed),
+            "goal_cycles": int(args.goal_cycles or 2000),
+            "max_resets": args.max_resets or task.learn_max_resets,
+            "max_minutes": args.max_minutes or task.learn_max_minutes,
+            "mode": args.mode,
+            "manual_reset": bool(args.manual_reset),
+            "interface": args.interface,
+            "channel": args.channel,
+            "learner": {"strategy": args.strategy or DEFAULT_STRATEGY},
+        }
+        history = []
+        lf = LearnFolder(root, settings)
+    learner = make_learner_from(settings)  # bad settings fail here, before anything moves
+    if args.resume is None and hasattr(learner, "recorded_options"):
+        # every option, so that a rebuild or a resume uses these, not later defaults
+        settings["learner"].update(learner.recorded_options())
+    from hil.run import mode_text
+
+    resets = "by hand (--manual-reset)" if settings["manual_reset"] else "through SimControl"
+    print(
+        f"hil learn: task {task.name}, mode {mode_text(settings['mode'], task.period)}, "
+        f"resets {resets}",
+        file=sys.stderr,
+        flush=True,
+    )
+    root.mkdir(parents=True, exist_ok=True)
+    moved = set_aside_cut_episodes(root, len(history)) if args.resume is not None else []
+    if moved:
+        say(f"hil learn: set aside {len(moved)} cut episode(s): {', '.join(moved)}")
+    if args.resume is not None:
+        say(
+            f"hil learn: resuming {root}: replaying {len(history)} episode(s) from their CAN "
+            f"logs and the learner's fits of {len(lf.iterations)} iteration(s)"
+        )
+    write_json_atomic(root / "run.json", {"command": "hil learn", **settings})
+    lf.status = "running"
+    lf.write()
+    signals = Signals()
+    budget = Budget(
+        max_resets=int(settings["max_resets"]),
+        max_rig_seconds=float(settings["max_minutes"]) * 60.0,
+    )
+    rig = CanRig(
+        task,
+        root,
+        interface=args.interface,
+        channel=args.channel,
+        mode=settings["mode"],
+        manual_reset=bool(settings["manual_reset"]),
+        seed=int(settings["seed"]),
+        first_index=len(history),
+        signals=signals,
+    )
+    bar = tqdm(
+        total=budget.max_resets,
+        initial=len(history),
+        unit="reset",
+        disable=args.quiet,
+        file=sys.stderr,
+        leave=True,
+    )
+
+    def on_episode(rec: RecordedEpisode) -> None:
+        with signals.bookkeeping():
+            index = len(lf.episodes)
+            folder = rig.episode_folder(index, rec.kind)
+            lf.episodes.append(episode_row(index, rec, folder, root, rig.last_refusals))
+            lf.write()
+        bar.update(1)
+        bar.set_postfix(
+            it=rec.iteration,
+            kind=rec.kind[:4],
+            steps=rec.result.steps,
+            rig_s=f"{sum(e['rig_seconds'] for e in lf.episodes):.0f}",
+        )
+
+    def on_iteration(row: dict[str, Any], best: Any) -> None:
+        with signals.bookkeeping():
+            lf.iterations.append(row)
+            if row["best_iteration"] != lf.best_iteration and best is not None:
+                best.save(root / BEST)
+            lf.best_iteration = row["best_iteration"]
+            lf.write()
+
+    exit_code = 1
+    result = None
+    error: BaseException | None = None
+    signals.install()
+    try:
+        outcome = learn(
+            rig,
+            learner,
+            budget,
+            period=task.period,
+            history=history,
+            rows=lf.iterations,
+            on_episode=on_episode,
+            on_iteration=on_iteration,
+        )
+        signals.check()  # one that came during the last training: the run was interrupted
+        result = outcome
+    except Stopped as exc:
+        with signals.bookkeeping():
+            lf.status = "interrupted" if exc.exit_code in (130, 143) else "stopped"
+            lf.write(stop_reason=str(exc))
+        exit_code = exc.exit_code
+        say(f"hil learn: {exc}; the run folder {root} can be resumed")
+    except Exception as exc:  # the rig may have moved: say what was done, then the error
+        error = exc
+        lf.status = "error"
+        lf.write(stop_reason=f"{type(exc).__name__}: {exc}")
+        exit_code = 2
+    finally:
+        signals.restore()
+        bar.close()
+    if result is not None:
+        lf.status = "goal" if result.goal_reached else f"budget ({result.stopped})"
+        lf.best_iteration = result.best_iteration
+        exit_code = 0 if result.goal_reached else 1
+    best_path = root / BEST
+    wrote = None
+    if best_path.is_file():
+        copy_atomic(best_path, Path(args.out))
+        wrote = str(args.out)
+    lf.write()
+    last = lf.iterations[-1]["evaluation"] if lf.iterations else None
+    line = {
+        "task": task.name,
+        "resets": len(lf.episodes),
+        "rig_seconds": round(sum(e["rig_seconds"] for e in lf.episodes), 3),
+        "cycles": int(sum(e["cycles"] for e in lf.episodes)),
+        "samples": int(sum(e["samples"] for e in lf.episodes)),
+        "iterations": len(lf.iterations),
+        "goal_reached": lf.status == "goal",
+        "status": lf.status,
+        "best_iteration": lf.best_iteration,
+        "policy": wrote,
+        "last_evaluation": last,
+        "record": str(root),
+        "exit_code": exit_code,
+    }
+    print(json.dumps(line), flush=True)
+    if error is not None:
+        raise error
+    return exit_code
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser(
+        "learn",
+        help="learn a policy on the rig: episodes, retraining, evaluation, until the goal",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=__doc__.split("\n\n", 1)[1] if __doc__ else None,
+    )
+    from hil.run import add_task_option
+
+    add_task_option(p)
+    add_bus_options(p)
+    p.add_argument(
+        "--mode",
+        choices=("realtime", "lockstep"),
+        default="realtime",
+        help="realtime (a rig) or lockstep (the emulator, one period per Sync) [realtime]",
+    )
+    p.add_argument(
+        "--manual-reset",
+        action="store_true",
+        help="a real rig: before each episode send the stop command and wait for the "
+        "operator to set the start and press Enter; a start outside the task's person-like "
+        "box, or still moving, is refused and asked for again (docs/learn.md)",
+    )
+    p.add_argument(
+        "--max-resets",
+        type=int,
+        help="budget: episodes (each one reset), evaluations included ["
+        + ", ".join(f"{t.name} {t.learn_max_resets}" for t in TASKS.values())
+        + "]",
+    )
+    p.add_argument(
+        "--max-minutes",
+        type=float,
+        help="budget: rig time in minutes (cycles x period) ["
+        + ", ".join(f"{t.name} {t.learn_max_minutes:g}" for t in TASKS.values())
+        + "]",
+    )
+    p.add_argument(
+        "--goal-cycles",
+        type=int,
+        help="cart-pole goal: an evaluation that stays inside |theta| <= pi/15, |x| <= 0.4 m "
+        "for this many cycles [2000]",
+    )
+    from crpi.train import METHODS
+
+    p.add_argument(
+        "--method",
+        choices=tuple(METHODS),
+        help="the crpi.train method of every fit [crpi-kmeans]",
+    )
+    p.add_argument(
+        "--strategy",
+        type=strategy_name,
+        choices=tuple(STRATEGIES),
+        help="how episodes and retraining alternate (docs/learn.md): task = the task's own "
+        "learner (Task.learner_entry); plain = explore with the current policy plus random "
+        "actions, retrain on the rig's samples alone (any task); dyna is another name for "
+        f"task [{DEFAULT_STRATEGY}]",
+    )
+    p.add_argument("--seed", type=int, help="seed of the learner (and of the drawn starts) [0]")
+    p.add_argument("--record", help="the run folder [logs/<time>-<task>-learn/]")
+    p.add_argument(
+        "--resume",
+        metavar="DIR",
+        help="continue a stopped run from its folder (its settings; a larger budget may be given)",
+    )
+    p.add_argument("--out", required=True, metavar="POLICY.npz", help="where the policy goes")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
