@@ -432,13 +432,13 @@ def _model_check(learner: Any, params: P3atParams, feasible: dict[str, Any]) -> 
     """The learner's last grey-box model against the variant: its lag against the robot's,
     and its noise-free times to the path of each fixed set from the box poses against the
     noise-free emulator's (``feasible``)."""
-    from hil.learning.p3at import _model_times
+    from hil.learning.p3at_data import model_times
 
     plant = learner.plant
     if plant is None:
         return {}
     poses = np.array([r["pose"] for r in feasible["poses"]])
-    model = _model_times(plant, plant.at_rest(poses), 3000)
+    model = model_times(plant, plant.at_rest(poses), 3000)
     errors = []
     for i, r in enumerate(feasible["poses"]):
         for a, t in enumerate(r["fixed"]):

@@ -19,14 +19,14 @@ The strategy (:class:`P3atLearner`), iteration by iteration:
   iteration runs ``fixed_runs - 1`` more of each set whose first run took at most
   ``fixed_repeat_within`` times the fastest first run (a set twice as slow cannot have the
   fastest median: one set's runs differ by at most ~20 %). The number is the smallest median
-  over the sets (:func:`fixed_target`); an evaluation counts against it only once it is
-  complete.
+  over the sets (:func:`hil.learning.p3at_goal.fixed_target`); an evaluation counts against it
+  only once it is complete.
 * **A candidate is judged by the median of ``eval_runs`` evaluations** from (0, 0, 0), the same
-  policy without retraining (:func:`verdict`): it reaches the goal when the median of its
-  evaluations has fewer cycles than the number to beat. The evaluations stop as soon as the
-  median is decided: two passes of three decide it whatever the third gives, and so do two
-  failures. Every evaluation is one reset. The written policy (``best``) is the one that
-  reached the goal, else the one with the best median so far.
+  policy without retraining (:func:`hil.learning.p3at_goal.verdict`): it reaches the goal when
+  the median of its evaluations has fewer cycles than the number to beat. The evaluations stop
+  as soon as the median is decided: two passes of three decide it whatever the third gives,
+  and so do two failures. Every evaluation is one reset. The written policy (``best``) is the
+  one that reached the goal, else the one with the best median so far.
 * Later iterations explore with ``explore_per_iteration`` episodes until the path: the last
   policy with one block of a random other gain set (random start and length), from (0, 0, 0).
 * ``fit`` learns from a **grey-box model** of the robot's odometry (:mod:`hil.learning.
@@ -68,120 +68,38 @@ from numpy.typing import NDArray
 
 from hil.learning.api import EpisodeRequest, EpisodeResult
 from hil.learning.loop import RecordedEpisode
+from hil.learning.p3at_data import (
+    Grid,
+    fixed_potential,
+    model_times,
+    recorded,
+    synthetic,
+    tail_potential,
+)
+from hil.learning.p3at_goal import (
+    FIXED_LABEL,
+    cycles_to_path,
+    fixed_runs,
+    fixed_target,
+    median,
+    runs_needed,
+    verdict,
+)
 from hil.learning.p3at_model import P3atOdometryModel, fit_constants, time_to_path
-from hil.learning.p3at_model import absorbing as in_band
-from hil.learning.policies import FixedAction
-from hil.protocol.units import wrap_angle
+from hil.learning.policies import FixedAction, PerturbedPolicy
 from hil.tasks import P3AT
 
 __all__ = [
     "FixedGains",
     "P3atLearner",
     "P3atLearnerOptions",
-    "PerturbedPolicy",
-    "fixed_runs",
-    "fixed_target",
     "make_p3at_learner",
-    "verdict",
 ]
-
-FIXED_LABEL = "fixed gains"
 
 # Purposes of the seeded generators (the third entry of the seed sequence).
 _EXPLORE, _SYNTHETIC, _RANK = 1, 2, 3
 
 FixedGains = FixedAction  # one fixed PD gain set, as a policy
-
-
-class PerturbedPolicy:
-    """``base`` except for acted steps [start, start + length), where it plays ``action``.
-    Counts its own calls: one per acted step of one episode (make a new one per episode)."""
-
-    def __init__(self, base: Any, start: int, length: int, action: int) -> None:
-        self.base, self.start, self.length, self.action = base, int(start), int(length), action
-        self.t = 0
-
-    def act(self, state: Any) -> int:
-        t, self.t = self.t, self.t + 1
-        if self.start <= t < self.start + self.length:
-            return int(self.action)
-        return int(self.base.act(state))
-
-
-# ----------------------------------------------------------------------- the goal's numbers
-def _cycles(result: EpisodeResult) -> float:
-    """Cycles to the path; inf when the episode did not reach it."""
-    c = result.outcome.get("cycles_to_path")
-    return float("inf") if c is None else float(c)
-
-
-def fixed_runs(
-    episodes: Sequence[RecordedEpisode], pose: Sequence[float] = (0.0, 0.0, 0.0)
-) -> dict[int, list[float]]:
-    """Cycles to the path (inf: not reached) of every recorded run of each fixed gain set
-    from ``pose``, by gain set, in the order they ran."""
-    out: dict[int, list[float]] = {}
-    for e in episodes:
-        r = e.result
-        if not e.label.startswith(FIXED_LABEL) or r.start is None:
-            continue
-        if not np.allclose(r.start, pose, atol=1e-9):
-            continue
-        action = int(e.label[len(FIXED_LABEL) :].split()[0])
-        out.setdefault(action, []).append(_cycles(r))
-    return out
-
-
-def _median(values: Sequence[float]) -> float:
-    return float(np.median(np.asarray(values, dtype=np.float64))) if len(values) else math.inf
-
-
-def runs_needed(runs: dict[int, list[float]], n_runs: int, within: float) -> dict[int, int]:
-    """How many runs each fixed set needs: ``n_runs``, except 1 for a set whose first run
-    missed the path or took more than ``within`` times the fastest first run (``within`` 0:
-    every set gets ``n_runs``)."""
-    firsts = [r[0] for r in runs.values() if r]
-    fastest = min(firsts, default=math.inf)
-    out = {}
-    for a in range(P3AT.n_actions):
-        first = runs[a][0] if runs.get(a) else None
-        if first is None:
-            out[a] = 1
-        elif within > 0 and (math.isinf(first) or first > within * fastest):
-            out[a] = 1
-        else:
-            out[a] = int(n_runs)
-    return out
-
-
-def fixed_target(
-    runs: dict[int, list[float]], n_runs: int = 3, within: float = 1.5
-) -> tuple[float | None, bool]:
-    """(the number to beat, whether it is complete): the smallest median over the fixed sets
-    of their runs (``fixed_runs``), None if no set reached the path; complete when each set
-    has the runs ``runs_needed`` asks of it."""
-    need = runs_needed(runs, n_runs, within)
-    complete = all(len(runs.get(a, [])) >= need[a] for a in range(P3AT.n_actions))
-    best = min((_median(r) for r in runs.values() if r), default=math.inf)
-    return (None if math.isinf(best) else best), complete
-
-
-def verdict(cycles: Sequence[float], target: float | None, n_evals: int = 3) -> str | None:
-    """The goal's judgement of one policy from its evaluations' ``cycles`` (inf: missed the
-    path): "goal" when the median of ``n_evals`` evaluations has fewer cycles than
-    ``target``, "fail" when it cannot, None while undecided. Decided as soon as the median
-    is, whatever the remaining evaluations would give: a majority of passes (or of failures)
-    decides it."""
-    if target is None:
-        return "fail" if cycles else None
-    passes = sum(c < target for c in cycles)
-    fails = len(cycles) - passes
-    majority = int(n_evals) // 2 + 1
-    if passes >= majority:
-        return "goal"
-    if fails > int(n_evals) - majority:
-        return "fail"
-    return None
 
 
 # ------------------------------------------------------------------------------ the learner
@@ -239,50 +157,6 @@ class P3atLearnerOptions:
         self.eval_pose = tuple(float(v) for v in self.eval_pose)  # type: ignore[assignment]
 
 
-def _tail_potential(states: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Minus the steps gain set 0 needs on its tail from |e| to the band: on the tail
-    y approaches the path as exp(-t kp / kd), so about (kd / kp) / period * ln(|e| / band)."""
-    kp, kd = P3AT.gains[0]
-    e = np.maximum(np.abs(P3AT.y_goal - states[:, 0]), P3AT.y_band)
-    return np.asarray(-(kd / kp) / P3AT.period * np.log(e / P3AT.y_band), dtype=np.float64)
-
-
-class _Grid:
-    """A function of (y, theta) on a grid, bilinear between the nodes, periodic in theta."""
-
-    def __init__(self, ys: NDArray[np.float64], ths: NDArray[np.float64], v: NDArray[Any]):
-        self.ys, self.ths, self.v = ys, ths, np.asarray(v, dtype=np.float64)
-
-    def __call__(self, states: NDArray[np.float64]) -> NDArray[np.float64]:
-        ys, ths, v = self.ys, self.ths, self.v
-        fy = (np.clip(states[:, 0], ys[0], ys[-1]) - ys[0]) / (ys[1] - ys[0])
-        iy = np.minimum(fy.astype(np.int64), len(ys) - 2)
-        wy = fy - iy
-        ft = (wrap_angle(states[:, 1]) - ths[0]) / (ths[1] - ths[0])
-        it = np.floor(ft).astype(np.int64)
-        wt = ft - it
-        i0, i1 = it % len(ths), (it + 1) % len(ths)
-        out = (1 - wy) * ((1 - wt) * v[iy, i0] + wt * v[iy, i1]) + wy * (
-            (1 - wt) * v[iy + 1, i0] + wt * v[iy + 1, i1]
-        )
-        return np.asarray(out, dtype=np.float64)
-
-
-def _discounted(steps: NDArray[np.float64], gamma: float) -> NDArray[np.float64]:
-    """The return of -1 per step for ``steps`` steps."""
-    return np.asarray(-(1.0 - gamma**steps) / (1.0 - gamma), dtype=np.float64)
-
-
-def _model_times(
-    plant: P3atOdometryModel, x0: NDArray[np.float64], cap: int
-) -> NDArray[np.float64]:
-    """(n_actions, n) model time to the path of each fixed gain set from the states x0."""
-    n = len(x0)
-    acts = np.repeat(np.arange(P3AT.n_actions), n)
-    t = time_to_path(plant, np.tile(x0, (P3AT.n_actions, 1)), lambda s, r: acts[r], cap)
-    return t.reshape(P3AT.n_actions, n)
-
-
 @dataclass
 class P3atLearner:
     """The P3-AT gain-schedule learner (module doc); implements ``hil.learning.Learner``."""
@@ -295,7 +169,7 @@ class P3atLearner:
         self._policies: dict[int, Any] = {}  # the policy fitted (or reused) at each iteration
         self._origin: dict[int, int] = {}  # iteration -> the iteration that fitted its policy
         self.plant: P3atOdometryModel | None = None
-        self._potential: _Grid | None = None
+        self._potential: Grid | None = None
 
     def recorded_options(self) -> dict[str, Any]:
         """Every option as ``learn.json`` records it (JSON: tuples as lists), so that a
@@ -320,7 +194,7 @@ class P3atLearner:
         out: dict[int, list[float]] = {}
         for e in episodes:
             if e.kind == "evaluate" and e.iteration in self._origin:
-                out.setdefault(self._origin[e.iteration], []).append(_cycles(e.result))
+                out.setdefault(self._origin[e.iteration], []).append(cycles_to_path(e.result))
         return out
 
     def _verdict(self, k: int, episodes: Sequence[RecordedEpisode]) -> str | None:
@@ -356,11 +230,11 @@ class P3atLearner:
         for k in evals:
             if self._verdict(k, episodes) == "goal":
                 return self._policies[k], k
-        k = min(evals, key=lambda j: (_median(evals[j]), -j))
+        k = min(evals, key=lambda j: (median(evals[j]), -j))
         return self._policies[k], k
 
     def score(self, result: EpisodeResult) -> float:
-        c = _cycles(result)
+        c = cycles_to_path(result)
         return -c if math.isfinite(c) else -float(self.options.max_steps + 1)
 
     # -- exploration ----------------------------------------------------------------------
@@ -415,105 +289,8 @@ class P3atLearner:
     def _phi(self, states: NDArray[np.float64]) -> NDArray[np.float64]:
         """The shaping potential at policy states (n, 2)."""
         if self._potential is None:
-            return _tail_potential(states)
+            return tail_potential(states)
         return self._potential(states)
-
-    def _fixed_potential(self) -> _Grid:
-        """Minus the discounted model time to the path of the best fixed gain set from each
-        (y, theta) of a grid, the robot moving at speed v."""
-        assert self.plant is not None
-        o = self.options
-        ys = np.linspace(-1.5, 7.5, 61)
-        ths = np.linspace(-math.pi, math.pi, 36, endpoint=False)
-        yy, tt = np.meshgrid(ys, ths, indexing="ij")
-        n = yy.size
-        speed = P3AT.v * self.plant.constants.speed_gain
-        st = np.column_stack([yy.ravel(), tt.ravel(), np.full(n, speed), np.zeros(n)])
-        coarse = P3atOdometryModel(self.plant.constants, substeps=1)
-        best = np.minimum(_model_times(coarse, st, o.potential_cap).min(axis=0), o.potential_cap)
-        return _Grid(ys, ths, _discounted(best, o.gamma).reshape(yy.shape))
-
-    def _held(
-        self, x: NDArray[np.float64], actions: NDArray[np.int64], rng: np.random.Generator
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
-        """Hold ``actions`` for ``hold`` periods from the model states ``x``: the states
-        after, the return of -1 per step, and whether the band was reached (then the state
-        is the first one in it)."""
-        assert self.plant is not None
-        g, k = self.options.gamma, self.options.hold
-        x = x.copy()
-        ret = np.zeros(len(x))
-        disc = np.ones(len(x))
-        done = np.zeros(len(x), dtype=bool)
-        for _ in range(k):
-            idx = np.flatnonzero(~done)
-            if len(idx) == 0:
-                break
-            x[idx] = self.plant.closed_loop(x[idx], actions[idx], rng)
-            ret[idx] -= disc[idx]
-            disc[idx] *= g
-            done[idx[in_band(x[idx, 0], x[idx, 1])]] = True
-        return x, ret, done
-
-    def _synthetic(self, rng: np.random.Generator) -> list[tuple[NDArray[Any], ...]]:
-        """Held-action transitions from the states of synthetic episodes (module doc)."""
-        o = self.options
-        n = o.synthetic_episodes
-        starts = rng.uniform(P3AT.start_low, P3AT.start_high, (n, 3))
-        starts[: round(o.synthetic_origin_share * n)] = np.asarray(o.eval_pose)
-        assert self.plant is not None
-        x = self.plant.at_rest(starts)
-        alive = ~in_band(x[:, 0], x[:, 1])
-        out: list[tuple[NDArray[Any], ...]] = []
-        for _ in range(o.synthetic_decisions):
-            idx = np.flatnonzero(alive)
-            if len(idx) == 0:
-                break
-            taken = rng.integers(0, P3AT.n_actions, len(idx))
-            tried = [taken]
-            if o.counterfactual:
-                tried += [(taken + j) % P3AT.n_actions for j in range(1, P3AT.n_actions)]
-            for j, a in enumerate(tried):
-                nx, ret, done = self._held(x[idx], a, rng)
-                out.append((x[idx, :2].copy(), a.copy(), ret, nx[:, :2].copy(), done))
-                if j == 0:
-                    x[idx] = nx
-                    alive[idx[done]] = False
-            alive &= np.abs(x[:, 0]) < 8.0
-        return out
-
-    def _recorded(self, episodes: Sequence[RecordedEpisode]) -> list[tuple[NDArray[Any], ...]]:
-        """The recorded episodes' stretches of ``hold`` steps of one gain set (or fewer,
-        ending in the band), one from each step."""
-        g, k = self.options.gamma, self.options.hold
-        out: list[tuple[NDArray[Any], ...]] = []
-        for e in episodes:
-            sm = e.result.samples
-            a = np.asarray(sm.get("actions", ()), dtype=np.int64)
-            n = len(a)
-            if n == 0:
-                continue
-            s = np.asarray(sm["states"], dtype=np.float64).reshape(n, -1)
-            s2 = np.asarray(sm["next_states"], dtype=np.float64).reshape(n, -1)
-            ab = np.asarray(sm["absorbing"], dtype=bool)
-            rows = []
-            for i in range(n):
-                j, ret, disc = i, 0.0, 1.0
-                while True:
-                    ret -= disc
-                    disc *= g
-                    if ab[j] or j - i + 1 == k:
-                        break
-                    if j + 1 >= n or a[j + 1] != a[i]:
-                        j = -1
-                        break
-                    j += 1
-                if j >= 0:
-                    rows.append((i, j, ret))
-            if rows:
-                i_, j_, r_ = (np.array(v) for v in zip(*rows, strict=True))
-                out.append((s[i_], a[i_], r_, s2[j_], ab[j_]))
-        return out
 
     def dataset(
         self, iteration: int, episodes: Sequence[RecordedEpisode]
@@ -531,13 +308,15 @@ class P3atLearner:
         constants = fit_constants([t[0] for t in traces], [t[1] for t in traces])
         self.plant = P3atOdometryModel(constants)
         self._potential = (
-            self._fixed_potential() if o.reward == "shaped" and o.potential == "fixed" else None
+            fixed_potential(self.plant, o)
+            if o.reward == "shaped" and o.potential == "fixed"
+            else None
         )
         rng = np.random.default_rng([self.seed, iteration, _SYNTHETIC])
-        parts = self._synthetic(rng)
+        parts = synthetic(self.plant, o, rng)
         n_syn = sum(len(p[1]) for p in parts)
         if o.real_data:
-            parts += self._recorded(episodes)
+            parts += recorded(o, episodes)
         s, a, ret, s2, ab = (np.concatenate([p[i] for p in parts]) for i in range(5))
         rewards = ret
         if o.reward == "shaped":
@@ -614,7 +393,7 @@ class P3atLearner:
         poses = np.vstack([np.asarray(o.eval_pose)[None, :], box])
         coarse = P3atOdometryModel(self.plant.constants, substeps=1)
         x0 = coarse.at_rest(poses)
-        best = _model_times(coarse, x0, o.rank_cap).min(axis=0)
+        best = model_times(coarse, x0, o.rank_cap).min(axis=0)
         n, m = len(policies), len(poses)
         owner = np.repeat(np.arange(n), m)
         if shared:

@@ -1,6 +1,7 @@
 """The small policies the learners explore with: random actions, the greedy action of a
-policy with random ones mixed in, one fixed action. Each has ``act(state) -> int``; the
-seeded ones draw the same stream whatever the states are, so a run replays exactly."""
+policy with random ones mixed in, one fixed action, a policy with one block of another action.
+Each has ``act(state) -> int``; the seeded ones draw the same stream whatever the states are,
+so a run replays exactly."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["EpsilonPolicy", "FixedAction", "RandomPolicy"]
+__all__ = ["EpsilonPolicy", "FixedAction", "PerturbedPolicy", "RandomPolicy"]
 
 
 class RandomPolicy:
@@ -47,3 +48,18 @@ class FixedAction:
 
     def act(self, state: Any) -> int:
         return self.action
+
+
+class PerturbedPolicy:
+    """``base`` except for acted steps [start, start + length), where it plays ``action``.
+    Counts its own calls: one per acted step of one episode (make a new one per episode)."""
+
+    def __init__(self, base: Any, start: int, length: int, action: int) -> None:
+        self.base, self.start, self.length, self.action = base, int(start), int(length), action
+        self.t = 0
+
+    def act(self, state: Any) -> int:
+        t, self.t = self.t, self.t + 1
+        if self.start <= t < self.start + self.length:
+            return int(self.action)
+        return int(self.base.act(state))

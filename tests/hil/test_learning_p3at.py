@@ -15,15 +15,8 @@ import numpy as np
 import pytest
 
 from hil.learning import Budget, EpisodeRequest, EpisodeResult, RecordedEpisode, learn
-from hil.learning.p3at import (
-    FixedGains,
-    P3atLearner,
-    PerturbedPolicy,
-    fixed_runs,
-    fixed_target,
-    make_p3at_learner,
-    verdict,
-)
+from hil.learning.p3at import FixedGains, P3atLearner, make_p3at_learner
+from hil.learning.p3at_goal import fixed_runs, fixed_target, verdict
 from hil.learning.p3at_model import (
     P3atConstants,
     P3atOdometryModel,
@@ -31,6 +24,7 @@ from hil.learning.p3at_model import (
     pd_omega,
     time_to_path,
 )
+from hil.learning.policies import PerturbedPolicy
 from hil.tasks import P3AT
 
 SMALL: dict[str, Any] = {
