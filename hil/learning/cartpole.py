@@ -26,139 +26,32 @@ Every decision is a function of (seed, iteration, episodes): the generators are 
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from crpi import SAMPLE_FIELDS
 from hil.learning.api import WARMUP_CYCLES, EpisodeRequest, EpisodeResult
-from hil.learning.cartpole_model import (
-    CartPoleConstants,
-    GreyBoxPlant,
-    Trace,
-    bootstrap_constants,
-)
+from hil.learning.cartpole_data import constants_spread, fit_models, real_samples
+from hil.learning.cartpole_model import CartPoleConstants
+from hil.learning.cartpole_options import learner_options, recorded
+from hil.learning.cartpole_rank import Ranker, batch_plant, score_one, train_one
 from hil.learning.loop import RecordedEpisode
-from hil.learning.model import (
-    ArxModel,
-    ArxPlant,
-    BatchFilter,
-    filtered_episodes,
-    fit_arx_model,
-    fit_linear_model,
-    synthetic_episodes,
-)
+from hil.learning.model import ArxModel, BatchFilter, filtered_episodes, synthetic_episodes
 from hil.learning.plain import warm_startable
 from hil.learning.policies import EpsilonPolicy, RandomPolicy
 
-__all__ = ["DEFAULTS", "CartPoleLearner", "EpsilonPolicy", "RandomPolicy"]
+__all__ = ["CartPoleLearner", "for_task"]
 
 # Purposes of the seeded generators (the third entry of the seed sequence).
 _EXPLORE, _DYNA, _SELECT, _TRAIN, _MODELS = 1, 2, 3, 4, 5
-
-DEFAULTS: dict[str, Any] = {
-    # the policy learner
-    "method": "crpi-kmeans",
-    # crpi.train settings: the task's train_settings with 200 PVFs instead of 100 (with the
-    # true constants as the model, 10 of 10 variants balanced 10,000 steps from 20 of 20
-    # person-like starts, against 9 of 10 with 100; docs/RESULTS.md)
-    "train": {"n_subset": 600, "n_neighbors": 20, "n_features": 200},
-    "gamma": None,  # None: the task's gamma (0.95)
-    # "paper": 0 inside, -1 on leaving (the task's); "quadratic": also -w ((x/x_lim)^2 +
-    # (theta/theta_lim)^2) / 2 inside, w = reward_weight * (1 - gamma). At weight 1 or less
-    # staying inside forever is worth at least leaving (-w / (1 - gamma) >= -1) wherever
-    # the state is; at a larger weight, near the edge of the region leaving pays.
-    "reward": "quadratic",
-    "reward_weight": 1.0,
-    "warm_start": False,  # carry each candidate's K-means / FCM subsampler across iterations
-    # exploration on the rig
-    "first_explore": 8,  # random-action episodes in iteration 0
-    "explore": 1,  # episodes per later iteration: the champion + random actions
-    "epsilon": 0.3,  # their share of random actions
-    "explore_steps": 200,  # cap of an exploration episode
-    "eval_steps": 1000,  # cap of an evaluation episode; the goal is to run it out
-    # the model and its synthetic data
-    # "greybox": the cart-pole's equations, constants fitted to the encoder readings;
-    # "arx": an input-output model of the encoder readings; "linear": s' = A s + B u + c on
-    # the filtered states; "none": the rig's data only
-    "model": "greybox",
-    "models": 5,  # the bootstrap ensemble (the first is the fit on every episode)
-    "model_refine": False,  # refine the grey-box fit on short simulations of the readings
-    "dyna_episodes": 3000,
-    "dyna_steps": 200,
-    # the synthetic episodes' starts: the task's exploration box with its velocities widened
-    # from 0.3 to 0.8 (m/s, rad/s). A balancing policy kicks the cart by 0.45 m/s a period
-    # (8 N on about 0.9 kg): the data must hold such velocities (docs/RESULTS.md)
-    "dyna_box": (0.35, 0.8, 0.15, 0.8),
-    "model_ridge": 1e-6,
-    # choosing among candidates in the models before a reset is spent
-    "candidates": 4,
-    "select_starts": 4,  # person-like starts per model
-    "select_steps": 10_000,
-    "select_noise": 1.0,  # the models' force error times this in the ranking rollouts
-    "margin_weight": 0.25,  # the score's margin term: max |x| / x_lim times this
-    "champion": True,  # the best evaluated policy competes in the ranking
-    "n_jobs": 2,  # candidates trained in parallel processes (1: in this process)
-    # A policy whose evaluation runs out is evaluated again from new starts, this many times,
-    # without retraining, before the goal counts: one run from one start says little about
-    # 10,000 cycles from another.
-    "confirm": 1,
-    "person_box": (0.1, 0.0, 0.05, 0.0),  # |x|, |x_dot|, |theta|, |theta_dot| of a person's start
-}
-
-_MODELS_KINDS = ("greybox", "arx", "linear", "none")
-
-
-def _samples_of(episodes: Sequence[RecordedEpisode]) -> dict[str, NDArray[Any]]:
-    parts: dict[str, list[NDArray[Any]]] = {k: [] for k in SAMPLE_FIELDS}
-    ep: list[NDArray[np.int64]] = []
-    for i, e in enumerate(episodes):
-        s = e.result.samples
-        n = len(s.get("actions", ()))
-        if n == 0:
-            continue
-        for k in SAMPLE_FIELDS:
-            parts[k].append(np.asarray(s[k]))
-        ep.append(np.full(n, i, dtype=np.int64))
-    if not ep:
-        return {}
-    out = {k: np.concatenate(v) for k, v in parts.items()}
-    out["states"] = out["states"].reshape(len(out["actions"]), -1)
-    out["next_states"] = out["next_states"].reshape(len(out["actions"]), -1)
-    out["episode"] = np.concatenate(ep)
-    return out
-
-
-def _traces(task: Any, episodes: Sequence[RecordedEpisode]) -> list[Trace]:
-    """Each episode's encoder readings (cart, pole) and the forces sent between them, split
-    where a reading is missing."""
-    names = list(task.measured_signals)
-    ix, it = names.index("cart_position"), names.index("pole_angle")
-    out: list[Trace] = []
-    for e in episodes:
-        r, c = e.result.readings, e.result.commands
-        if r is None or c is None or len(r) < 3:
-            continue
-        q = np.asarray(r, dtype=np.float64)[:, [ix, it]]
-        u = np.asarray(c, dtype=np.float64)[:-1, 0]
-        ok = np.all(np.isfinite(q), axis=1)
-        start = 0
-        for k in range(len(q) + 1):
-            if k == len(q) or not ok[k]:
-                if k - start >= 3:
-                    out.append(Trace(q[start:k], u[start : k - 1]))
-                start = k + 1
-    return out
 
 
 class CartPoleLearner:
     """The :class:`hil.learning.loop.Learner` of the cart-pole (see the module docstring).
 
-    ``options`` are the keys of :data:`DEFAULTS`.
+    ``options`` are the keys of :data:`hil.learning.cartpole_options.DEFAULTS`.
     """
 
     #: ``hil train --from-logs`` may fit it on any logs' episodes (it needs no episodes of a
@@ -166,18 +59,10 @@ class CartPoleLearner:
     fits_logs = True
 
     def __init__(self, task: Any, *, seed: int = 0, **options: Any) -> None:
-        unknown = set(options) - set(DEFAULTS)
-        if unknown:
-            raise ValueError(f"unknown learner option(s): {', '.join(sorted(unknown))}")
         self.task = task
         self.seed = int(seed)
-        self.options = {**DEFAULTS, **options}
-        o = self.options
-        if o["reward"] not in ("paper", "quadratic"):
-            raise ValueError(f"reward must be 'paper' or 'quadratic', got {o['reward']!r}")
-        if o["model"] not in _MODELS_KINDS:
-            raise ValueError(f"model must be one of {', '.join(_MODELS_KINDS)}, got {o['model']!r}")
-        self.method = str(o["method"])
+        self.options = learner_options(options)
+        self.method = str(self.options["method"])
         self.action_input = np.array([task.forces[a] for a in range(task.n_actions)], float)
         self._policies: dict[int, Any] = {}  # iteration -> the policy it evaluated
         self._origin: dict[int, int] = {}  # iteration -> the iteration that trained it
@@ -186,17 +71,8 @@ class CartPoleLearner:
         self._filter: Any = None
 
     def recorded_options(self) -> dict[str, Any]:
-        """The options as ``learn.json`` records them (JSON: tuples as lists), without those
-        the run's settings hold themselves (method, the evaluation's length)."""
-
-        def plain(v: Any) -> Any:
-            if isinstance(v, tuple | list):
-                return [plain(x) for x in v]
-            if isinstance(v, dict):
-                return {k: plain(x) for k, x in v.items()}
-            return v
-
-        return {k: plain(v) for k, v in self.options.items() if k not in ("method", "eval_steps")}
+        """The options as ``learn.json`` records them (:func:`recorded`)."""
+        return recorded(self.options)
 
     # -- helpers ---------------------------------------------------------------------------
 
@@ -335,7 +211,7 @@ class CartPoleLearner:
             self._keep(iteration, pending)
             return self._policies[iteration], {"confirmation": n, "of_iteration": pending}
         o, task = self.options, self.task
-        real = _samples_of(episodes)
+        real = real_samples(episodes)
         if real:
             real["rewards"] = self._reward(real["next_states"])
         info: dict[str, Any] = {"real_samples": len(real.get("actions", ()))}
@@ -344,7 +220,7 @@ class CartPoleLearner:
         if self.models:
             info["models"] = [m.describe() for m in self.models[:1]]
             if len(self.models) > 1:
-                info["model_spread"] = self._spread()
+                info["model_spread"] = constants_spread(self.models)
             if int(o["dyna_episodes"]) > 0:
                 box = task.start_spread if o["dyna_box"] is None else o["dyna_box"]
                 syn = self._simulate(
@@ -387,37 +263,10 @@ class CartPoleLearner:
     def _fit_models(
         self, iteration: int, episodes: Sequence[RecordedEpisode], real: dict[str, NDArray[Any]]
     ) -> list[Any]:
-        o, task = self.options, self.task
-        if o["model"] == "greybox":
-            traces = _traces(task, episodes)
-            return list(
-                bootstrap_constants(
-                    traces, task.period, int(o["models"]), self._rng(iteration, _MODELS),
-                    refine=bool(o["model_refine"]),
-                )
-            )  # fmt: skip
-        if o["model"] == "arx":
-            traces = _traces(task, episodes)
-            m = fit_arx_model(
-                [t.q for t in traces], [t.u for t in traces], ridge=float(o["model_ridge"])
-            )
-            return [] if m is None else [m]
-        if o["model"] == "linear":
-            u = self.action_input[real["actions"]]
-            return [
-                fit_linear_model(
-                    real["states"], u, real["next_states"], ridge=float(o["model_ridge"])
-                )
-            ]
-        return []
-
-    def _spread(self) -> dict[str, list[float]]:
-        arr = np.array([m.as_array() for m in self.models])
-        names = ("total_mass", "pole_moment", "pole_inertia", "cart_friction", "pivot_friction")
-        return {
-            n: [round(float(arr[:, i].min()), 5), round(float(arr[:, i].max()), 5)]
-            for i, n in enumerate(names)
-        }
+        return fit_models(
+            self.task, self.options, episodes, real, self._rng(iteration, _MODELS),
+            self.action_input,
+        )  # fmt: skip
 
     def _rollable(self) -> bool:
         """Whether the models run the rig's episodes (readings through the loop's filter):
@@ -433,11 +282,7 @@ class CartPoleLearner:
 
     def _plant(self, models: Sequence[Any], which: NDArray[np.int64], noise_scale: float) -> Any:
         """One batch plant whose row i follows ``models[which[i]]``."""
-        m0 = models[0]
-        if isinstance(m0, CartPoleConstants):
-            rows = np.array([m.as_array() for m in models])[which]
-            return GreyBoxPlant(rows, period=self.task.period, noise_scale=noise_scale, substeps=2)
-        return ArxPlant(m0, period=self.task.period, noise_scale=noise_scale)
+        return batch_plant(models, which, self.task.period, noise_scale)
 
     def _simulate(
         self,
@@ -533,13 +378,13 @@ class CartPoleLearner:
         starts = self._select_starts(iteration) if rollable else None
         champ_policy = self._policies[champion] if champion is not None and rollable else None
         work: list[tuple[Callable[..., Any], tuple[Any, ...]]] = [
-            (_train_one, (samples, self.method, tseed, sub, task.name, kw, ranker, starts,
+            (train_one, (samples, self.method, tseed, sub, task.name, kw, ranker, starts,
                           self._select_seed(iteration, c)))
             for c, (tseed, sub) in enumerate(jobs)
         ]  # fmt: skip
         if champ_policy is not None:
             work.append(
-                (_score_one, (ranker, champ_policy, starts, self._select_seed(iteration, n_cand)))
+                (score_one, (ranker, champ_policy, starts, self._select_seed(iteration, n_cand)))
             )
         n_jobs = max(1, min(int(o["n_jobs"]), len(work)))
         if n_jobs > 1 and not o["warm_start"]:
@@ -583,74 +428,6 @@ class CartPoleLearner:
 
     def score(self, result: EpisodeResult) -> float:
         return float(min(result.outcome.get("longest_balanced_run", result.steps), result.steps))
-
-
-@dataclass
-class Ranker:
-    """Scores a policy by rollouts in every model: from each start, in each model, for
-    ``steps`` steps as the rig runs them (the readings through the loop's filter, 3 periods
-    at rest first). A rollout's share is the steps it stays inside / ``steps``, less
-    ``margin_weight * max |x| / x_lim``; per model the mean over the starts; ``score`` is the
-    worst model's."""
-
-    models: list[Any]
-    filt: BatchFilter
-    action_input: NDArray[np.float64]
-    limits: tuple[float, float]  # |x|, |theta|
-    steps: int
-    noise_scale: float
-    margin_weight: float
-    period: float
-
-    def _absorbing(self, s: NDArray[np.float64]) -> NDArray[np.bool_]:
-        return (np.abs(s[:, 0]) > self.limits[0]) | (np.abs(s[:, 2]) > self.limits[1])
-
-    def score(
-        self, policy: Any, starts: NDArray[np.float64], seed: Sequence[int]
-    ) -> dict[str, Any]:
-        n_m, n_s = len(self.models), len(starts)
-        which = np.repeat(np.arange(n_m), n_s)
-        m0 = self.models[0]
-        if isinstance(m0, CartPoleConstants):
-            rows = np.array([m.as_array() for m in self.models])[which]
-            plant: Any = GreyBoxPlant(
-                rows, period=self.period, noise_scale=self.noise_scale, substeps=2
-            )
-        else:
-            plant = ArxPlant(m0, period=self.period, noise_scale=self.noise_scale)
-        balanced, reach = filtered_episodes(
-            plant, self.filt, np.tile(starts, (n_m, 1)), action_input=self.action_input,
-            reward=lambda s: np.zeros(len(s)), absorbing=self._absorbing,
-            rng=np.random.default_rng(list(seed)), max_steps=self.steps, warmup=WARMUP_CYCLES,
-            act_batch=policy, epsilon=0.0, balanced_only=True,
-        )  # fmt: skip
-        share = balanced / self.steps - self.margin_weight * reach / self.limits[0]
-        per_model = share.reshape(n_m, n_s).mean(axis=1)
-        return {
-            "score": round(float(per_model.min()), 5),
-            "per_model": np.round(per_model, 4).tolist(),
-            "survived": int((balanced >= self.steps).sum()),
-            "rollouts": int(balanced.size),
-        }
-
-
-def _train_one(
-    samples: Any, method: str, seed: int, sub: Any, task_name: str, kw: dict[str, Any],
-    ranker: Ranker | None, starts: Any, select_seed: Sequence[int],
-) -> tuple[Any, dict[str, Any], dict[str, Any] | None]:  # fmt: skip
-    """One CRPI candidate and its score in the models (a function of its arguments only, so
-    that it runs in a worker)."""
-    from crpi import train
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        policy, info = train(samples, method, seed=seed, subsampler=sub, task=task_name, **kw)
-    score = None if ranker is None else ranker.score(policy, starts, select_seed)
-    return policy, info, score
-
-
-def _score_one(ranker: Ranker, policy: Any, starts: Any, seed: Sequence[int]) -> dict[str, Any]:
-    return ranker.score(policy, starts, seed)
 
 
 def for_task(

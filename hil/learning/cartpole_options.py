@@ -1,0 +1,89 @@
+"""The options of the cart-pole learner (:mod:`hil.learning.cartpole`): their defaults,
+their check, and how ``learn.json`` records them."""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = ["DEFAULTS", "MODEL_KINDS", "learner_options", "recorded"]
+
+DEFAULTS: dict[str, Any] = {
+    # the policy learner
+    "method": "crpi-kmeans",
+    # crpi.train settings: the task's train_settings with 200 PVFs instead of 100 (with the
+    # true constants as the model, 10 of 10 variants balanced 10,000 steps from 20 of 20
+    # person-like starts, against 9 of 10 with 100; docs/RESULTS.md)
+    "train": {"n_subset": 600, "n_neighbors": 20, "n_features": 200},
+    "gamma": None,  # None: the task's gamma (0.95)
+    # "paper": 0 inside, -1 on leaving (the task's); "quadratic": also -w ((x/x_lim)^2 +
+    # (theta/theta_lim)^2) / 2 inside, w = reward_weight * (1 - gamma). At weight 1 or less
+    # staying inside forever is worth at least leaving (-w / (1 - gamma) >= -1) wherever
+    # the state is; at a larger weight, near the edge of the region leaving pays.
+    "reward": "quadratic",
+    "reward_weight": 1.0,
+    "warm_start": False,  # carry each candidate's K-means / FCM subsampler across iterations
+    # exploration on the rig
+    "first_explore": 8,  # random-action episodes in iteration 0
+    "explore": 1,  # episodes per later iteration: the champion + random actions
+    "epsilon": 0.3,  # their share of random actions
+    "explore_steps": 200,  # cap of an exploration episode
+    "eval_steps": 1000,  # cap of an evaluation episode; the goal is to run it out
+    # the model and its synthetic data
+    # "greybox": the cart-pole's equations, constants fitted to the encoder readings;
+    # "arx": an input-output model of the encoder readings; "linear": s' = A s + B u + c on
+    # the filtered states; "none": the rig's data only
+    "model": "greybox",
+    "models": 5,  # the bootstrap ensemble (the first is the fit on every episode)
+    "model_refine": False,  # refine the grey-box fit on short simulations of the readings
+    "dyna_episodes": 3000,
+    "dyna_steps": 200,
+    # the synthetic episodes' starts: the task's exploration box with its velocities widened
+    # from 0.3 to 0.8 (m/s, rad/s). A balancing policy kicks the cart by 0.45 m/s a period
+    # (8 N on about 0.9 kg): the data must hold such velocities (docs/RESULTS.md)
+    "dyna_box": (0.35, 0.8, 0.15, 0.8),
+    "model_ridge": 1e-6,
+    # choosing among candidates in the models before a reset is spent
+    "candidates": 4,
+    "select_starts": 4,  # person-like starts per model
+    "select_steps": 10_000,
+    "select_noise": 1.0,  # the models' force error times this in the ranking rollouts
+    "margin_weight": 0.25,  # the score's margin term: max |x| / x_lim times this
+    "champion": True,  # the best evaluated policy competes in the ranking
+    "n_jobs": 2,  # candidates trained in parallel processes (1: in this process)
+    # A policy whose evaluation runs out is evaluated again from new starts, this many times,
+    # without retraining, before the goal counts: one run from one start says little about
+    # 10,000 cycles from another.
+    "confirm": 1,
+    "person_box": (0.1, 0.0, 0.05, 0.0),  # |x|, |x_dot|, |theta|, |theta_dot| of a person's start
+}
+
+#: The kinds of model of the ``model`` option.
+MODEL_KINDS = ("greybox", "arx", "linear", "none")
+
+
+def learner_options(options: dict[str, Any]) -> dict[str, Any]:
+    """:data:`DEFAULTS` with ``options`` over them; ValueError for an unknown option or
+    value."""
+    unknown = set(options) - set(DEFAULTS)
+    if unknown:
+        raise ValueError(f"unknown learner option(s): {', '.join(sorted(unknown))}")
+    o = {**DEFAULTS, **options}
+    if o["reward"] not in ("paper", "quadratic"):
+        raise ValueError(f"reward must be 'paper' or 'quadratic', got {o['reward']!r}")
+    if o["model"] not in MODEL_KINDS:
+        raise ValueError(f"model must be one of {', '.join(MODEL_KINDS)}, got {o['model']!r}")
+    return o
+
+
+def recorded(options: dict[str, Any]) -> dict[str, Any]:
+    """The options as ``learn.json`` records them (JSON: tuples as lists), without those the
+    run's settings hold themselves (method, the evaluation's length)."""
+
+    def plain(v: Any) -> Any:
+        if isinstance(v, tuple | list):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    return {k: plain(v) for k, v in options.items() if k not in ("method", "eval_steps")}

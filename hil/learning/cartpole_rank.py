@@ -1,0 +1,92 @@
+"""Ranking the cart-pole learner's policies (:mod:`hil.learning.cartpole`) in its models
+before a reset is spent on them, and the CRPI candidates trained and ranked in worker
+processes."""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hil.learning.api import WARMUP_CYCLES
+from hil.learning.cartpole_model import CartPoleConstants, GreyBoxPlant
+from hil.learning.model import ArxPlant, BatchFilter, filtered_episodes
+
+__all__ = ["Ranker", "batch_plant", "score_one", "train_one"]
+
+
+def batch_plant(
+    models: Sequence[Any], which: NDArray[np.int64], period: float, noise_scale: float
+) -> Any:
+    """One batch plant whose row i follows ``models[which[i]]``: the grey-box constants'
+    (integrated in 2 substeps), or the first model's (ARX)."""
+    m0 = models[0]
+    if isinstance(m0, CartPoleConstants):
+        rows = np.array([m.as_array() for m in models])[which]
+        return GreyBoxPlant(rows, period=period, noise_scale=noise_scale, substeps=2)
+    return ArxPlant(m0, period=period, noise_scale=noise_scale)
+
+
+@dataclass
+class Ranker:
+    """Scores a policy by rollouts in every model: from each start, in each model, for
+    ``steps`` steps as the rig runs them (the readings through the loop's filter, 3 periods
+    at rest first). A rollout's share is the steps it stays inside / ``steps``, less
+    ``margin_weight * max |x| / x_lim``; per model the mean over the starts; ``score`` is the
+    worst model's."""
+
+    models: list[Any]
+    filt: BatchFilter
+    action_input: NDArray[np.float64]
+    limits: tuple[float, float]  # |x|, |theta|
+    steps: int
+    noise_scale: float
+    margin_weight: float
+    period: float
+
+    def _absorbing(self, s: NDArray[np.float64]) -> NDArray[np.bool_]:
+        return (np.abs(s[:, 0]) > self.limits[0]) | (np.abs(s[:, 2]) > self.limits[1])
+
+    def score(
+        self, policy: Any, starts: NDArray[np.float64], seed: Sequence[int]
+    ) -> dict[str, Any]:
+        n_m, n_s = len(self.models), len(starts)
+        which = np.repeat(np.arange(n_m), n_s)
+        plant = batch_plant(self.models, which, self.period, self.noise_scale)
+        balanced, reach = filtered_episodes(
+            plant, self.filt, np.tile(starts, (n_m, 1)), action_input=self.action_input,
+            reward=lambda s: np.zeros(len(s)), absorbing=self._absorbing,
+            rng=np.random.default_rng(list(seed)), max_steps=self.steps, warmup=WARMUP_CYCLES,
+            act_batch=policy, epsilon=0.0, balanced_only=True,
+        )  # fmt: skip
+        share = balanced / self.steps - self.margin_weight * reach / self.limits[0]
+        per_model = share.reshape(n_m, n_s).mean(axis=1)
+        return {
+            "score": round(float(per_model.min()), 5),
+            "per_model": np.round(per_model, 4).tolist(),
+            "survived": int((balanced >= self.steps).sum()),
+            "rollouts": int(balanced.size),
+        }
+
+
+def train_one(
+    samples: Any, method: str, seed: int, sub: Any, task_name: str, kw: dict[str, Any],
+    ranker: Ranker | None, starts: Any, select_seed: Sequence[int],
+) -> tuple[Any, dict[str, Any], dict[str, Any] | None]:  # fmt: skip
+    """One CRPI candidate and its score in the models (a function of its arguments only, so
+    that it runs in a worker)."""
+    from crpi import train
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        policy, info = train(samples, method, seed=seed, subsampler=sub, task=task_name, **kw)
+    score = None if ranker is None else ranker.score(policy, starts, select_seed)
+    return policy, info, score
+
+
+def score_one(ranker: Ranker, policy: Any, starts: Any, seed: Sequence[int]) -> dict[str, Any]:
+    return ranker.score(policy, starts, seed)
