@@ -1,74 +1,29 @@
-"""The interface every task implements."""
+"""The interface every task implements (:class:`Task`), the outcome trackers, and what the
+balancing tasks share (:class:`BalancingTask`)."""
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 
-class Task:
-    """An MDP over a plant. Subclasses set the attributes and implement the methods.
-
-    Attributes
-    ----------
-    name : str
-    state_names : tuple of str
-        The policy's state vector, in order.
-    action_names : tuple of str
-    gamma : float
-    period : float
-        The control period in seconds.
-    max_episode_steps : int or None
-        The length limit of an exploration episode (None: until absorbing).
-    command_message : str
-        The DBC message that carries the actuator command.
-    measurement_message : str
-        The DBC message the node answers each Sync with.
-    train_settings : dict
-        The ``crpi.train`` overrides measured to work on this task (the shipped policies
-        use them).
-    explore_episodes : int
-        How many random-policy episodes the shipped policy was trained on.
+class Task(ABC):
+    """An MDP over a plant, and what the controller, the emulator, ``hil learn`` and
+    ``hil demo`` need to know of it. A subclass sets the attributes of each section below
+    and implements every abstract method: one left out makes the subclass fail when it is
+    instantiated (TypeError). The methods with a body are optional hooks with a default.
     """
 
+    # -- the decision problem ---------------------------------------------------------------
     name: str
-    state_names: tuple[str, ...]
+    state_names: tuple[str, ...]  # the policy's state vector, in order
     action_names: tuple[str, ...]
     gamma: float
-    period: float
-    max_episode_steps: int | None
-    command_message: str
-    measurement_message: str
-    train_settings: dict[str, Any]
-    explore_episodes: int
-    # What the controller, the recorder, the log reader and the emulator used to branch on
-    # by task name (issue 13): the task is the one place that says it.
-    measured_signals: tuple[str, ...]  # the measurement message's physical signals, in order
-    plant_state_names: tuple[str, ...]  # the plant state SimControl stages (``--start``)
-    safe_limits: dict[str, float]  # |state component| beyond this is a FAULT
-    learn_max_resets: int = 50  # ``hil learn`` defaults
-    learn_max_minutes: float = 10.0
-    demo_after_goal: float | None = None  # ``hil demo``: stop this long after the goal
-    # The recorder's rerun layout: which measured signal shows which state component
-    # ("state vs measured" views; names that agree pair up by themselves), and the two
-    # measured signals that draw a path in the plane, with the goal line y = goal_y.
-    rerun_pairs: dict[str, str] = {}  # noqa: RUF012
-    rerun_path_xy: tuple[str, str] | None = None
-    rerun_goal_y: float | None = None
-
-    @property
-    def node_id(self) -> int:
-        """The task's node (``Heartbeat.node_id``), from the DBC's value table."""
-        from hil.protocol import NODE_IDS
-
-        try:
-            return NODE_IDS[self.name]
-        except KeyError:
-            raise ValueError(
-                f"the DBC names no node for task {self.name!r} (VAL_ of Heartbeat.node_id)"
-            ) from None
+    period: float  # the control period in seconds
+    max_episode_steps: int | None  # the length limit of an exploration episode (None: none)
 
     @property
     def n_actions(self) -> int:
@@ -86,10 +41,48 @@ class Task:
             )
         return a
 
+    @abstractmethod
+    def reward(self, state: NDArray[np.float64]) -> float: ...
+
+    @abstractmethod
+    def absorbing(self, state: NDArray[np.float64]) -> bool: ...
+
+    @abstractmethod
+    def initial_state(self, rng: np.random.Generator) -> NDArray[np.float64]:
+        """A plant state drawn from the exploration start distribution."""
+
+    @abstractmethod
+    def policy_state(self, plant_state: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The policy's state vector from a full plant state."""
+
+    # -- the wire: what the controller, the recorder, the log reader and the emulator read
+    # of the task instead of branching on its name
+    command_message: str  # the DBC message that carries the actuator command
+    measurement_message: str  # the DBC message the node answers each Sync with
+    measured_signals: tuple[str, ...]  # the measurement message's physical signals, in order
+    plant_state_names: tuple[str, ...]  # the plant state SimControl stages (``--start``)
+    safe_limits: dict[str, float]  # |state component| beyond this is a FAULT
+
+    @property
+    def node_id(self) -> int:
+        """The task's node (``Heartbeat.node_id``), from the DBC's value table."""
+        from hil.protocol import NODE_IDS
+
+        try:
+            return NODE_IDS[self.name]
+        except KeyError:
+            raise ValueError(
+                f"the DBC names no node for task {self.name!r} (VAL_ of Heartbeat.node_id)"
+            ) from None
+
+    @abstractmethod
     def command(self, action: int, state: NDArray[np.float64]) -> dict[str, float]:
         """The command message's actuator signals (without enable and E2E fields) for
         ``action`` at ``state`` (:meth:`command_input`)."""
-        raise NotImplementedError
+
+    @abstractmethod
+    def zero_command(self) -> dict[str, float]:
+        """The actuator signals of the stop command (sent with enable = 0)."""
 
     def command_input(
         self, policy_state: NDArray[np.float64], estimate: NDArray[np.float64]
@@ -116,11 +109,13 @@ class Task:
                 out.append(a)
         return out
 
-    # The task's filter and ``hil learn`` strategy, named as "module:attribute" and imported
-    # only when asked for (as Gymnasium's entry points are): the task module stays below the
-    # code that implements it, and nothing else has to know which task uses which.
+    # -- the code the task names: its filter, its ``hil learn`` strategy and its outcome.
+    # The filter and the strategy are "module:attribute" entry points imported only when
+    # asked for (as Gymnasium's are): the task module stays below the code that implements
+    # them, and nothing else has to know which task uses which.
     estimator_entry: str  # a class of ``hil.estimation``: cls(period, **estimator_options())
     learner_entry: str  # a function of ``hil.learning``: f(task, method, seed=, goal_cycles=, ...)
+    outcome_kind: type[Outcome]  # CyclesInside or TimeToGoal (below)
 
     def estimator_options(self) -> dict[str, Any]:
         """Keyword arguments of the task's estimator besides the period."""
@@ -131,51 +126,25 @@ class Task:
         cls = load_entry(self.estimator_entry)
         return cls(self.period if period is None else period, **self.estimator_options())
 
-    outcome_kind: type[Outcome]  # CyclesInside or TimeToGoal (below)
-
     def outcome(self, period: float | None = None) -> Outcome:
         """A fresh tracker of the run's outcome (``summary.json``'s ``outcome``)."""
         return self.outcome_kind(self, self.period if period is None else period)
 
-    # ``hil learn``'s episodes, the same for every learning strategy of the task.
-    def evaluation_episode(self, goal_cycles: int, cap: int) -> tuple[int, Any]:
-        """(steps, start) of an evaluation episode: ``start`` None is a person-like start."""
-        raise NotImplementedError
+    # -- training: from logs (``hil train``, the shipped examples) and on the rig (``hil
+    # learn``), the same for every learning strategy of the task
+    train_settings: dict[str, Any]  # the ``crpi.train`` overrides measured to work here
+    explore_episodes: int  # the random-policy episodes of the shipped exploration example
+    learn_max_resets: int = 50  # ``hil learn``'s budget defaults
+    learn_max_minutes: float = 10.0
 
-    def learn_goal_reached(self, steps: int, outcome: dict[str, Any], goal_cycles: int) -> bool:
-        """Whether an evaluation episode reached ``hil learn``'s goal."""
-        raise NotImplementedError
-
-    def learn_score(self, steps: int, outcome: dict[str, Any]) -> float:
-        """An evaluation episode's score: the best one is kept (``best.npz``)."""
-        raise NotImplementedError
-
-    def zero_command(self) -> dict[str, float]:
-        """The actuator signals of the stop command (sent with enable = 0)."""
-        raise NotImplementedError
-
-    def reward(self, state: NDArray[np.float64]) -> float:
-        raise NotImplementedError
-
-    def absorbing(self, state: NDArray[np.float64]) -> bool:
-        raise NotImplementedError
-
-    def initial_state(self, rng: np.random.Generator) -> NDArray[np.float64]:
-        """A plant state drawn from the exploration start distribution."""
-        raise NotImplementedError
-
-    def policy_state(self, plant_state: NDArray[np.float64]) -> NDArray[np.float64]:
-        """The policy's state vector from a full plant state."""
-        raise NotImplementedError
-
+    @abstractmethod
     def person_start(self, rng: np.random.Generator) -> NDArray[np.float64]:
         """A plant state a person can set by hand on a real rig (``hil learn``'s resets),
         as SimControl stages it on the emulator."""
-        raise NotImplementedError
 
+    @abstractmethod
     def reset_instructions(self, start: NDArray[np.float64] | None) -> str:
         """What the operator is asked to do before an episode (``--manual-reset``)."""
-        raise NotImplementedError
 
     def start_problems(self, first: NDArray[np.float64], state: NDArray[np.float64]) -> list[str]:
         """Why the start an operator set is not one to act from (``hil learn
@@ -186,26 +155,46 @@ class Task:
         every start."""
         return []
 
+    @abstractmethod
     def episode_outcome(self, steps: int, absorbed: bool) -> dict[str, Any]:
         """The task's outcome of one episode of ``steps`` actions, ``absorbed`` when it ended
         in an absorbing state (``hil learn``)."""
-        raise NotImplementedError
 
-    # ``hil demo``: how long the task runs in the demo (None: not in it), what its summary
-    # says in words, and whether the run did its job.
+    @abstractmethod
+    def evaluation_episode(self, goal_cycles: int, cap: int) -> tuple[int, Any]:
+        """(steps, start) of an evaluation episode: ``start`` None is a person-like start."""
+
+    @abstractmethod
+    def learn_goal_reached(self, steps: int, outcome: dict[str, Any], goal_cycles: int) -> bool:
+        """Whether an evaluation episode reached ``hil learn``'s goal."""
+
+    @abstractmethod
+    def learn_score(self, steps: int, outcome: dict[str, Any]) -> float:
+        """An evaluation episode's score: the best one is kept (``best.npz``)."""
+
+    # -- ``hil demo``: how long the task runs in the demo (None: not in it), what its
+    # summary says in words, and whether the run did its job
     demo_seconds: float | None = None
-    # ``hil demo --<name>``: collect this many exploration episodes on a fresh emulator, train
-    # from their CAN logs, then run (None: no such demo).
+    demo_after_goal: float | None = None  # stop this long after the goal
+    # ``hil demo --<name>``: collect this many exploration episodes on a fresh emulator,
+    # train from their CAN logs, then run (None: no such demo)
     demo_from_logs_episodes: int | None = None
     demo_cycles: int = 0  # the length of that run
 
+    @abstractmethod
     def summary_line(self, summary: dict[str, Any]) -> str:
         """The run's outcome in words, from its summary."""
-        raise NotImplementedError
 
+    @abstractmethod
     def goal_met(self, summary: dict[str, Any]) -> bool:
         """Whether a run (its summary) did the task's job."""
-        raise NotImplementedError
+
+    # -- the recorder's rerun layout: which measured signal shows which state component
+    # ("state vs measured" views; names that agree pair up by themselves), and the two
+    # measured signals that draw a path in the plane, with the goal line y = goal_y
+    rerun_pairs: dict[str, str] = {}  # noqa: RUF012
+    rerun_path_xy: tuple[str, str] | None = None
+    rerun_goal_y: float | None = None
 
     def describe(self) -> dict[str, Any]:
         return {
@@ -228,7 +217,7 @@ def load_entry(entry: str) -> Any:
         raise ValueError(f"the entry point {entry!r} names nothing importable: {exc}") from None
 
 
-class Outcome:
+class Outcome(ABC):
     """The outcome of a run, one acting cycle at a time, as ``summary.json``'s ``outcome``
     reports it (``result``)."""
 
@@ -237,9 +226,9 @@ class Outcome:
         self.period = period
         self.result: dict[str, Any] = {}
 
+    @abstractmethod
     def update(self, policy_state: NDArray[np.float64], cycle: int) -> None:
         """``cycle``: the number of acting cycles so far, this one included."""
-        raise NotImplementedError
 
 
 class CyclesInside(Outcome):
@@ -307,9 +296,9 @@ class BalancingTask(Task):
     person_speeds: dict[str, float]
     person_words: dict[str, tuple[str, str, str]]  # state -> (what, unit, measured from)
 
+    @abstractmethod
     def person_box(self) -> dict[str, float]:
         """The person-like box: policy state name -> half-width about 0."""
-        raise NotImplementedError
 
     def person_tolerance(self, name: str) -> float:
         """One encoder count of the measured signal behind policy state ``name``."""
@@ -339,9 +328,9 @@ class BalancingTask(Task):
         return out
 
     @property
+    @abstractmethod
     def region_text(self) -> str:
         """The region the plant must stay in, in words (``hil demo``'s summary)."""
-        raise NotImplementedError
 
     def episode_outcome(self, steps: int, absorbed: bool) -> dict[str, Any]:
         """Cycles balanced: the acted steps, every one of them inside the region (an episode

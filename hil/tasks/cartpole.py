@@ -7,10 +7,10 @@ transition that leaves that region is absorbing. gamma 0.95, control period 0.05
 Our choices (the paper gives no numbers): three force levels, -8, 0 and +8 N, and
 exploration episodes starting uniformly in the box ``start_spread`` around (0, 0, 0, 0):
 |x| <= 0.3 m, |x_dot| <= 0.3 m/s, |theta| <= 0.15 rad, |theta_dot| <= 0.3 rad/s. The paper
-says only "near (0, 0, 0, 0)". We first used +-0.05 in every component: random episodes then
-last about 7.5 steps, the cart never travels far enough for the position limit to be seen,
-and no method we tried learned a policy that balanced for more than ~70 steps
-(docs/learning-cartpole.md). The wider box puts the track limits into the data.
+says only "near (0, 0, 0, 0)". From +-0.05 in every component random episodes last about 7.5
+steps, the cart never travels far enough for the position limit to be seen, and no method we
+tried learned a policy that balanced for more than ~70 steps (docs/learning-cartpole.md). The
+wider box puts the track limits into the data.
 
 ``hil learn`` starts every episode where a person can (``person_start``) and learns from a
 fitted model's synthetic episodes over that wide box; its learner trains CRPI with a quadratic
@@ -70,7 +70,7 @@ class CartPoleTask(BalancingTask):
         return np.asarray(plant_state, dtype=np.float64)[:4].copy()
 
     # What a person sets by hand between episodes: the cart near the centre and the pole
-    # near upright, both at rest (``hil learn``; issue 12).
+    # near upright, both at rest (``hil learn``).
     person_x = 0.1
     person_theta = 0.05
 

@@ -6,7 +6,7 @@ force of -50, 0 or +50 N on the pendulum's cart; the plant adds uniform noise in
 gamma 0.95 and a control period of 0.1 s, LSPI's. Exploration episodes start uniformly in
 +-0.1 around (0, 0), as in ``firmware_sim.plants.pendulum.collect_random_episodes``.
 
-This is the third task (issue 13): it needs this module, the plant module
+As every task, it needs this module, the plant module
 ``firmware_sim/plants/pendulum.py``, its two messages in the DBC, a line in each registry
 (``hil.tasks.TASKS``, ``firmware_sim.plants.PLANTS``), and its filter
 (``hil.estimation.pendulum``). Nothing else names it.

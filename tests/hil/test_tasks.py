@@ -83,3 +83,67 @@ def test_p3at_exploration_box():
     assert np.all(poses.min(axis=0) < lo + 0.05 * (hi - lo))
     assert np.all(poses.max(axis=0) > hi - 0.05 * (hi - lo))
     assert P3AT.max_episode_steps == 10
+
+
+# The required part of a task: what every task must implement itself.
+REQUIRED = {
+    "reward", "absorbing", "initial_state", "policy_state",  # the decision problem
+    "command", "zero_command",  # the wire
+    "person_start", "reset_instructions", "episode_outcome", "evaluation_episode",
+    "learn_goal_reached", "learn_score",  # hil learn
+    "summary_line", "goal_met",  # hil demo
+}  # fmt: skip
+
+
+def _with(base: type, methods: set[str], **attrs: object) -> type:
+    """A subclass of ``base`` whose ``methods`` do nothing (and whose properties among them
+    return nothing)."""
+
+    def stub(*args: object) -> None:
+        return None
+
+    body: dict[str, object] = {m: stub for m in methods}
+    for m in methods:
+        if isinstance(getattr(base, m, None), property):
+            body[m] = property(stub)
+    return type(f"Partial{base.__name__}", (base,), {**body, **attrs})
+
+
+def test_the_required_methods_of_a_task_are_abstract():
+    from hil.tasks.base import BalancingTask, Task
+
+    assert Task.__abstractmethods__ == REQUIRED
+    # A balancing task has the wire, the learning episodes and the demo's summary already;
+    # it names its person-like box and its region.
+    assert BalancingTask.__abstractmethods__ == {
+        "reward", "absorbing", "initial_state", "policy_state", "person_start",
+        "reset_instructions", "person_box", "region_text",
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize("missing", sorted(REQUIRED))
+def test_a_task_missing_a_required_method_fails_when_instantiated(missing):
+    from hil.tasks.base import Task
+
+    _with(Task, REQUIRED)()  # every one of them given: it instantiates
+    partial = _with(Task, REQUIRED - {missing})
+    with pytest.raises(TypeError, match=missing):
+        partial()
+
+
+@pytest.mark.parametrize("missing", ["person_box", "region_text", "reward"])
+def test_a_balancing_task_missing_a_required_method_fails_when_instantiated(missing):
+    from hil.tasks.base import BalancingTask
+
+    required = set(BalancingTask.__abstractmethods__)
+    _with(BalancingTask, required, default_forces=(-1.0, 1.0))()
+    with pytest.raises(TypeError, match=missing):
+        _with(BalancingTask, required - {missing}, default_forces=(-1.0, 1.0))()
+
+
+def test_every_task_sets_every_attribute_the_interface_declares():
+    from hil.tasks.base import Task
+
+    for task in TASKS.values():
+        missing = [name for name in Task.__annotations__ if not hasattr(task, name)]
+        assert not missing, f"{task.name} lacks {missing}"
