@@ -3,8 +3,8 @@
 The CAN logs are replayed through the controller's own filter and task code (``hil.logs``),
 so the states a policy is trained on are the states the loop computes online. The learning
 itself is ``crpi`` (``crpi.train_options``: ``crpi train``'s settings and JSON line); the
-library never imports this module, and ``crpi train --from-logs`` / ``crpi extract`` are kept
-as the same commands, whose CLI imports it only when they run.
+library never imports this module, and ``crpi train --from-logs`` / ``crpi extract`` are the
+same commands, whose CLI imports it only when they run.
 
 By default the logs are learned from as ``hil learn`` learns from its episodes: with the
 task's own learner (``--learner task``), which for the cart-pole fits a model of the rig to the
@@ -85,9 +85,10 @@ def _learner_for(args: argparse.Namespace, task: Any) -> Any:
     """The task's learner for logs, or None when it does not learn from any logs."""
     from hil.learning import make_learner
 
-    if not getattr(make_learner(task), "fits_logs", False):
+    default = make_learner(task)
+    if not getattr(default, "fits_logs", False):
         return None
-    train = dict(make_learner(task).options.get("train") or {})
+    train = dict(default.options.get("train") or {})
     train.update({k: getattr(args, k) for k in _CRPI_KEYS if getattr(args, k, None) is not None})
     if args.no_constant:
         train["constant"] = False
