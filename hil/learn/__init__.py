@@ -6,12 +6,11 @@ and the rebuild of its final policy (:mod:`hil.learn.folder`), and its signal ha
 (:mod:`hil.learn.signals`). The learning itself is :mod:`hil.learning`.
 """
 
-from hil.episodes import Stopped
 from hil.learn.command import add_parser, emulator_command, learn_command
 from hil.learn.folder import BEST, LEARN_JSON, LearnError, LearnFolder, make_learner_from, rebuild
 from hil.learn.rig import CanRig, episode_samples, episode_trace
 from hil.learn.signals import Signals
-from hil.learning.api import WARMUP_CYCLES
+from hil.learning.api import WARMUP_CYCLES  # the warm-up of every episode
 
 __all__ = [
     "BEST",
@@ -21,7 +20,6 @@ __all__ = [
     "LearnError",
     "LearnFolder",
     "Signals",
-    "Stopped",
     "add_parser",
     "emulator_command",
     "episode_samples",
