@@ -84,9 +84,10 @@ def _learner_for(args: argparse.Namespace, task: Any) -> Any:
     """The task's learner for logs, or None when it does not learn from any logs."""
     from hil.learning import make_learner
 
-    if not getattr(make_learner(task), "fits_logs", False):
+    default = make_learner(task)
+    if not getattr(default, "fits_logs", False):
         return None
-    train = dict(make_learner(task).options.get("train") or {})
+    train = dict(default.options.get("train") or {})
     train.update({k: getattr(args, k) for k in _CRPI_KEYS if getattr(args, k, None) is not None})
     if args.no_constant:
         train["constant"] = False
