@@ -2,12 +2,13 @@
 
 - the task is the one extension point: outside ``hil/tasks/`` and ``firmware_sim/plants/`` no
   module holds a string that names a task (the registries and the DBC's value table do);
-- imports go one way: ``crpi`` imports nothing of ``hil`` or ``firmware_sim``, not even inside
-  a function; ``hil`` imports nothing of ``firmware_sim`` at module level (the demo and the
-  policy build start the emulator, and import it only then); ``firmware_sim`` uses of ``hil``
-  only the wire contract (``hil.protocol``), the bus (``hil.bus``) and the tasks
-  (``hil.tasks``); nothing in ``crpi`` or ``hil`` imports ``benchmarks``, not even inside a
-  function (an installed package has no ``benchmarks``).
+- imports go down the floors of ``FLOORS`` (docs/architecture.md draws them), at module level
+  and inside functions alike: ``crpi`` imports nothing of ours; ``hil`` imports nothing of
+  ``firmware_sim`` (``hil.emulator`` starts it by its command line); ``firmware_sim`` uses of
+  ``hil`` only the wire contract (``hil.protocol``), the bus (``hil.bus``) and the tasks
+  (``hil.tasks``); nothing in ``crpi`` or ``hil`` imports ``benchmarks`` (an installed package
+  has none);
+- no module of ``crpi``, ``hil`` or ``firmware_sim`` is over 500 lines.
 """
 
 from __future__ import annotations
@@ -28,20 +29,71 @@ def sources(package: str) -> list[Path]:
     return sorted((ROOT / package).rglob("*.py"))
 
 
+#: The floors, bottom first: a module may import from its own floor and those below, never
+#: from one above. A module's floor is that of the longest prefix naming it; a module no
+#: prefix names fails the test, so a new package gets its floor by a decision.
+FLOORS: tuple[tuple[str, ...], ...] = (
+    ("crpi",),
+    ("hil.protocol", "hil.bus", "hil.emulator", "hil"),
+    ("hil.tasks",),
+    ("hil.estimation", "hil.recording", "hil.policies"),
+    ("hil.learning", "hil.logs"),
+    ("hil.loop",),
+    ("hil.run",),
+    ("hil.episodes",),
+    ("hil.cli", "hil.collect", "hil.learn", "hil.train", "hil.replay", "hil.demo",
+     "hil.policies.build"),
+    ("firmware_sim",),
+)  # fmt: skip
+OURS = ("crpi", "hil", "firmware_sim")
+MAX_LINES = 500
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def floor_of(module: str) -> int | None:
+    best: tuple[int, int] | None = None  # (prefix length, floor)
+    for floor, prefixes in enumerate(FLOORS):
+        for prefix in prefixes:
+            if (module == prefix or module.startswith(prefix + ".")) and (
+                best is None or len(prefix) > best[0]
+            ):
+                best = (len(prefix), floor)
+    return None if best is None else best[1]
+
+
+def imports(
+    path: Path, *, module_level_only: bool = False, source: str | None = None
+) -> list[tuple[int, str]]:
+    """(line, module) of every import of the file (or of ``source``, as if it were that
+    file): inside functions too, unless ``module_level_only`` (then not under an ``if`` such
+    as ``if TYPE_CHECKING:``). A relative import is resolved against the file's package."""
+    tree = ast.parse(path.read_text(encoding="utf-8") if source is None else source)
+    package = module_name(path).split(".")
+    if path.name != "__init__.py":
+        package = package[:-1]
+    nodes = tree.body if module_level_only else list(ast.walk(tree))
+    out: list[tuple[int, str]] = []
+    for n in nodes:
+        if isinstance(n, ast.Import):
+            out += [(n.lineno, a.name) for a in n.names]
+        elif isinstance(n, ast.ImportFrom):
+            if n.level:
+                base = package[: len(package) - (n.level - 1)]
+                out.append((n.lineno, ".".join([*base, *([n.module] if n.module else [])])))
+            elif n.module:
+                out.append((n.lineno, n.module))
+    return out
+
+
 def module_level_imports(path: Path) -> list[str]:
     """The modules a file imports when it is imported (not inside functions)."""
-    tree = ast.parse(path.read_text(encoding="utf-8"))
-    out: list[str] = []
-    for node in tree.body:
-        nodes = [node]
-        if isinstance(node, ast.If):  # e.g. ``if TYPE_CHECKING:`` imports nothing at run time
-            continue
-        for n in nodes:
-            if isinstance(n, ast.Import):
-                out += [a.name for a in n.names]
-            elif isinstance(n, ast.ImportFrom) and n.module and n.level == 0:
-                out.append(n.module)
-    return out
+    return [m for _, m in imports(path, module_level_only=True)]
 
 
 def test_no_module_outside_the_task_homes_names_a_task() -> None:
@@ -58,35 +110,46 @@ def test_no_module_outside_the_task_homes_names_a_task() -> None:
     assert not hits, "task names outside hil/tasks and firmware_sim/plants:\n" + "\n".join(hits)
 
 
-@pytest.mark.parametrize(
-    "package, forbidden",
-    [("crpi", ("hil", "firmware_sim")), ("hil", ("firmware_sim",))],
-)
-def test_imports_go_one_way(package: str, forbidden: tuple[str, ...]) -> None:
-    bad = [
-        f"{p.relative_to(ROOT)} imports {m}"
-        for p in sources(package)
-        for m in module_level_imports(p)
-        if m.split(".")[0] in forbidden
+def test_every_module_has_a_floor() -> None:
+    lost = [
+        module_name(p) for pkg in PACKAGES for p in sources(pkg) if floor_of(module_name(p)) is None
     ]
-    assert not bad, "\n".join(bad)
+    assert not lost, f"modules on no floor of FLOORS: {lost}"
 
 
-def test_crpi_imports_nothing_of_ours_even_inside_a_function() -> None:
+def up_a_floor(path: Path, source: str | None = None) -> list[str]:
+    """The imports of one file that go to a higher floor (or to a module of ours on none)."""
+    own = floor_of(module_name(path))
+    assert own is not None, path
     bad = []
-    for path in sources("crpi"):
-        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-            names = []
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                names = [node.module]
-            bad += [
-                f"{path.relative_to(ROOT)}:{node.lineno} imports {m}"
-                for m in names
-                if m.split(".")[0] in ("hil", "firmware_sim")
-            ]
-    assert not bad, "\n".join(bad)
+    for line, target in imports(path, source=source):
+        if target.split(".")[0] not in OURS:
+            continue
+        floor = floor_of(target)
+        if floor is None or floor > own:
+            bad.append(
+                f"{path.relative_to(ROOT)}:{line} ({FLOORS[own][0]}, floor {own}) imports "
+                f"{target} (floor {floor})"
+            )
+    return bad
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_no_import_runs_up_a_floor_even_inside_a_function(package: str) -> None:
+    bad = [b for path in sources(package) for b in up_a_floor(path)]
+    assert not bad, "imports up a floor:\n" + "\n".join(bad)
+
+
+def test_the_floor_check_sees_an_import_inside_a_function() -> None:
+    """Not blind to what it is for: inside a function of a task module, importing the loop
+    or the emulator's code is up a floor; the contract and crpi are not."""
+    probe = ROOT / "hil" / "tasks" / "probe.py"  # never written: its source is given
+    up = "def f():\n    from hil.loop import Controller\n    import firmware_sim.node\n"
+    down = "def f():\n    from hil.protocol import Codec\n    import crpi\n"
+    assert len(up_a_floor(probe, up)) == 2
+    assert up_a_floor(probe, down) == []
+    relative = "def f():\n    from ..loop import Controller\n"
+    assert len(up_a_floor(probe, relative)) == 1
 
 
 def test_the_emulator_uses_only_the_contract_and_the_tasks_of_the_controller() -> None:
@@ -94,25 +157,28 @@ def test_the_emulator_uses_only_the_contract_and_the_tasks_of_the_controller() -
     bad = [
         f"{p.relative_to(ROOT)} imports {m}"
         for p in sources("firmware_sim")
-        for m in module_level_imports(p)
+        for _, m in imports(p)
         if m.split(".")[0] == "hil" and not m.startswith(allowed)
     ]
     assert not bad, "\n".join(bad)
 
 
-@pytest.mark.parametrize("package", ["crpi", "hil"])
-def test_the_library_and_the_controller_never_import_the_benchmarks(package: str) -> None:
-    bad = []
-    for path in sources(package):
-        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-            names = []
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                names = [node.module]
-            bad += [
-                f"{path.relative_to(ROOT)}:{node.lineno} imports {m}"
-                for m in names
-                if m.split(".")[0] == "benchmarks"
-            ]
+@pytest.mark.parametrize("package", PACKAGES)
+def test_nothing_imports_the_benchmarks(package: str) -> None:
+    bad = [
+        f"{p.relative_to(ROOT)}:{line} imports {m}"
+        for p in sources(package)
+        for line, m in imports(p)
+        if m.split(".")[0] == "benchmarks"
+    ]
     assert not bad, "\n".join(bad)
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_no_module_is_over_500_lines(package: str) -> None:
+    long = {
+        str(p.relative_to(ROOT)): n
+        for p in sources(package)
+        if (n := len(p.read_text(encoding="utf-8").splitlines())) > MAX_LINES
+    }
+    assert not long, f"modules over {MAX_LINES} lines (split them by job): {long}"
