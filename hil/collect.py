@@ -11,7 +11,7 @@ reads 3 frames with ``enable = 0`` before it acts again (the filter's warm-up), 
 first state is the reset state after 3 periods at rest.
 
 Everything goes into the run folder like any ``hil run``: the CAN log is the dataset
-(``crpi extract --from-logs`` / ``crpi train --from-logs`` turn it into samples).
+(``hil extract`` / ``hil train --from-logs`` turn it into samples).
 """
 
 from __future__ import annotations
@@ -119,7 +119,7 @@ def add_parser(sub: Any) -> None:
         description="Run random-policy exploration episodes against a node and record them "
         "(CAN log, rerun run.rrd, summary.json). On the emulator each episode starts from the "
         "task's exploration distribution through SimControl; --manual-reset is for a real "
-        "rig. Train from the recording with crpi train --from-logs FOLDER.",
+        "rig. Train from the recording with hil train --from-logs FOLDER.",
     )
     add_task_option(p)
     p.add_argument("--episodes", required=True, type=int, help="how many episodes")

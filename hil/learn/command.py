@@ -16,8 +16,8 @@ policy (hil.learning.learn), until an evaluation meets the task's goal or the bu
 
 Each episode is one recorded controller run (episodes/NNNN-<kind>/: can.log, rerun run.rrd,
 run.json, summary.json); the learner trains on the samples replayed from those CAN logs
-(hil.logs), exactly what crpi train --from-logs reads, so that the
-final policy can be rebuilt from the folder (crpi train --from-logs DIR). learn.json holds the
+(hil.logs), exactly what hil train --from-logs reads, so that the
+final policy can be rebuilt from the folder (hil train --from-logs DIR). learn.json holds the
 settings, one row per iteration and one per episode, rewritten atomically after each
 episode; best.npz is the best policy so far. --resume DIR continues a stopped run with its
 recorded settings (docs/learn.md).

@@ -1,4 +1,5 @@
-"""Samples from recorded CAN logs: what ``crpi extract/train --from-logs`` and ``hil replay`` read.
+"""Samples from recorded CAN logs: what ``hil extract``, ``hil train --from-logs`` and
+``hil replay`` read.
 
 A sample is a pair of consecutive cycles of one episode (:func:`replay_frames`), both
 measured, where the first sent an enabled command: (state, action, reward, next state,

@@ -9,7 +9,7 @@ in lockstep, seed 2014, the nominal plant):
    log gzipped with its ``run.json`` and ``summary.json`` (the rerun recordings are left out:
    ``hil replay`` rebuilds them from the logs);
 2. the shipped policy ``hil/policies/<task>.npz`` is then rebuilt from that folder alone
-   (``hil.learn.rebuild``, what ``crpi train --from-logs logs/examples/<task>-learn`` does),
+   (``hil.learn.rebuild``, what ``hil train --from-logs logs/examples/<task>-learn`` does),
    and checked to equal the policy ``hil learn`` wrote.
 
 ``--explore`` also records the random-policy exploration logs of ``hil collect``
