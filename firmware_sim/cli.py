@@ -301,7 +301,7 @@ def _serve(args: argparse.Namespace) -> int:
         "mode": args.mode,
         "pid": os.getpid(),
         "variant": args.variant,
-        "plant_params": params_dict(params),
+        "plant_params": None if params is None else params_dict(params),
         "hands": bool(args.hands),
     }
     if args.interface is None:

@@ -215,7 +215,7 @@ class NodeFirmware:
         self.codec = Codec()
         self.rng = np.random.default_rng(seed)
         self.adapter = spec.node_plant(self.rng, noise=noise, params=params)
-        self.params: Any = self.adapter.plant.params
+        self.params: Any = getattr(self.adapter.plant, "params", None)  # None: no constants
         self.sender = E2ESender(self.codec, self.task.measurement_message)
         self.cmd_rx = E2EReceiver(self.codec, self.task.command_message)
         self.state = NodeState.BOOT

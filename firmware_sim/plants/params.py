@@ -138,6 +138,12 @@ def params_dict(params: object) -> dict[str, int | float]:
 def plant_params(
     plant: str, variant: int = 0, overrides: Mapping[str, object] | None = None
 ) -> Any:
-    """``plant``'s ``Params.variant(variant)`` with ``overrides`` applied (validated)."""
+    """``plant``'s ``Params.variant(variant)`` with ``overrides`` applied (validated). None
+    for a plant without parameters (``PlantSpec.params_class`` None) when neither a variant
+    nor an override is asked for; asked for, the ValueError names the plants that have them."""
+    from firmware_sim.plants import get_plant
+
+    if get_plant(plant).params_class is None and not variant and not overrides:
+        return None
     base = params_class(plant).variant(variant)
     return with_overrides(base, overrides or {})
