@@ -70,7 +70,9 @@ def collect(episodes: int, seed: int, box: tuple[float, ...]) -> dict[str, np.nd
             obs = nxt
             if term:
                 break
-    names = ("states", "actions", "rewards", "next_states", "absorbing", "episode")
+    from crpi.samples import SAMPLE_FIELDS
+
+    names = (*SAMPLE_FIELDS, "episode")
     return {n: np.array(c) for n, c in zip(names, zip(*rows, strict=True), strict=True)}
 
 

@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from crpi.samples import SAMPLE_FIELDS
 from hil.learning.api import Budget, EpisodeRequest, EpisodeResult
 
 PERSON_X = 0.1  # m
@@ -143,8 +144,8 @@ class SimRig:
             if done:
                 break
             s = nxt
-        names = ("states", "actions", "rewards", "next_states", "absorbing")
-        samples = {n: np.array(c) for n, c in zip(names, zip(*rows, strict=True), strict=True)}
+        columns = zip(*rows, strict=True)
+        samples = {n: np.array(c) for n, c in zip(SAMPLE_FIELDS, columns, strict=True)}
         return EpisodeResult(
             samples=samples,
             steps=steps,

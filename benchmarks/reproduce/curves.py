@@ -99,7 +99,7 @@ def _curve(
 ) -> tuple[list[int], list[int]]:
     """(balancing steps, number of samples) for each N in ``episodes``."""
     from crpi import Samples, train
-    from crpi.subsampling import make_subsampler
+    from crpi.subsampling import METHODS, SUBSAMPLERS, make_subsampler
     from crpi.train import DEFAULTS
 
     data: dict[str, Any]
@@ -123,9 +123,10 @@ def _curve(
     else:
         raise ValueError(f"unknown task {task!r}")
     sub = None
-    if method in ("crpi-kmeans", "crpi-fcm"):
+    sub_name = METHODS[method]
+    if sub_name is not None and SUBSAMPLERS[sub_name].warm_starts:
         k = overrides.get("n_subset", DEFAULTS["n_subset"])
-        sub = make_subsampler(method.split("-")[1], n_clusters=k, seed=seed)
+        sub = make_subsampler(sub_name, n_clusters=k, seed=seed)
     steps, sizes = [], []
     for n in episodes:
         keep = data["episode"] < n
