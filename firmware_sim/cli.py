@@ -145,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     load.add_argument(
         "--max-seconds", type=float, help="stop by itself after this many seconds (for scripts)"
     )
-    from firmware_sim.faults import add_proxy_parser
+    from firmware_sim.proxy_cli import add_proxy_parser
 
     add_proxy_parser(sub)
     return parser
@@ -363,7 +363,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "load":
         return _load(args)
     if args.command == "proxy":
-        from firmware_sim.faults import run_proxy
+        from firmware_sim.proxy_cli import run_proxy
 
         return run_proxy(args)
     return _serve(args)

@@ -26,6 +26,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from crpi import SAMPLE_FIELDS
 from hil.tasks import CARTPOLE, P3AT, Task
 
 __all__ = ["CartPoleEnv", "P3atEnv", "random_episodes"]
@@ -157,7 +158,7 @@ def random_episodes(
     env_id: str, n_episodes: int, seed: int = 0, **env_kwargs: Any
 ) -> dict[str, np.ndarray]:
     """Random-policy episodes of a registered environment, as the arrays ``crpi.Samples``
-    takes (``states, actions, rewards, next_states, absorbing, episode``). Episode e resets
+    takes (``crpi.SAMPLE_FIELDS``, then ``episode``). Episode e resets
     with seed ``seed + e``; actions come from ``np.random.default_rng(seed)``. ``env_kwargs``
     go to ``gym.make`` (e.g. ``variant=3``)."""
     env = gym.make(env_id, **env_kwargs)
@@ -173,5 +174,5 @@ def random_episodes(
             if term or trunc:
                 break
     env.close()
-    names = ("states", "actions", "rewards", "next_states", "absorbing", "episode")
+    names = (*SAMPLE_FIELDS, "episode")
     return {n: np.array(col) for n, col in zip(names, zip(*rows, strict=True), strict=True)}

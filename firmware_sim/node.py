@@ -35,30 +35,35 @@ frame was read from the bus, ``msg.timestamp``) before the answer is sampled and
 watchdog and the heartbeat come after. In lockstep mode the period is integrated as soon as
 the cycle's valid command arrives (while the host works), and the next Sync is answered
 without integrating; when no valid command came (the watchdog case, the first cycles) the
-Sync advances the period itself, as before. The trajectory is the same bit for bit: what the
-early advance did is undone (plant and generator restored) when anything that would have come
+Sync advances the period itself. The trajectory is the same bit for bit: what the early
+advance did is undone (plant and generator restored) when anything that would have come
 before it arrives first, a second valid command or a SimControl, and redone at the Sync.
-``NodeStats`` measures the answer time in the node (``answer_us_p50`` / ``answer_us_p99`` /
-``answer_us_max``, from the Sync's arrival to the answer's write) and the most plant time
-integrated between a Sync and its answer (``sync_integrated_us_max``).
+``NodeStats`` (:mod:`firmware_sim.node_stats`) measures the answer time in the node
+(``answer_us_p50`` / ``answer_us_p99`` / ``answer_us_max``, from the Sync's arrival to the
+answer's write) and the most plant time integrated between a Sync and its answer
+(``sync_integrated_us_max``).
+
+This module is the firmware: the serve loop, Sync, commands, watchdog, heartbeat and the
+lockstep early advance. SimControl and the plant set by hand are the emulator's harness,
+:class:`firmware_sim.node_harness.NodeHarness`, the base of :class:`NodeFirmware`.
 """
 
 from __future__ import annotations
 
-import collections
 import copy
 import math
 import queue
 import threading
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import can
 import numpy as np
 
-from firmware_sim.hands import KEPT_STARTS, Hands, hands_plants, serves
+from firmware_sim.hands import Hands, hands_plants, serves
+from firmware_sim.node_harness import NodeHarness
+from firmware_sim.node_stats import Injection, NodeStats
 from firmware_sim.plants import get_plant
 from hil.protocol import (
     Codec,
@@ -68,7 +73,6 @@ from hil.protocol import (
     FaultBits,
     NodeState,
     ProtocolError,
-    SimCommand,
 )
 from hil.tasks import get_task
 
@@ -79,92 +83,9 @@ MAX_FRAMES_PER_TICK = 64  # frames taken off the queue before each tick (serve)
 HEARTBEAT_PERIOD = 0.1
 REALTIME_TICK = 0.001  # realtime: the plant is kept integrated this close to the wall clock
 IDLE_WAIT = 0.01  # the longest recv() wait of the serve loop
-ANSWER_SAMPLES = 4096  # answer times kept for the percentiles (the latest ones)
 
 
-@dataclass
-class Injection:
-    """Faults injected through SimControl."""
-
-    drop: float = 0.0
-    corrupt: float = 0.0
-    delay: float = 0.0
-    silent: bool = False
-
-    @property
-    def active(self) -> bool:
-        return self.drop > 0 or self.corrupt > 0 or self.delay > 0 or self.silent
-
-
-@dataclass
-class NodeStats:
-    syncs: int = 0
-    answers: int = 0
-    commands_ok: int = 0
-    bad_crc: int = 0
-    stale_sync: int = 0
-    repeated: int = 0
-    wrong_length: int = 0
-    unknown_frames: int = 0
-    other_frames: int = 0
-    watchdog_trips: int = 0
-    heartbeats: int = 0
-    resets: int = 0
-    dropped_injected: int = 0
-    corrupted_injected: int = 0
-    sim_controls: int = 0
-    reboots: int = 0
-    repeated_syncs: int = 0
-    extra: dict[str, int] = field(default_factory=dict)
-    # Answer time in the node: from the Sync's arrival (``msg.timestamp``: for the SLCAN pty
-    # the moment its bytes were read) to the answer's write, over the latest ANSWER_SAMPLES
-    # answers (the percentiles are refreshed by :meth:`summarize`, which serve() calls).
-    answer_us_p50: float = 0.0
-    answer_us_p99: float = 0.0
-    answer_us_max: float = 0.0
-    # The most plant time integrated between a Sync's arrival and its answer (us): realtime,
-    # the remainder since the last tick; lockstep, a period when the Sync advanced it.
-    sync_integrated_us_max: float = 0.0
-    # lockstep: periods integrated at the cycle's command (ahead of the Sync), at the Sync,
-    # and early advances undone (a second command or a SimControl came first)
-    advanced_at_command: int = 0
-    advanced_at_sync: int = 0
-    ahead_undone: int = 0
-    # Starts set by hand (the hands of ``--hands`` or :meth:`NodeFirmware.set_by_hand`), not
-    # by SimControl: how many, and the latest ones (plant states, oldest first).
-    by_hand: int = 0
-    by_hand_starts: list[list[float]] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        self._answer_us: collections.deque[float] = collections.deque(maxlen=ANSWER_SAMPLES)
-        self._integrated_us: collections.deque[float] = collections.deque(maxlen=ANSWER_SAMPLES)
-
-    def record_answer(self, us: float, integrated_us: float) -> None:
-        self._answer_us.append(us)
-        self._integrated_us.append(integrated_us)
-        if us > self.answer_us_max:
-            self.answer_us_max = us
-        if integrated_us > self.sync_integrated_us_max:
-            self.sync_integrated_us_max = integrated_us
-
-    def answer_times_us(self) -> list[float]:
-        """The answer times kept (the latest ANSWER_SAMPLES), oldest first."""
-        return list(self._answer_us)
-
-    def integrated_times_us(self) -> list[float]:
-        """The plant time integrated between each of those Syncs and its answer (us)."""
-        return list(self._integrated_us)
-
-    def summarize(self) -> NodeStats:
-        """Refresh ``answer_us_p50`` and ``answer_us_p99`` from the answer times kept."""
-        if self._answer_us:
-            a = np.asarray(self._answer_us, dtype=np.float64)
-            self.answer_us_p50 = float(np.percentile(a, 50))
-            self.answer_us_p99 = float(np.percentile(a, 99))
-        return self
-
-
-class NodeFirmware:
+class NodeFirmware(NodeHarness):
     """One emulated node on ``bus``. ``serve()`` runs it until ``stop()``.
 
     Parameters
@@ -403,7 +324,7 @@ class NodeFirmware:
         except ProtocolError:
             # A reading outside its field (never expected: sample() wraps and clips); the
             # firmware answers nothing rather than stop, and counts it.
-            self.stats.extra["encode_errors"] = self.stats.extra.get("encode_errors", 0) + 1
+            self.stats.count("encode_errors")
             return
         if inj.drop > 0 and self.rng.random() < inj.drop:
             self.stats.dropped_injected += 1
@@ -482,157 +403,6 @@ class NodeFirmware:
         self.state = NodeState.FAULT
         self.stats.watchdog_trips += 1
 
-    def _on_sim_control(self, msg: can.Message) -> None:
-        try:
-            _, v = self.codec.decode(msg)
-        except ProtocolError:
-            self.stats.wrong_length += 1
-            return
-        target = int(v.get("target_node", 0))
-        if target not in (0, self.node_id):
-            return
-        self.stats.sim_controls += 1
-        self._undo_ahead()  # as if the period were still to be integrated at the next Sync
-        cmd = int(v["command"])
-        if self.hands is not None and cmd in (SimCommand.RESET_RANDOM, SimCommand.RESET_TO_STATE):
-            self.hands.let_go()  # the test or trainer sets the plant, not the person
-        if cmd == SimCommand.RESET_RANDOM:
-            self._reset(self.task.initial_state(self.rng))
-        elif cmd == SimCommand.CLEAR_FAULTS:
-            self._clear_faults()
-        elif cmd == SimCommand.STAGE_STATE_01:
-            self._staged = {"state_0": v["state_0"], "state_1": v["state_1"]}
-        elif cmd == SimCommand.RESET_TO_STATE:
-            st = [
-                self._staged.get("state_0", 0.0),
-                self._staged.get("state_1", 0.0),
-                v["state_2"],
-                v["state_3"],
-            ]
-            n = len(self.task.plant_state_names)
-            self._reset(np.asarray(st[:n], dtype=np.float64))
-        elif cmd == SimCommand.SEED:
-            self.rng = np.random.default_rng(int(v["seed"]))
-            self.adapter.rng = self.rng
-            self.adapter.make()
-            if self.hands is not None:
-                self.hands.reseed(int(v["seed"]))
-        elif cmd == SimCommand.FAULTS:
-            self.injection = Injection(
-                drop=float(v["drop_percent"]) / 100.0,
-                corrupt=float(v["corrupt_percent"]) / 100.0,
-                delay=float(v["delay_ms"]) / 1000.0,
-                silent=bool(v["silent"]),
-            )
-            self.faults |= FaultBits.INJECTION
-        elif cmd == SimCommand.CLEAR_FAULT_INJECTION:
-            self.injection = Injection()
-            self.faults &= ~FaultBits.INJECTION
-        elif cmd == SimCommand.REBOOT:
-            self.reboot()
-        elif cmd == SimCommand.LINE_NOISE:
-            set_noise = getattr(self.bus, "set_line_noise", None)
-            if set_noise is None:
-                self.stats.extra["line_noise_unsupported"] = (
-                    self.stats.extra.get("line_noise_unsupported", 0) + 1
-                )
-            else:
-                set_noise(float(v["garbage_percent"]) / 100.0, int(self.rng.integers(2**32)))
-
-    def reboot(self) -> None:
-        """Restart the firmware (SimControl 7): what lives in its RAM is lost. The actuator
-        goes to zero, the alive counter starts again at 0, the last command and Sync and the
-        latched faults are forgotten, and the node passes BOOT (one Heartbeat) to READY as at
-        power-up. The plant, being physics, goes on; fault injection (the test harness's,
-        not the firmware's) stays."""
-        self.stats.reboots += 1
-        self._undo_ahead()
-        self.adapter.zero()
-        self.sender.reset()
-        self.cmd_rx.reset()
-        self.last_sync = None
-        self._last_sync_time = -math.inf
-        self._missed = 0
-        self.faults &= FaultBits.INJECTION
-        self.state = NodeState.BOOT
-        self._send_heartbeat()
-        self.state = NodeState.READY
-        self._send_heartbeat()
-
-    # ------------------------------------------------------------------ by hand
-    def set_by_hand(self, state: Any) -> None:
-        """Put the plant at ``state`` (the plant's state, ``Task.plant_state_names``) by
-        hand, as a person at the rig does: no frame on the bus, no fault cleared. Safe from
-        another thread (a test's scripted operator): the serve loop applies it at its next
-        tick (within ``IDLE_WAIT``); ``stats.by_hand`` counts it then. In lockstep the next
-        Sync samples that state."""
-        s = np.asarray(state, dtype=np.float64).reshape(-1)
-        n = len(self.task.plant_state_names)
-        if s.shape != (n,) or not np.all(np.isfinite(s)):
-            raise ValueError(
-                f"a {self.kind} state is {n} finite numbers "
-                f"({', '.join(self.task.plant_state_names)}), got {state!r}"
-            )
-        self._by_hand.put(s)
-
-    def _hands_tick(self) -> None:
-        """Between frames: a state a scripted operator set, or (realtime) the hands' start
-        once the plant has been at rest for their moment."""
-        while not self._by_hand.empty():
-            try:
-                state = self._by_hand.get_nowait()
-            except queue.Empty:
-                break
-            if self.hands is not None:
-                self.hands.let_go()  # someone else set the rig
-            self._place(state)
-        if self.hands is not None and self.hands.due_at_tick(time.monotonic()):
-            self._place(self.hands.start())
-
-    def _hands_at_sync(self, now: float) -> None:
-        """At a Sync, before its answer: the host's loop runs, so the hands let go of a plant
-        they hold; in lockstep, the start is set here when the period at rest has passed."""
-        assert self.hands is not None
-        if self.hands.holding:
-            self.hands.release()
-        elif self.hands.due_at_sync(now):
-            self._place(self.hands.start(), at_sync=True)
-            self.hands.release()
-
-    def _place(self, state: np.ndarray, *, at_sync: bool = False) -> None:
-        """Set the plant's state by hand. Between Syncs (``at_sync`` False) this is what a
-        SimControl reset does to the plant (the period integrated early is undone first, and
-        in lockstep the next Sync samples the state); at a Sync the Sync's period is already
-        done and its answer samples the state. The actuator is at zero until the next
-        command (as the plant's reset leaves it: the hands act only while no enabled command
-        comes); faults, the watchdog and the lifecycle state are the firmware's and stay."""
-        if not at_sync:
-            self._undo_ahead()
-            self._fresh = True
-        try:
-            self.adapter.reset(state)
-        except ValueError:  # a state the plant cannot take (a cart beyond the track ends)
-            self.stats.extra["by_hand_refused"] = self.stats.extra.get("by_hand_refused", 0) + 1
-            return
-        self._plant_time = time.monotonic()
-        self.stats.by_hand += 1
-        self.stats.by_hand_starts.append([float(v) for v in state])
-        del self.stats.by_hand_starts[:-KEPT_STARTS]
-
-    def _reset(self, state: np.ndarray) -> None:
-        self.adapter.reset(state)
-        self._fresh = True
-        self._missed = 0
-        self.stats.resets += 1
-        self._clear_faults()
-        self._plant_time = time.monotonic()
-
-    def _clear_faults(self) -> None:
-        self.faults &= FaultBits.INJECTION
-        self.adapter.zero()
-        self.state = NodeState.READY
-        self._missed = 0
-
     def _send_heartbeat(self) -> None:
         if self.injection.silent:
             return
@@ -647,7 +417,7 @@ class NodeFirmware:
         try:
             self.bus.send(msg, timeout=0.05)
         except can.CanError:
-            self.stats.extra["send_errors"] = self.stats.extra.get("send_errors", 0) + 1
+            self.stats.count("send_errors")
 
     def true_state(self) -> np.ndarray:
         """The plant's true state (for tests and the estimator's evaluation). In lockstep,

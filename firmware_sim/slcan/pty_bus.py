@@ -30,7 +30,7 @@ from firmware_sim.slcan.device import (
 from firmware_sim.slcan.lines import LineSplitter
 from firmware_sim.slcan.noise import GARBLE_KINDS, garble_line
 
-# The logger keeps the name it had when this was the single module firmware_sim.slcan.
+# One logger for the whole adapter package (its public name, firmware_sim.slcan).
 LOG = logging.getLogger("firmware_sim.slcan")
 
 _STAT_KEYS = (
