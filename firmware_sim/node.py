@@ -50,7 +50,6 @@ lockstep early advance. SimControl and the plant set by hand are the emulator's 
 
 from __future__ import annotations
 
-import copy
 import math
 import queue
 import threading
@@ -377,9 +376,7 @@ class NodeFirmware(NodeHarness):
     def _advance_ahead(self) -> None:
         """Lockstep: integrate the coming period now, after the cycle's command, keeping what
         is needed to undo it (the plant, copied, and the generator's state)."""
-        plant = self.adapter.plant
-        memo: dict[int, Any] = {id(self.rng): self.rng, id(self.params): self.params}
-        self._ahead = (copy.deepcopy(plant, memo), self.rng.bit_generator.state)
+        self._ahead = (self.adapter.snapshot(), self.rng.bit_generator.state)
         self.adapter.advance(self.period)
         self.stats.advanced_at_command += 1
 

@@ -9,12 +9,36 @@ lists. The node (``firmware_sim.node``) and the CLI know plants only through tha
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 
-__all__ = ["NodePlant", "PlantSpec"]
+__all__ = ["NodePlant", "PlantSpec", "copy_plant"]
+
+_IMMUTABLE = (int, float, bool, str, bytes, type(None))
+
+
+def copy_plant(plant: Any, shared: Iterable[object] = ()) -> Any:
+    """A copy of ``plant`` equal to ``copy.deepcopy(plant, memo)`` with the objects of
+    ``shared`` in the memo (kept, not copied), made faster for what plants hold: numbers
+    are kept and lists of numbers copied directly, anything else is deep-copied with the
+    same memo (so that attributes sharing an object still share its copy)."""
+    memo: dict[int, Any] = {id(o): o for o in shared}
+    new = object.__new__(type(plant))
+    state = new.__dict__
+    for name, value in vars(plant).items():
+        if id(value) in memo:
+            state[name] = memo[id(value)]
+        elif isinstance(value, _IMMUTABLE):
+            state[name] = value
+        elif type(value) is list and all(isinstance(v, _IMMUTABLE) for v in value):
+            state[name] = memo[id(value)] = list(value)
+        else:
+            state[name] = copy.deepcopy(value, memo)
+    return new
 
 
 class NodePlant:
@@ -54,6 +78,12 @@ class NodePlant:
             self.zero()
         else:
             self.command = tuple(float(signals[n]) for n in self.command_signals)
+
+    def snapshot(self) -> Any:
+        """A copy of the plant, to be put back as ``self.plant`` to undo what came after: its
+        own state, the generator and the parameters shared (the caller keeps the generator's
+        state)."""
+        return copy_plant(self.plant, (self.rng, self.plant.params))
 
     def advance(self, dt: float) -> None:
         if dt > 0:

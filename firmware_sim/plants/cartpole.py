@@ -239,6 +239,8 @@ class CartPole:
         self._m = p.pole_mass
         self._ml = p.pole_mass * p.pole_com
         self._I = p.pole_inertia_pivot
+        self._mass = self._M + self._m  # the mass matrix's (M + m), and (M + m) I
+        self._mass_inertia = self._mass * self._I
         self._mgl = p.pole_mass * p.g * p.pole_com
         self._bc = p.cart_friction if self.friction else 0.0
         self._bp = p.pivot_friction if self.friction else 0.0
@@ -306,10 +308,10 @@ class CartPole:
         mlc = self._ml * c
         rhs_x = force - self._bc * xd + self._ml * s * thd * thd
         rhs_t = self._mgl * s - self._bp * thd
-        det = (self._M + self._m) * self._I - mlc * mlc
+        det = self._mass_inertia - mlc * mlc
         return (
             (self._I * rhs_x - mlc * rhs_t) / det,
-            ((self._M + self._m) * rhs_t - mlc * rhs_x) / det,
+            (self._mass * rhs_t - mlc * rhs_x) / det,
         )
 
     def _pinned_accel(self, th: float, thd: float) -> float:
@@ -317,19 +319,42 @@ class CartPole:
         return (self._mgl * math.sin(th) - self._bp * thd) / self._I
 
     def _rk4_free(self, h: float, force: float) -> None:
+        # The four stages of _free_accel written out on local constants (the same
+        # arithmetic in the same order, without four calls and their look-ups per substep).
+        sin, cos = math.sin, math.cos
+        ml, bc, mgl, bp = self._ml, self._bc, self._mgl, self._bp
+        inertia, mass, mass_inertia = self._I, self._mass, self._mass_inertia
         x, xd, th, thd = self._s
-        a1, b1 = self._free_accel(xd, th, thd, force)
-        xd2, thd2 = xd + h / 2 * a1, thd + h / 2 * b1
-        a2, b2 = self._free_accel(xd2, th + h / 2 * thd, thd2, force)
-        xd3, thd3 = xd + h / 2 * a2, thd + h / 2 * b2
-        a3, b3 = self._free_accel(xd3, th + h / 2 * thd2, thd3, force)
+        half = h / 2
+        s, c = sin(th), cos(th)
+        mlc = ml * c
+        rx, rt = force - bc * xd + ml * s * thd * thd, mgl * s - bp * thd
+        det = mass_inertia - mlc * mlc
+        a1, b1 = (inertia * rx - mlc * rt) / det, (mass * rt - mlc * rx) / det
+        xd2, thd2 = xd + half * a1, thd + half * b1
+        s, c = sin(th + half * thd), cos(th + half * thd)
+        mlc = ml * c
+        rx, rt = force - bc * xd2 + ml * s * thd2 * thd2, mgl * s - bp * thd2
+        det = mass_inertia - mlc * mlc
+        a2, b2 = (inertia * rx - mlc * rt) / det, (mass * rt - mlc * rx) / det
+        xd3, thd3 = xd + half * a2, thd + half * b2
+        s, c = sin(th + half * thd2), cos(th + half * thd2)
+        mlc = ml * c
+        rx, rt = force - bc * xd3 + ml * s * thd3 * thd3, mgl * s - bp * thd3
+        det = mass_inertia - mlc * mlc
+        a3, b3 = (inertia * rx - mlc * rt) / det, (mass * rt - mlc * rx) / det
         xd4, thd4 = xd + h * a3, thd + h * b3
-        a4, b4 = self._free_accel(xd4, th + h * thd3, thd4, force)
+        s, c = sin(th + h * thd3), cos(th + h * thd3)
+        mlc = ml * c
+        rx, rt = force - bc * xd4 + ml * s * thd4 * thd4, mgl * s - bp * thd4
+        det = mass_inertia - mlc * mlc
+        a4, b4 = (inertia * rx - mlc * rt) / det, (mass * rt - mlc * rx) / det
+        sixth = h / 6
         self._s = [
-            x + h / 6 * (xd + 2 * xd2 + 2 * xd3 + xd4),
-            xd + h / 6 * (a1 + 2 * a2 + 2 * a3 + a4),
-            th + h / 6 * (thd + 2 * thd2 + 2 * thd3 + thd4),
-            thd + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4),
+            x + sixth * (xd + 2 * xd2 + 2 * xd3 + xd4),
+            xd + sixth * (a1 + 2 * a2 + 2 * a3 + a4),
+            th + sixth * (thd + 2 * thd2 + 2 * thd3 + thd4),
+            thd + sixth * (b1 + 2 * b2 + 2 * b3 + b4),
         ]
 
     def _rk4_pinned(self, h: float) -> None:
@@ -364,16 +389,6 @@ class CartPole:
         ]
         self._pinned = side
 
-    def _force_at(self, command: float) -> float:
-        p = self.params
-        if self.noise and p.force_noise_std > 0:
-            index = math.floor(self._time / p.noise_period + 1e-9)
-            if index != self._noise_index:
-                self._noise_index = index
-                self._force_noise = float(self._rng.normal(0.0, p.force_noise_std))
-            command = command + self._force_noise
-        return min(max(command, -p.max_force), p.max_force)
-
     def step(self, force: float, dt: float) -> None:
         """Integrate ``dt`` seconds with the commanded ``force`` (N) held.
 
@@ -392,13 +407,21 @@ class CartPole:
             raise ValueError(f"force must be finite, got {force}")
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be a positive finite number of seconds, got {dt}")
-        limit = self.params.track_limit
-        n = max(1, math.ceil(dt / self.params.substep - 1e-9))
+        p = self.params
+        limit, max_force = p.track_limit, p.max_force
+        noisy = self.noise and p.force_noise_std > 0
+        n = max(1, math.ceil(dt / p.substep - 1e-9))
         h = dt / n
         t_start = self._time
         for k in range(n):
-            self._time = t_start + k * h  # the substep's start, for the noise's time grid
-            applied = self._force_at(force)
+            command = force
+            if noisy:  # the noise of the substep's start on its time grid
+                index = math.floor((t_start + k * h) / p.noise_period + 1e-9)
+                if index != self._noise_index:
+                    self._noise_index = index
+                    self._force_noise = float(self._rng.normal(0.0, p.force_noise_std))
+                command = force + self._force_noise
+            applied = min(max(command, -max_force), max_force)
             self._applied = applied
             if self._pinned:
                 # Leave the stop when the free cart would accelerate away from it.

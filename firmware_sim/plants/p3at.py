@@ -54,7 +54,7 @@ from numpy.typing import ArrayLike, NDArray
 from firmware_sim.plants.base import NodePlant, PlantSpec
 from firmware_sim.plants.params import check_variant, with_overrides
 from hil.protocol import counts_per_turn, load_database, signal_bits, signal_scale
-from hil.protocol.units import wrap_angle
+from hil.protocol.units import TWO_PI, wrap_angle
 from hil.tasks import P3AT
 
 __all__ = ["P3AT_VARIANT_SEED", "P3at", "P3atParams"]
@@ -63,18 +63,22 @@ __all__ = ["P3AT_VARIANT_SEED", "P3at", "P3atParams"]
 P3AT_VARIANT_SEED = 20_141_000
 
 
-def _arc(pose: list[float], d_left: float, d_right: float, track: float) -> None:
-    """Advance ``pose`` (x, y, theta) in place along the circular arc that the two sides'
-    distances ``d_left`` and ``d_right`` describe (exact for constant curvature)."""
+def _arc(
+    x: float, y: float, theta: float, d_left: float, d_right: float, track: float
+) -> tuple[float, float, float]:
+    """The pose (x, y, theta) advanced along the circular arc that the two sides' distances
+    ``d_left`` and ``d_right`` describe (exact for constant curvature); theta wrapped to
+    [-pi, pi) as :func:`hil.protocol.units.wrap_angle` wraps it."""
     ds = 0.5 * (d_left + d_right)
     dth = (d_right - d_left) / track
     half = 0.5 * dth
     # Chord = ds * sin(half) / half, along the mean heading.
     chord = ds * (math.sin(half) / half if abs(half) > 1e-6 else 1.0 - half * half / 6.0)
-    mid = pose[2] + half
-    pose[0] += chord * math.cos(mid)
-    pose[1] += chord * math.sin(mid)
-    pose[2] = wrap_angle(pose[2] + dth)
+    mid = theta + half
+    theta += dth
+    if not -math.pi <= theta < math.pi:
+        theta = (theta + math.pi) % TWO_PI - math.pi
+    return x + chord * math.cos(mid), y + chord * math.sin(mid), theta
 
 
 @dataclass(frozen=True)
@@ -297,37 +301,62 @@ class P3at:
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be a positive finite number of seconds, got {dt}")
         p = self.params
-        base = self.wheel_set_points(v, omega)
+        base_l, base_r = self.wheel_set_points(v, omega)
         n = max(1, math.ceil(dt / p.substep - 1e-9))
         h = dt / n
         decay = math.exp(-h / p.wheel_time_constant)
         # Travel during h of a lag starting at r0 towards s: s h + (r0 - s) tau (1 - decay).
         gain = p.wheel_time_constant * (1.0 - decay)
         res = p.m_per_tick
+        track = p.effective_track
+        noise = self.noise
+        noise_period = p.noise_period
         t_start = self._time
-        rim = [0.0, 0.0]
-        ground = [0.0, 0.0]
+        # The substeps on local floats (the plant's lists are written back at the end).
+        x, y, th = self._pose
+        ox, oy, oth = self._odom
+        r_l, r_r = self._speeds
+        rim_l, rim_r = self._rim
+        ticks_l, ticks_r = self._ticks
+        s_l, s_r = base_l, base_r
         for k in range(n):
-            self._time = t_start + k * h
-            if self.noise:
-                self._draw_noise()
-            for w in (0, 1):
-                s = base[w] + self._speed_noise[w] if self.noise else base[w]
-                r0 = self._speeds[w]
-                self._set[w] = s
-                rim[w] = s * h + (r0 - s) * gain
-                self._speeds[w] = s + (r0 - s) * decay
-                ground[w] = rim[w] * (1.0 + self._slip[w]) if self.noise else rim[w]
-            _arc(self._pose, ground[0], ground[1], p.effective_track)
+            if noise:
+                t = t_start + k * h
+                if math.floor(t / noise_period + 1e-9) != self._noise_index:
+                    self._time = t
+                    self._draw_noise()
+                s_l = base_l + self._speed_noise[0]
+                s_r = base_r + self._speed_noise[1]
+            d_l = s_l * h + (r_l - s_l) * gain
+            d_r = s_r * h + (r_r - s_r) * gain
+            r_l = s_l + (r_l - s_l) * decay
+            r_r = s_r + (r_r - s_r) * decay
+            if noise:
+                x, y, th = _arc(
+                    x, y, th, d_l * (1.0 + self._slip[0]), d_r * (1.0 + self._slip[1]), track
+                )
+            else:
+                x, y, th = _arc(x, y, th, d_l, d_r, track)
             # Firmware: read the encoders, integrate the tick differences.
-            d_ticks = [0, 0]
-            for w in (0, 1):
-                self._rim[w] += rim[w]
-                ticks = math.floor(self._rim[w] / res + 0.5)
-                d_ticks[w] = ticks - self._ticks[w]
-                self._ticks[w] = ticks
-            _arc(self._odom, d_ticks[0] * res, d_ticks[1] * res, p.effective_track)
+            rim_l += d_l
+            rim_r += d_r
+            new_l = math.floor(rim_l / res + 0.5)
+            new_r = math.floor(rim_r / res + 0.5)
+            ox, oy, oth = _arc(ox, oy, oth, (new_l - ticks_l) * res, (new_r - ticks_r) * res, track)
+            ticks_l, ticks_r = new_l, new_r
+        self._pose = [x, y, th]
+        self._odom = [ox, oy, oth]
+        self._speeds = [r_l, r_r]
+        self._set = [s_l, s_r]
+        self._rim = [rim_l, rim_r]
+        self._ticks = [ticks_l, ticks_r]
         self._time = t_start + dt
+
+    def odometry_floats(self) -> tuple[float, float, float]:
+        """The firmware's odometry pose (x, y, theta) as plain floats (what the node
+        samples; :attr:`odometry` is the same as an array)."""
+        x, y, th = self._odom
+        return x, y, th
 
 
 # The odometry frame's fields, read from the DBC: x wraps in its field, theta wraps over one
@@ -357,7 +386,7 @@ class P3atNode(NodePlant):
         return P3at(self.params, rng=self.rng, noise=self.noise)
 
     def sample(self) -> dict[str, float]:
-        ox, oy, oth = (float(v) for v in self.plant.odometry)
+        ox, oy, oth = self.plant.odometry_floats()
         # Quantise to the frame's resolution and wrap x and theta into their fields, so that
         # every pose is representable; y is clipped.
         return {

@@ -10,6 +10,7 @@ What a command does, and which reply it gets, is :mod:`firmware_sim.slcan.device
 
 from __future__ import annotations
 
+import binascii
 import enum
 from dataclasses import dataclass
 from typing import Any
@@ -23,7 +24,7 @@ BEL = b"\x07"
 #: the next terminator and answered with a single BEL.
 MAX_LINE_LENGTH = 64
 
-_HEX = frozenset(b"0123456789ABCDEFabcdef")
+_HEX = b"0123456789ABCDEFabcdef"
 _DIGITS = frozenset(b"012345678")  # a classic CAN DLC, and an Sn index
 _TIMESTAMP_WRAP_MS = 60_000
 
@@ -80,7 +81,7 @@ class Command:
 def _hex(field: bytes) -> int | None:
     """The value of a non-empty, strictly hexadecimal field, else None. (``int(x, 16)``
     alone would accept ``" 1"``, ``"+1"`` and ``"1_0"``.)"""
-    if not field or not all(c in _HEX for c in field):
+    if not field or field.translate(None, _HEX):  # translate() leaves the non-hex bytes
         return None
     return int(field, 16)
 
@@ -107,7 +108,7 @@ def _parse_frame(line: bytes) -> Frame | None:
     payload = line[head:]
     if len(payload) != 2 * dlc or (dlc and _hex(payload) is None):
         return None
-    return Frame(can_id, extended, False, dlc, bytes.fromhex(payload.decode("ascii")))
+    return Frame(can_id, extended, False, dlc, binascii.unhexlify(payload))
 
 
 _SIMPLE = {b"O": Kind.OPEN, b"L": Kind.LISTEN, b"C": Kind.CLOSE, b"V": Kind.VERSION}
