@@ -15,6 +15,7 @@ ECUs), for loading a bus that more than two parties share.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import signal
@@ -341,6 +342,10 @@ def _serve(args: argparse.Namespace) -> int:
 
             load = BusLoad(bus, args.bus_load)
             ready["bus_load"] = args.bus_load
+        # What start-up made stays for the whole run: out of the collector's way, so that a
+        # collection in the answer path walks only what serving allocated.
+        gc.collect()
+        gc.freeze()
         print(json.dumps(ready), flush=True)
         if load is not None:
             load.start()

@@ -34,8 +34,13 @@ def copy_plant(plant: Any, shared: Iterable[object] = ()) -> Any:
             state[name] = memo[id(value)]
         elif isinstance(value, _IMMUTABLE):
             state[name] = value
-        elif type(value) is list and all(isinstance(v, _IMMUTABLE) for v in value):
-            state[name] = memo[id(value)] = list(value)
+        elif type(value) is list:
+            for item in value:
+                if not isinstance(item, _IMMUTABLE):
+                    state[name] = copy.deepcopy(value, memo)
+                    break
+            else:
+                state[name] = memo[id(value)] = value.copy()
         else:
             state[name] = copy.deepcopy(value, memo)
     return new

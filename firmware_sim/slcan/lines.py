@@ -156,11 +156,11 @@ def format_frame(frame: can.Message | Frame, timestamp_ms: int | None = None) ->
     if not 0 <= dlc <= 8 or (not frame.is_remote_frame and len(data) != dlc):
         raise ValueError(f"DLC must be 0..8 and match the data length, got {dlc}, {len(data)}")
     if frame.is_extended_id:
-        head = f"{'R' if frame.is_remote_frame else 'T'}{can_id:08X}{dlc:d}"
+        head = b"%s%08X%d" % (b"R" if frame.is_remote_frame else b"T", can_id, dlc)
     else:
-        head = f"{'r' if frame.is_remote_frame else 't'}{can_id:03X}{dlc:d}"
-    tail = "" if timestamp_ms is None else f"{timestamp_ms % _TIMESTAMP_WRAP_MS:04X}"
-    return (head + data.hex().upper() + tail).encode("ascii") + CR
+        head = b"%s%03X%d" % (b"r" if frame.is_remote_frame else b"t", can_id, dlc)
+    tail = CR if timestamp_ms is None else b"%04X\r" % (timestamp_ms % _TIMESTAMP_WRAP_MS)
+    return head + binascii.hexlify(data).upper() + tail
 
 
 class LineSplitter:
