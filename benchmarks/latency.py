@@ -24,7 +24,8 @@ loop has:
   filter and both recordings (the lockstep run of ``benchmarks.loop``), ``--lockstep-cycles``
   cycles per task: cycles per second.
 
-Prints one JSON object (microseconds, p50 / p99) and writes its table to docs/RESULTS.md.
+Prints one JSON object (microseconds, p50 / p99; ``command`` and ``seconds``, the run's wall
+time) and writes it to benchmarks/results/latency.json and its table to docs/RESULTS.md.
 """
 
 from __future__ import annotations
@@ -329,7 +330,7 @@ def table(result: dict[str, Any]) -> str:
         "## Where the Sync -> command latency goes",
         "",
         f"`python -m benchmarks.latency --samples {r['params']['samples']} --lockstep-cycles "
-        f"{r['params']['lockstep_cycles']}` (all in one run).",
+        f"{r['params']['lockstep_cycles']}` (all in one run, {r['seconds']:.0f} s).",
         "",
         "| piece | p50 / p99 (us) |",
         "|---|---:|",
@@ -353,8 +354,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.lockstep_cycles < 100:
         ap.error("--lockstep-cycles must be at least 100")
     sys.path.insert(0, str(ROOT))
+    t0 = time.perf_counter()
+    command = " ".join(["python -m benchmarks.latency", *(sys.argv[1:] if argv is None else argv)])
     result = {
         "benchmark": "latency",
+        "command": command.strip(),
         "load_average_start": list(os.getloadavg()),
         "params": {"samples": args.samples, "lockstep_cycles": args.lockstep_cycles},
         "pty_echo": pty_echo(args.samples),
@@ -365,6 +369,7 @@ def main(argv: list[str] | None = None) -> int:
         "load_average_end": list(os.getloadavg()),
         "machine": machine(),
     }
+    result["seconds"] = round(time.perf_counter() - t0, 1)
     if not args.no_write:
         write_json("latency", result)
         update_section("latency", table(result))
