@@ -15,6 +15,7 @@ ECUs), for loading a bus that more than two parties share.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import signal
@@ -145,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     load.add_argument(
         "--max-seconds", type=float, help="stop by itself after this many seconds (for scripts)"
     )
-    from firmware_sim.faults import add_proxy_parser
+    from firmware_sim.proxy_cli import add_proxy_parser
 
     add_proxy_parser(sub)
     return parser
@@ -341,6 +342,10 @@ def _serve(args: argparse.Namespace) -> int:
 
             load = BusLoad(bus, args.bus_load)
             ready["bus_load"] = args.bus_load
+        # What start-up made stays for the whole run: out of the collector's way, so that a
+        # collection in the answer path walks only what serving allocated.
+        gc.collect()
+        gc.freeze()
         print(json.dumps(ready), flush=True)
         if load is not None:
             load.start()
@@ -363,7 +368,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "load":
         return _load(args)
     if args.command == "proxy":
-        from firmware_sim.faults import run_proxy
+        from firmware_sim.proxy_cli import run_proxy
 
         return run_proxy(args)
     return _serve(args)

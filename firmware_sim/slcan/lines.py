@@ -10,6 +10,7 @@ What a command does, and which reply it gets, is :mod:`firmware_sim.slcan.device
 
 from __future__ import annotations
 
+import binascii
 import enum
 from dataclasses import dataclass
 from typing import Any
@@ -23,7 +24,7 @@ BEL = b"\x07"
 #: the next terminator and answered with a single BEL.
 MAX_LINE_LENGTH = 64
 
-_HEX = frozenset(b"0123456789ABCDEFabcdef")
+_HEX = b"0123456789ABCDEFabcdef"
 _DIGITS = frozenset(b"012345678")  # a classic CAN DLC, and an Sn index
 _TIMESTAMP_WRAP_MS = 60_000
 
@@ -80,7 +81,7 @@ class Command:
 def _hex(field: bytes) -> int | None:
     """The value of a non-empty, strictly hexadecimal field, else None. (``int(x, 16)``
     alone would accept ``" 1"``, ``"+1"`` and ``"1_0"``.)"""
-    if not field or not all(c in _HEX for c in field):
+    if not field or field.translate(None, _HEX):  # translate() leaves the non-hex bytes
         return None
     return int(field, 16)
 
@@ -107,7 +108,7 @@ def _parse_frame(line: bytes) -> Frame | None:
     payload = line[head:]
     if len(payload) != 2 * dlc or (dlc and _hex(payload) is None):
         return None
-    return Frame(can_id, extended, False, dlc, bytes.fromhex(payload.decode("ascii")))
+    return Frame(can_id, extended, False, dlc, binascii.unhexlify(payload))
 
 
 _SIMPLE = {b"O": Kind.OPEN, b"L": Kind.LISTEN, b"C": Kind.CLOSE, b"V": Kind.VERSION}
@@ -155,11 +156,11 @@ def format_frame(frame: can.Message | Frame, timestamp_ms: int | None = None) ->
     if not 0 <= dlc <= 8 or (not frame.is_remote_frame and len(data) != dlc):
         raise ValueError(f"DLC must be 0..8 and match the data length, got {dlc}, {len(data)}")
     if frame.is_extended_id:
-        head = f"{'R' if frame.is_remote_frame else 'T'}{can_id:08X}{dlc:d}"
+        head = b"%s%08X%d" % (b"R" if frame.is_remote_frame else b"T", can_id, dlc)
     else:
-        head = f"{'r' if frame.is_remote_frame else 't'}{can_id:03X}{dlc:d}"
-    tail = "" if timestamp_ms is None else f"{timestamp_ms % _TIMESTAMP_WRAP_MS:04X}"
-    return (head + data.hex().upper() + tail).encode("ascii") + CR
+        head = b"%s%03X%d" % (b"r" if frame.is_remote_frame else b"t", can_id, dlc)
+    tail = CR if timestamp_ms is None else b"%04X\r" % (timestamp_ms % _TIMESTAMP_WRAP_MS)
+    return head + binascii.hexlify(data).upper() + tail
 
 
 class LineSplitter:
