@@ -88,7 +88,7 @@ class NodePlant:
         """A copy of the plant, to be put back as ``self.plant`` to undo what came after: its
         own state, the generator and the parameters shared (the caller keeps the generator's
         state)."""
-        return copy_plant(self.plant, (self.rng, self.plant.params))
+        return copy_plant(self.plant, (self.rng, getattr(self.plant, "params", None)))
 
     def advance(self, dt: float) -> None:
         if dt > 0:
