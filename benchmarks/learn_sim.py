@@ -49,7 +49,7 @@ from hil.learning.api import Budget, EpisodeRequest, EpisodeResult
 PERSON_X = 0.1  # m
 PERSON_THETA = 0.05  # rad
 # Frames read at rest after the one that starts the filter: the controller of hil learn acts
-# on the 4th frame after a reset (hil.learn.WARMUP_CYCLES = 3 valid frames first). The
+# on the 4th frame after a reset (hil.learning.api.WARMUP_CYCLES = 3 valid frames first). The
 # ablations measured before 2026-12-16 18:10 ran with 2 (one period less at rest).
 WARMUP_CYCLES = 3
 CHECK_CYCLES = 10_000

@@ -10,12 +10,10 @@ from hil.learn.command import add_parser, emulator_command, learn_command
 from hil.learn.folder import BEST, LEARN_JSON, LearnError, LearnFolder, make_learner_from, rebuild
 from hil.learn.rig import CanRig, episode_samples, episode_trace
 from hil.learn.signals import Signals
-from hil.learning.api import WARMUP_CYCLES  # the warm-up of every episode
 
 __all__ = [
     "BEST",
     "LEARN_JSON",
-    "WARMUP_CYCLES",
     "CanRig",
     "LearnError",
     "LearnFolder",
