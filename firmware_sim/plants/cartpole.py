@@ -319,36 +319,16 @@ class CartPole:
         return (self._mgl * math.sin(th) - self._bp * thd) / self._I
 
     def _rk4_free(self, h: float, force: float) -> None:
-        # The four stages of _free_accel written out on local constants (the same
-        # arithmetic in the same order, without four calls and their look-ups per substep).
-        sin, cos = math.sin, math.cos
-        ml, bc, mgl, bp = self._ml, self._bc, self._mgl, self._bp
-        inertia, mass, mass_inertia = self._I, self._mass, self._mass_inertia
+        accel = self._free_accel
         x, xd, th, thd = self._s
         half = h / 2
-        s, c = sin(th), cos(th)
-        mlc = ml * c
-        rx, rt = force - bc * xd + ml * s * thd * thd, mgl * s - bp * thd
-        det = mass_inertia - mlc * mlc
-        a1, b1 = (inertia * rx - mlc * rt) / det, (mass * rt - mlc * rx) / det
+        a1, b1 = accel(xd, th, thd, force)
         xd2, thd2 = xd + half * a1, thd + half * b1
-        s, c = sin(th + half * thd), cos(th + half * thd)
-        mlc = ml * c
-        rx, rt = force - bc * xd2 + ml * s * thd2 * thd2, mgl * s - bp * thd2
-        det = mass_inertia - mlc * mlc
-        a2, b2 = (inertia * rx - mlc * rt) / det, (mass * rt - mlc * rx) / det
+        a2, b2 = accel(xd2, th + half * thd, thd2, force)
         xd3, thd3 = xd + half * a2, thd + half * b2
-        s, c = sin(th + half * thd2), cos(th + half * thd2)
-        mlc = ml * c
-        rx, rt = force - bc * xd3 + ml * s * thd3 * thd3, mgl * s - bp * thd3
-        det = mass_inertia - mlc * mlc
-        a3, b3 = (inertia * rx - mlc * rt) / det, (mass * rt - mlc * rx) / det
+        a3, b3 = accel(xd3, th + half * thd2, thd3, force)
         xd4, thd4 = xd + h * a3, thd + h * b3
-        s, c = sin(th + h * thd3), cos(th + h * thd3)
-        mlc = ml * c
-        rx, rt = force - bc * xd4 + ml * s * thd4 * thd4, mgl * s - bp * thd4
-        det = mass_inertia - mlc * mlc
-        a4, b4 = (inertia * rx - mlc * rt) / det, (mass * rt - mlc * rx) / det
+        a4, b4 = accel(xd4, th + h * thd3, thd4, force)
         sixth = h / 6
         self._s = [
             x + sixth * (xd + 2 * xd2 + 2 * xd3 + xd4),
