@@ -34,7 +34,7 @@ import can
 import numpy as np
 
 from hil.estimation import CycleFilter, signals_of
-from hil.protocol import Codec, E2EReceiver, E2EStatus, NodeState, ProtocolError
+from hil.protocol import Codec, E2EReceiver, E2EStatus, NodeState, ProtocolError, SimCommand
 from hil.tasks import TASKS, Task
 
 __all__ = ["ReplayCounts", "ReplayCycle", "replay_frames"]
@@ -174,7 +174,8 @@ def replay_frames(
                 c.undecodable += 1
                 continue
             target = int(values.get("target_node", 0))
-            if int(values["command"]) in (0, 3) and target in (0, task.node_id):
+            resets = (SimCommand.RESET_RANDOM, SimCommand.RESET_TO_STATE)
+            if int(values["command"]) in resets and target in (0, task.node_id):
                 # The same reset again before any measurement since: an echo, not a
                 # second reset.
                 if bytes(msg.data) == last_reset and not measured_since_reset:
