@@ -99,8 +99,9 @@ def _curve(
 ) -> tuple[list[int], list[int]]:
     """(balancing steps, number of samples) for each N in ``episodes``."""
     from crpi import Samples, train
-    from crpi.subsampling import METHODS, SUBSAMPLERS, make_subsampler
+    from crpi.subsampling import make_subsampler
     from crpi.train import DEFAULTS
+    from hil.learning.plain import warm_startable
 
     data: dict[str, Any]
     if task == "pendulum":
@@ -123,8 +124,8 @@ def _curve(
     else:
         raise ValueError(f"unknown task {task!r}")
     sub = None
-    sub_name = METHODS[method]
-    if sub_name is not None and SUBSAMPLERS[sub_name].warm_starts:
+    sub_name = warm_startable(method)
+    if sub_name is not None:
         k = overrides.get("n_subset", DEFAULTS["n_subset"])
         sub = make_subsampler(sub_name, n_clusters=k, seed=seed)
     steps, sizes = [], []
