@@ -1,8 +1,9 @@
 """CAN frames -> the controller's cycles, with the states of the loop's own filter.
 
-The replay rebuilds the controller's cycles from the frames, in log order. Only frame ids and
-contents are used, never the direction, so a third party's log (where every frame is
-"received") works the same.
+The replay rebuilds the controller's cycles from the frames, in log order. Frame ids and
+contents are used, and the direction for one thing only: in a log that records its own sent
+frames (hil's, where they are "T"), a received copy of one of them is that bus's echo, never a
+frame of its own (below). A third party's log, where every frame is "received", works the same.
 
 * a ``Sync`` starts a cycle; a jump in its counter (frames lost, or another recording) is an
   episode boundary;
@@ -19,7 +20,13 @@ contents are used, never the direction, so a third party's log (where every fram
   does too (``operator_resets`` counts those a cycle follows: the run's final stop command is
   one as well, with no cycle after it);
 * the same frame twice (a bus that echoes its own frames, as ``udp_multicast`` does, or a
-  duplicating proxy) is counted in ``duplicate_frames`` / ``repeated`` and used once.
+  duplicating proxy) is counted in ``duplicate_frames`` / ``repeated`` and used once. The
+  echo of a frame the log recorded as sent is known by that, wherever it lands: on a loaded
+  host it may come in after the next frames (a Sync's echo after the next Sync, which would
+  otherwise read as a jump in the counter; a reset's after the next measurement, which would
+  read as a second reset). A sent frame waits for its echo for at most
+  :data:`ECHO_WINDOW` frames of the log (a bus that echoes nothing, as SLCAN, leaves them
+  all waiting).
 
 States come from :class:`hil.estimation.CycleFilter`, the loop's own per-cycle code, fed the
 same decoded measurements and commands, so they equal what the loop computed online.
@@ -27,6 +34,7 @@ same decoded measurements and commands, so they equal what the loop computed onl
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -37,7 +45,10 @@ from hil.estimation import CycleFilter, signals_of
 from hil.protocol import Codec, E2EReceiver, E2EStatus, NodeState, ProtocolError, SimCommand
 from hil.tasks import TASKS, Task
 
-__all__ = ["ReplayCounts", "ReplayCycle", "replay_frames"]
+__all__ = ["ECHO_WINDOW", "ReplayCounts", "ReplayCycle", "replay_frames"]
+
+#: How many frames of the log a sent frame's echo may come after it (see the module doc).
+ECHO_WINDOW = 1000
 
 
 @dataclass
@@ -100,12 +111,34 @@ def replay_frames(
     cur: ReplayCycle | None = None
     commands_seen: list[bytes] = []  # the current cycle's command frames
     stopped_between = False  # a stop command between cycles since the last Sync
-    for msg in frames:
+    # The sent frames still awaiting their echo: by id and data the indices in the log, and
+    # all of them in order, so that those past the window are forgotten.
+    awaiting: dict[tuple[int, bytes], deque[int]] = {}
+    sent: deque[tuple[int, tuple[int, bytes]]] = deque()
+    for index, msg in enumerate(frames):
         c.frames += 1
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             c.unknown_ids += 1
             continue
         fid = msg.arbitration_id
+        while sent and sent[0][0] < index - ECHO_WINDOW:
+            at, old = sent.popleft()
+            waiting = awaiting.get(old)
+            if waiting and waiting[0] == at:
+                waiting.popleft()
+                if not waiting:
+                    del awaiting[old]
+        key = (fid, bytes(msg.data))
+        if not msg.is_rx:
+            awaiting.setdefault(key, deque()).append(index)
+            sent.append((index, key))
+        elif key in awaiting:
+            waiting = awaiting[key]
+            waiting.popleft()  # the oldest send of this frame: its echo
+            if not waiting:
+                del awaiting[key]
+            c.duplicate_frames += 1
+            continue
         name = ids.get(fid)
         if name == "Sync":
             try:

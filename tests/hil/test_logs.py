@@ -306,6 +306,46 @@ def _netns_ok() -> str | None:
     return None
 
 
+_COUNTS = ("samples", "cycles", "missing_answers", "sync_gaps", "resets", "duplicate_frames")
+
+
+def _bus_view_differences(ours: Path, theirs: Path) -> list[tuple[str, int, int, int, int]]:
+    """Where a listener's log (every frame received) holds the controller's frames and the
+    node's answers in another order, or other frames, than the controller's own log (its
+    sent frames as it sent them, the answers as it read them), as difflib opcodes."""
+    import difflib
+
+    from hil.protocol import Codec
+
+    codec = Codec()
+    host = {codec.frame_id(n) for n in ("Sync", "CartPoleCommand", "SimControl")}
+    node = {codec.frame_id("CartPoleEncoders")}
+
+    def view(path: Path, own: bool) -> list[tuple[int, bytes]]:
+        frames, _ = read_can_log(path)
+        return [
+            (m.arbitration_id, bytes(m.data))
+            for m in frames
+            if (m.arbitration_id in host and not (own and m.is_rx))
+            or (m.arbitration_id in node and (m.is_rx or not own))
+        ]
+
+    matcher = difflib.SequenceMatcher(None, view(ours, True), view(theirs, False), autojunk=False)
+    return [op for op in matcher.get_opcodes() if op[0] != "equal"]
+
+
+def _same_rows(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> int:
+    """How many samples (state, action, next state) the two sets share, in order."""
+    import difflib
+
+    def rows(s: dict[str, np.ndarray]) -> list[tuple[float, ...]]:
+        flat = np.column_stack([s["states"], s["actions"], s["next_states"]])
+        return [tuple(r) for r in np.round(flat, 9)]
+
+    matcher = difflib.SequenceMatcher(None, rows(a), rows(b), autojunk=False)
+    return sum(block.size for block in matcher.get_matching_blocks())
+
+
 def test_training_works_from_a_can_logger_recording(
     tmp_path: Path, cli_env: dict[str, str]
 ) -> None:
@@ -329,18 +369,33 @@ def test_training_works_from_a_can_logger_recording(
     got = json.loads(result.read_text())
     assert got["logger_started"] and got["collect_rc"] == 0, got
     assert not got.get("logger_hung"), got  # can_logger must end on SIGINT, its file closed
-    ours, _ = extract([tmp_path / "run"])
+    ours, ours_report = extract([tmp_path / "run"])
     theirs, theirs_report = extract([tmp_path / "logger.asc"])
     assert theirs_report["task"] == "cartpole" and theirs_report["episodes"] == 100
-    np.testing.assert_allclose(theirs["states"], ours["states"], atol=1e-9)
-    np.testing.assert_array_equal(theirs["actions"], ours["actions"])
+    differences = _bus_view_differences(tmp_path / "run" / "can.log", tmp_path / "logger.asc")
+    counts = {k: (ours_report[k], theirs_report[k]) for k in _COUNTS}
+    if not differences:
+        # The logger was given the frames in the order hil sent and read them: the samples
+        # must be the same.
+        assert len(theirs["states"]) == len(ours["states"]), counts
+        np.testing.assert_allclose(theirs["states"], ours["states"], atol=1e-9)
+        np.testing.assert_array_equal(theirs["actions"], ours["actions"])
+    else:
+        # udp_multicast over loopback may lose a datagram (a listener's queue full) or
+        # deliver two frames sent back to back in the other order (each CPU has its own
+        # backlog): the two logs then hold different runs of events there, and the samples
+        # near it differ. Not more than that.
+        print("the logger's view of the bus differs from hil's:", differences, counts)
+        assert len(differences) <= 3, (differences, counts)
+        same = _same_rows(ours, theirs)
+        assert same >= 0.9 * max(len(ours["states"]), len(theirs["states"])), (same, counts)
     train = cli(
         "hil.cli", "train", "--from-logs", str(tmp_path / "logger.asc"), "--out",
         str(tmp_path / "p.npz"), "--learner", "plain", "--n-subset", "100", "--n-features",
         "20", env=cli_env,
     )  # fmt: skip
     assert train.returncode == 0, train.stderr
-    assert json.loads(train.stdout)["logs"]["samples"] == len(ours["states"])
+    assert json.loads(train.stdout)["logs"]["samples"] == len(theirs["states"])
     # The task's learner (the default), as hil learn trains: the model of the rig fitted to
     # the logger's encoder readings (the nominal emulator's constants), synthetic episodes
     # through it, the candidates ranked in it.
@@ -351,7 +406,7 @@ def test_training_works_from_a_can_logger_recording(
     assert learned.returncode == 0, learned.stderr
     info = json.loads(learned.stdout)
     assert info["learner"] == "task" and info["episodes"] == 100
-    assert info["real_samples"] == len(ours["states"]) and info["synthetic_samples"] > 1000
+    assert info["real_samples"] == len(theirs["states"]) and info["synthetic_samples"] > 1000
     assert len(info["model_scores"]) == 4  # every candidate ranked in the models
     from firmware_sim.plants.cartpole import CartPoleParams
     from hil.learning.cartpole_model import CartPoleConstants
@@ -399,6 +454,41 @@ def test_unknown_ids_bad_crc_and_lost_syncs_are_counted(small_log: Path, tmp_pat
     assert report["missing_answers"] == ref_report["missing_answers"] + 1  # the corrupt one
     assert report["cycles"] == ref_report["cycles"] - 1  # the lost Sync
     assert len(got["states"]) <= len(ref["states"])
+
+
+def test_a_late_echo_of_a_sent_frame_is_known_as_an_echo(small_log: Path, tmp_path: Path) -> None:
+    """On udp_multicast a loaded host may read the echo of its own frame after the next
+    frames: a Sync's echo after the next Sync read as a jump in the counter (a new episode,
+    a sample lost), a reset's after the next measurement as a second reset. In hil's own
+    log the sent frames are marked, so each echo is known wherever it lands."""
+    frames, _ = read_can_log(small_log / "can.log")
+    ref, ref_report = extract([small_log])
+    echoed: list[can.Message] = []
+    late: list[tuple[int, can.Message]] = []  # (frames still to come before it, the echo)
+    sent = 0
+    for m in frames:
+        echoed.append(m)
+        late = [(k - 1, e) for k, e in late]
+        echoed += [e for k, e in late if k < 0]
+        late = [(k, e) for k, e in late if k >= 0]
+        if not m.is_rx:
+            echo = can.Message(
+                arbitration_id=m.arbitration_id, data=m.data, is_rx=True,
+                timestamp=m.timestamp, is_extended_id=False,
+            )  # fmt: skip
+            late.append((sent % 6, echo))  # after the next 0-5 frames of the log
+            sent += 1
+    echoed += [e for _, e in late]
+    assert sent > 1000
+    path = tmp_path / "echoed.log"
+    with can.Logger(str(path)) as writer:
+        for m in echoed:
+            writer.on_message_received(m)
+    got, report = extract([path], "cartpole")
+    assert report["sync_gaps"] == 0 and report["resets"] == ref_report["resets"]
+    assert report["duplicate_frames"] == ref_report["duplicate_frames"] + sent
+    np.testing.assert_array_equal(got["states"], ref["states"])
+    np.testing.assert_array_equal(got["actions"], ref["actions"])
 
 
 def test_manual_reset_waits_for_the_operator_between_episodes(
