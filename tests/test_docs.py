@@ -276,6 +276,9 @@ def _with_blocks() -> list[Path]:
 SLOW_DOCS = {
     "learn.md": "hil learn on firmware-sim serve --variant 3 runs until its goal or its budget "
     "(50 resets): 605 s here, the budget spent",
+    "logs.md": "hil collect of 3,000 episodes, a training and a 2,000-cycle run: some 70 s "
+    "here; the same pipeline (collect, train --from-logs, run) runs end to end in "
+    "tests/hil/test_logs.py",
 }
 
 
@@ -322,6 +325,10 @@ def test_the_commands_of_a_slow_document_parse(name: str) -> None:
                 pytest.fail(f"{name}: `{command}` is refused by its parser (exit {exc.code})")
         elif tokens[:2] == ["python", "-m"]:
             check_benchmark_flags(tokens)
+        elif tokens[0] == "rerun":
+            # the viewer, on a file the document's own commands write
+            assert len(tokens) == 2 and tokens[1].endswith(".rrd"), command
+            assert any(tokens[1] in c for c in commands if c is not command), command
         else:
             pytest.fail(f"{name}: test_docs.py does not know how to check: {command}")
 

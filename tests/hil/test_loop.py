@@ -81,7 +81,9 @@ def test_lockstep_run_answers_every_sync_and_stops_cleanly(rig):
 
 def test_node_that_stops_answering_faults_within_3_cycles_with_a_zero_command(rig):
     bus, node = rig
-    c = controller(bus, cycles=1000)
+    # 1 s for an answer (not the CLI's 5 s): the fault comes after 3 such waits, and the
+    # in-process node answers within milliseconds.
+    c = controller(bus, cycles=1000, lockstep_timeout=1.0)
     t = threading.Thread(target=c.run)
     t.start()
     while c.stats.active_cycles < 20:
