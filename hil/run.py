@@ -18,6 +18,7 @@ from typing import Any
 
 from hil.bus import add_bus_options, close_bus, open_bus
 from hil.loop import Controller, ExitCode, LoopConfig, install_signal_handlers
+from hil.loop.config import LOCKSTEP_TIMEOUT
 from hil.loop.readers import READERS
 from hil.tasks import TASKS, Task, get_task
 
@@ -229,6 +230,8 @@ def run(args: argparse.Namespace) -> int:
         raise RunError(f"--cycles must be >= 1, got {args.cycles}")
     if args.duration is not None and args.duration <= 0:
         raise RunError(f"--duration must be > 0, got {args.duration}")
+    if not args.lockstep_timeout > 0:
+        raise RunError(f"--lockstep-timeout must be > 0 seconds, got {args.lockstep_timeout}")
     start = parse_start(args.start, task) if args.start is not None else None
     if args.rt:
         print(f"hil run: {request_realtime()}", file=sys.stderr)
@@ -243,6 +246,7 @@ def run(args: argparse.Namespace) -> int:
         cycles=args.cycles,
         duration=args.duration,
         reader=getattr(args, "reader", "direct"),
+        lockstep_timeout=args.lockstep_timeout,
     )
     print(
         f"hil run: task {task.name}, mode {mode_text(args.mode, args.period)}, "
@@ -308,6 +312,14 @@ def add_parser(sub: Any) -> None:
         help="control period in s [the task's: "
         + ", ".join(f"{t.name} {t.period:g}" for t in TASKS.values())
         + "]",
+    )
+    p.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        default=LOCKSTEP_TIMEOUT,
+        metavar="SECONDS",
+        help="lockstep: how long each cycle waits for the node's answer before it counts "
+        "as missing (3 missing in a row are a FAULT, exit 3) [%(default)g]",
     )
     p.add_argument("--record", help="the run folder [logs/<time>-<task>/]")
     p.add_argument("--no-record", action="store_true", help="do not record")

@@ -406,6 +406,12 @@ ROWS: list[tuple[str, str, list[str], str]] = [
         ["run", "--task", "cartpole", "--policy", "{policy}", *RUN[:-2], "--duration", "inf"],
         "--duration must be a finite number",
     ),
+    (
+        "run-lockstep-timeout-0",
+        "hil",
+        ["run", "--task", "cartpole", "--policy", "{policy}", *RUN, "--lockstep-timeout", "0"],
+        "--lockstep-timeout must be > 0 seconds",
+    ),
     ("demo-seconds-nan", "hil", ["demo", "--cartpole-seconds", "nan"], "finite number"),
     ("demo-seed-negative", "hil", ["demo", "--seed", "-1"], "--seed must be >= 0"),
     (

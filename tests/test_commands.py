@@ -181,7 +181,7 @@ def test_a_node_of_another_plant_is_no_answer_and_is_said(env, tmp_path) -> None
     with ServeProcess.slcan("p3at", env=env) as node:
         proc = hil_cmd("run", "--task", "cartpole", "--interface", "slcan", "--channel",
                        node.channel, "--mode", "lockstep", "--cycles", "40", "--no-record",
-                       env=env)  # fmt: skip
+                       "--lockstep-timeout", "1", env=env)  # fmt: skip
     assert proc.returncode == 4, proc.stderr
     s = json.loads(proc.stdout.strip().splitlines()[-1])
     assert s["foreign_frames"] > 0
@@ -195,7 +195,7 @@ def test_a_node_that_answered_and_then_went_quiet_is_a_fault_not_no_node(env, tm
     proc = subprocess.Popen(
         [sys.executable, "-m", "hil.cli", "run", "--task", "cartpole", "--interface", "slcan",
          "--channel", node.channel, "--mode", "lockstep", "--cycles", "1000000",
-         "--no-record"],
+         "--no-record", "--lockstep-timeout", "1"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
     )  # fmt: skip
     try:
