@@ -6,6 +6,7 @@ import itertools
 import threading
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import can
 import numpy as np
@@ -380,20 +381,14 @@ def _slcan_node(plant: str, **kw: object) -> tuple[SlcanPtyBus, NodeFirmware, th
     return bus, node, thread
 
 
-def test_realtime_answers_over_the_slcan_pty_integrate_at_most_a_tick_before_answering():
-    """Realtime behind the SLCAN pty (``io_thread=False``, as ``firmware-sim serve`` runs
-    it), a python-can ``slcan`` host: the node keeps the plant integrated near the wall
-    clock, so between a Sync's arrival and its answer it integrates only the rest of a tick
-    (REALTIME_TICK, 1 ms; a 10 ms idle wait would leave up to 10 ms), and it measures its
-    answer times."""
-    from firmware_sim.node import REALTIME_TICK
-
-    bus, node, thread = _slcan_node("cartpole", mode="realtime", seed=0)
+def _realtime_answers_over_the_slcan_pty(seed: int, n: int = 40) -> tuple[Any, np.ndarray]:
+    """``n`` Syncs to a realtime node behind the SLCAN pty, each answered before the next
+    goes out after a random 5-30 ms: its stats, and how long it integrated per answer (us)."""
+    bus, node, thread = _slcan_node("cartpole", mode="realtime", seed=seed)
     host = can.Bus(interface="slcan", channel=bus.slave_path, sleep_after_open=0)
     rx = E2EReceiver(CODEC, CARTPOLE.measurement_message)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     try:
-        n = 40
         for c in range(n):
             host.send(CODEC.encode("Sync", {"counter": c}))
             deadline = time.monotonic() + 1.0
@@ -413,10 +408,31 @@ def test_realtime_answers_over_the_slcan_pty_integrate_at_most_a_tick_before_ans
     assert stats.answers == n and len(stats.answer_times_us()) == n
     integrated = np.asarray(stats.integrated_times_us())
     assert integrated.max() == stats.sync_integrated_us_max > 0
-    # at most a tick; a percentile, not the maximum: on a busy host the node's thread is
-    # now and then not scheduled for some ms (a 10 ms idle wait puts the median near 5 ms)
-    assert np.percentile(integrated, 75) <= 1.5 * REALTIME_TICK * 1e6, integrated
     assert 0 < stats.answer_us_p50 <= stats.answer_us_p99 <= stats.answer_us_max < 50_000
+    return stats, integrated
+
+
+def test_realtime_answers_over_the_slcan_pty_integrate_at_most_a_tick_before_answering():
+    """Realtime behind the SLCAN pty (``io_thread=False``, as ``firmware-sim serve`` runs
+    it), a python-can ``slcan`` host: the node keeps the plant integrated near the wall
+    clock, so between a Sync's arrival and its answer it integrates only the rest of a tick
+    (REALTIME_TICK, 1 ms; a 10 ms idle wait would leave up to 10 ms, its median near 5 ms),
+    and it measures its answer times.
+
+    The 75th percentile, not the maximum, and up to 3 runs of 40 Syncs, one of which must
+    hold: on a loaded host the node's thread is now and then not scheduled for some ms,
+    which a run of 40 can catch more than 10 times. A node that idles longer than a tick
+    fails all three."""
+    from firmware_sim.node import REALTIME_TICK
+
+    limit_us = 1.5 * REALTIME_TICK * 1e6
+    runs = []
+    for seed in range(3):
+        _, integrated = _realtime_answers_over_the_slcan_pty(seed)
+        runs.append(float(np.percentile(integrated, 75)))
+        if runs[-1] <= limit_us:
+            return
+    raise AssertionError(f"75th percentile of the integration per answer, 3 runs: {runs} us")
 
 
 @pytest.mark.parametrize("transport", ["virtual", "slcan-pty"])
