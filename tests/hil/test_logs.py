@@ -351,7 +351,8 @@ def test_training_works_from_a_can_logger_recording(
 ) -> None:
     """Emulator, python-can's can_logger and hil collect share one udp_multicast bus,
     confined to a network namespace with only a loopback device (with a route for
-    224.0.0.0/4). The third-party log gives the same samples as hil's own log."""
+    224.0.0.0/4). The third-party log gives the same samples as hil's own log when the bus
+    gave the logger the frames as hil sent and read them (else see below)."""
     why = _netns_ok()
     if why is not None:
         pytest.skip(why)
