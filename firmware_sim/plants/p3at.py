@@ -54,7 +54,7 @@ from numpy.typing import ArrayLike, NDArray
 from firmware_sim.plants.base import NodePlant, PlantSpec
 from firmware_sim.plants.params import check_variant, with_overrides
 from hil.protocol import counts_per_turn, load_database, signal_bits, signal_scale
-from hil.protocol.units import TWO_PI, wrap_angle
+from hil.protocol.units import wrap_angle
 from hil.tasks import P3AT
 
 __all__ = ["P3AT_VARIANT_SEED", "P3at", "P3atParams"]
@@ -68,17 +68,14 @@ def _arc(
 ) -> tuple[float, float, float]:
     """The pose (x, y, theta) advanced along the circular arc that the two sides' distances
     ``d_left`` and ``d_right`` describe (exact for constant curvature); theta wrapped to
-    [-pi, pi) as :func:`hil.protocol.units.wrap_angle` wraps it."""
+    [-pi, pi)."""
     ds = 0.5 * (d_left + d_right)
     dth = (d_right - d_left) / track
     half = 0.5 * dth
     # Chord = ds * sin(half) / half, along the mean heading.
     chord = ds * (math.sin(half) / half if abs(half) > 1e-6 else 1.0 - half * half / 6.0)
     mid = theta + half
-    theta += dth
-    if not -math.pi <= theta < math.pi:
-        theta = (theta + math.pi) % TWO_PI - math.pi
-    return x + chord * math.cos(mid), y + chord * math.sin(mid), theta
+    return x + chord * math.cos(mid), y + chord * math.sin(mid), wrap_angle(theta + dth)
 
 
 @dataclass(frozen=True)
@@ -270,11 +267,9 @@ class P3at:
         lim = p.wheel_max_speed
         return min(max(v - half, -lim), lim), min(max(v + half, -lim), lim)
 
-    def _draw_noise(self) -> None:
+    def _draw_noise(self, index: int) -> None:
+        """New wheel-speed and slip noise for the noise period ``index``."""
         p = self.params
-        index = math.floor(self._time / p.noise_period + 1e-9)
-        if index == self._noise_index:
-            return
         self._noise_index = index
         if p.wheel_speed_noise_std > 0:
             self._speed_noise = [
@@ -320,11 +315,10 @@ class P3at:
         ticks_l, ticks_r = self._ticks
         s_l, s_r = base_l, base_r
         for k in range(n):
-            if noise:
-                t = t_start + k * h
-                if math.floor(t / noise_period + 1e-9) != self._noise_index:
-                    self._time = t
-                    self._draw_noise()
+            if noise:  # the noise of the substep's start on its time grid
+                index = math.floor((t_start + k * h) / noise_period + 1e-9)
+                if index != self._noise_index:
+                    self._draw_noise(index)
                 s_l = base_l + self._speed_noise[0]
                 s_r = base_r + self._speed_noise[1]
             d_l = s_l * h + (r_l - s_l) * gain
