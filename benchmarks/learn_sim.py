@@ -44,14 +44,13 @@ from typing import Any
 import numpy as np
 
 from crpi.samples import SAMPLE_FIELDS
-from hil.learning.api import Budget, EpisodeRequest, EpisodeResult
+from hil.learning.api import WARMUP_CYCLES, Budget, EpisodeRequest, EpisodeResult
 
 PERSON_X = 0.1  # m
 PERSON_THETA = 0.05  # rad
-# Frames read at rest after the one that starts the filter: the controller of hil learn acts
-# on the 4th frame after a reset (hil.learning.api.WARMUP_CYCLES = 3 valid frames first). The
+# WARMUP_CYCLES (hil.learning.api's): frames read at rest after the one that starts the
+# filter, as the controller of hil learn does (it acts on the 4th frame after a reset). The
 # ablations measured before 2026-12-16 18:10 ran with 2 (one period less at rest).
-WARMUP_CYCLES = 3
 CHECK_CYCLES = 10_000
 GOAL_CYCLES = 2000  # hil learn's default --goal-cycles: the length of an evaluation
 
