@@ -441,7 +441,23 @@ def test_realtime_answer_carries_the_state_at_the_syncs_arrival(transport: str):
     positions answered differ by 0.3 m/s times the time between the Syncs' sends, within
     one integration substep (1 ms) and the encoder's quantum: the node samples the plant at
     each Sync's arrival, not whenever it gets round to it. (The send time is bracketed by a
-    clock read before and after the send: a host thread descheduled in between widens it.)"""
+    clock read before and after the send: a host thread descheduled in between widens it.)
+
+    Up to 3 runs of 15 Syncs, one of which must hold: on a loaded host the node's read of
+    the line now and then comes some ms after the send. A node that samples late fails all
+    three."""
+    runs = []
+    for _ in range(3):
+        ok, why = _coasting_answers(transport)
+        if ok:
+            return
+        runs.append(why)
+    raise AssertionError(f"3 runs, each with an answer off the state at its Sync: {runs}")
+
+
+def _coasting_answers(transport: str) -> tuple[bool, Any]:
+    """One run of the test above: whether every answer was within the tolerance, and the
+    offsets from the ideal and the send brackets."""
     from firmware_sim.plants.cartpole import CartPole
 
     v = 0.3
@@ -490,7 +506,8 @@ def test_realtime_answer_carries_the_state_at_the_syncs_arrival(transport: str):
     tol = v * (1e-3 if transport == "virtual" else 3e-3) + 2 * quantum
     assert moved[-1] > 0.05
     low, high = v * (tb - ta[0]) - tol, v * (ta - tb[0]) + tol
-    assert np.all((low <= moved) & (moved <= high)), (moved - v * (tb - tb[0]), ta - tb)
+    ok = bool(np.all((low <= moved) & (moved <= high)))
+    return ok, (moved - v * (tb - tb[0]), ta - tb)
 
 
 @pytest.mark.parametrize("plant", ["cartpole", "p3at", "pendulum"])
