@@ -42,7 +42,7 @@ def atomic_write(
     write: Callable[[BinaryIO], object],
     *,
     mode: int | None = None,
-    sync_folder: bool = False,
+    sync_folder: bool = True,
 ) -> Path:
     """Write a file so that readers see the old file or the new one, never half of one: the
     project's one atomic writer (policies, samples, summary.json, run.json, learn.json).
@@ -50,9 +50,10 @@ def atomic_write(
     ``write(fh)`` writes the content to a temporary file in the same folder (named
     ``.<name>.<random>.tmp``, hidden). It is flushed and fsynced, given ``mode`` (default:
     what a plain ``open()`` would give under the umask), and renamed over ``path`` with
-    ``os.replace``. ``sync_folder`` also fsyncs the folder, which keeps the rename over a
-    power loss (a killed process does not need it). Whatever fails, the temporary file is
-    removed and the error raised unchanged. ``path`` is used exactly as given.
+    ``os.replace``. Then the folder is fsynced (``sync_folder``, on by default), which keeps
+    the rename over a power loss: after a power cut the file is the old one or the new one,
+    never empty (a killed process needs only the rename). Whatever fails, the temporary file
+    is removed and the error raised unchanged. ``path`` is used exactly as given.
     """
     target = Path(path)
     folder = target.parent if str(target.parent) else Path(".")

@@ -48,6 +48,9 @@ def add_proxy_parser(sub: Any) -> None:
     p.add_argument("--b-to-a", default="", metavar="SETTINGS", help="faults on frames b -> a")
     p.add_argument("--seed", type=int, default=0, help="seed of the fault decisions [0]")
     p.add_argument("--max-seconds", type=float, help="stop by itself after this many seconds")
+    from hil.bus.open import ALLOW_NETWORK_HELP
+
+    p.add_argument("--allow-network", action="store_true", help=ALLOW_NETWORK_HELP)
 
 
 def run_proxy(args: Any) -> int:
@@ -57,8 +60,13 @@ def run_proxy(args: Any) -> int:
         raise ValueError(f"--max-seconds must be > 0, got {args.max_seconds}")
     if args.b_channel is not None and args.b_interface is None:
         raise ValueError("--b-channel needs --b-interface")
-    from hil.bus import open_bus
+    from hil.bus import check_transport, open_bus
 
+    # Either side may be a transport over IP: each is refused as every command that opens a
+    # bus refuses it (docs/safety.md, "Security and threat model"), before anything is opened.
+    check_transport(args.a_interface, allow_network=args.allow_network)
+    if not args.b_slcan_pty:
+        check_transport(args.b_interface, allow_network=args.allow_network)
     a = open_bus(args.a_interface, args.a_channel)
     ready: dict[str, Any] = {"ready": True, "a": {"interface": args.a_interface}}
     ready["a"]["channel"] = args.a_channel

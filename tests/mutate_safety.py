@@ -157,6 +157,73 @@ BREAKAGES: dict[str, tuple[str, list[tuple[str, str]]]] = {
             ("        os.replace(tmp, target)\n", "        pass\n"),
         ],
     ),
+    "17-extended-frames-taken-as-contract-frames": (
+        "firmware_sim/node.py",
+        [
+            (
+                "        name = None if msg.is_extended_id else "
+                "self._ids.get(msg.arbitration_id)\n",
+                "        name = self._ids.get(msg.arbitration_id)\n",
+            )
+        ],
+    ),
+    "18-reboot-keeps-the-actuator-value": (
+        "firmware_sim/node_harness.py",
+        [
+            (
+                "        self._undo_ahead()\n        self.adapter.zero()\n"
+                "        self.sender.reset()\n",
+                "        self._undo_ahead()\n        self.sender.reset()\n",
+            )
+        ],
+    ),
+    "19-start-check-one-sided": (
+        "hil/tasks/base.py",
+        [
+            (
+                "if abs(value) > half + self.person_tolerance(name):",
+                "if value > half + self.person_tolerance(name):",
+            ),
+            ("if abs(value) > limit:", "if value > limit:"),
+        ],
+    ),
+    "20-max-minutes-taken-as-hours": (
+        "hil/learn/command.py",
+        [
+            (
+                'max_rig_seconds=float(settings["max_minutes"]) * 60.0,',
+                'max_rig_seconds=float(settings["max_minutes"]) * 3600.0,',
+            )
+        ],
+    ),
+    "21-non-finite-state-ends-the-episode": (
+        "hil/loop/controller.py",
+        [
+            (
+                "        if not np.all(np.isfinite(est)):\n"
+                "            return False  # a non-finite state is a FAULT, never an episode end\n",
+                "",
+            )
+        ],
+    ),
+    "22-summary-json-written-in-place": (
+        "hil/recording/run_folder.py",
+        [
+            (
+                '        write_json_atomic(self.paths["summary"], summary)\n',
+                '        self.paths["summary"].write_text('
+                "json.dumps(summary, default=_json_default))\n",
+            )
+        ],
+    ),
+    "23-no-fsync-before-the-rename": (
+        "crpi/_io.py",
+        [("            os.fsync(fh.fileno())\n", "")],
+    ),
+    "24-non-finite-q-values-acted-on": (
+        "crpi/policy.py",
+        [("        if not np.isfinite(q).all():\n", "        if False:\n")],
+    ),
 }
 
 SAFETY_TESTS = [
@@ -169,6 +236,10 @@ SAFETY_TESTS = [
     "tests/hil/test_protocol.py",
     "tests/hil/test_crash.py",
     "tests/test_bad_input.py",
+    "tests/hil/test_start_check.py",
+    "tests/hil/test_learn_budget.py",
+    "tests/hil/test_nonfinite.py",
+    "tests/hil/test_atomic_close.py",
 ]
 ALL_TESTS = ["tests/hil", "tests/firmware_sim", "tests/test_bad_input.py"]
 

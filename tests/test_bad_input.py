@@ -463,6 +463,28 @@ ROWS: list[tuple[str, str, list[str], str]] = [
         ["serve", "--plant", "cartpole", "--interface", "socketcand"],
         "--allow-network",
     ),
+    (
+        "proxy-a-udp-multicast",
+        "firmware-sim",
+        ["proxy", "--a-interface", "udp_multicast", "--b-slcan-pty", "--max-seconds", "1"],
+        "--allow-network",
+    ),
+    (
+        "proxy-b-socketcand",
+        "firmware-sim",
+        [
+            "proxy",
+            "--a-interface",
+            "virtual",
+            "--a-channel",
+            "x",
+            "--b-interface",
+            "socketcand",
+            "--max-seconds",
+            "1",
+        ],
+        "--allow-network",
+    ),
 ]
 NETWORK_ROWS = {r[0] for r in ROWS if "--allow-network" in r[3]}
 

@@ -66,7 +66,7 @@ def check_transport(
     interface: str | None,
     *,
     allow_network: bool,
-    interfaces: Callable[[], list[str]] = non_loopback_interfaces,
+    interfaces: Callable[[], list[str]] | None = None,
 ) -> None:
     """Refuse a network transport unless the user allowed it or only loopback exists.
 
@@ -77,7 +77,9 @@ def check_transport(
     """
     if interface not in NETWORK_INTERFACES or allow_network:
         return
-    reachable = interfaces()
+    # Looked up at each call (not bound as a default), so that a test can stand in a
+    # machine with a network.
+    reachable = (non_loopback_interfaces if interfaces is None else interfaces)()
     if not reachable:
         return  # a loopback-only namespace: the frames cannot leave the machine
     raise TransportError(

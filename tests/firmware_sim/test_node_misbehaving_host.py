@@ -27,7 +27,9 @@ from benchmarks.node_watchdog import (
     _Host,
     run_scenario,
 )
-from hil.protocol import FaultBits, NodeState, signal_scale
+from hil.protocol import Codec, FaultBits, NodeState, SimCommand, signal_scale
+
+CODEC = Codec()
 
 WATCHDOG = [name for name, (rule, _) in SCENARIOS.items() if rule == "watchdog"]
 
@@ -182,3 +184,91 @@ def test_enable_0_applies_no_actuator_value(plant: str, signal: str, position: s
         host.close()
     assert seen[0] <= quantum, f"moved {seen[0]} with enable = 0"
     assert seen[1] > 10 * quantum, f"moved only {seen[1]} with enable = 1"
+
+
+def test_an_extended_frame_with_a_contract_id_is_foreign_never_a_command():
+    """The node acts only on standard 11-bit frames. A 29-bit frame whose id equals the
+    command's, the Sync's or SimControl's, carrying a payload that would be valid as a
+    standard frame (good crc, this Sync's counter, a new alive counter), is counted as
+    unknown and does nothing: it feeds no watchdog (the 4th Sync without a standard command
+    trips it), sets no actuator value, answers no Sync, and clears no latched FAULT."""
+    host = _Host("cartpole", "lockstep", seed=0)
+    try:
+        values = {**_active_values("cartpole"), "enable": 1}
+        for _ in range(3):
+            s = host.sync(timeout=1.0)
+            host.bus.send(host.cmd.frame(values, s))
+        _settle(host)
+        assert host.node.state is NodeState.ACTIVE and not host.zero()
+        before = host.node.adapter.command
+        ok, syncs, unknown = (
+            host.node.stats.commands_ok,
+            host.node.stats.syncs,
+            host.node.stats.unknown_frames,
+        )
+        sent = 0
+        for _ in range(4):  # 4 Syncs with only extended copies of the contract's frames
+            s = host.sync(timeout=1.0)
+            pushed = host.cmd.frame({**values, "force": 8.0}, s)
+            pushed.is_extended_id = True
+            extended_sync = CODEC.encode("Sync", {"counter": (s + 1) & 0xFF})
+            extended_sync.is_extended_id = True
+            host.bus.send(pushed)
+            host.bus.send(extended_sync)
+            sent += 2
+            host.read(time.monotonic() + 0.03)
+            if host.node.state is NodeState.ACTIVE:
+                assert host.node.adapter.command == before, "an extended frame set the actuator"
+        _settle(host, 0)
+        stats = host.node.stats
+        assert stats.commands_ok == ok, "an extended frame was taken as a command"
+        assert stats.syncs == syncs + 4, "an extended frame was taken as a Sync"
+        assert stats.unknown_frames == unknown + sent
+        assert host.node.state is NodeState.FAULT and host.zero()
+        assert stats.watchdog_trips == 1
+        clear = CODEC.encode("SimControl", {"command": 1, "target_node": host.node.node_id})
+        clear.is_extended_id = True
+        host.bus.send(clear)
+        _settle(host)
+        assert host.node.state is NodeState.FAULT, "an extended SimControl cleared the FAULT"
+    finally:
+        host.close()
+
+
+def test_a_reboot_loses_the_command_and_comes_back_ready_with_the_watchdog_armed():
+    """SimControl 7 (reboot) while the host drives 8 N: no command follows the reboot, only
+    Syncs. The node says BOOT then READY, its actuator is zero at once and stays zero (the
+    cart coasts: its velocity does not grow as 8 N would make it), and its watchdog is armed
+    again: one enabled command makes it ACTIVE, and the 4th Sync without one trips it."""
+    host = _Host("cartpole", "lockstep", seed=0)
+    try:
+        host.reset_at_rest()
+        values = {**_active_values("cartpole"), "force": 8.0, "enable": 1}
+        for _ in range(3):
+            s = host.sync(timeout=1.0)
+            host.bus.send(host.cmd.frame(values, s))
+        _settle(host)
+        assert host.node.state is NodeState.ACTIVE and host.node.adapter.command[0] == 8.0
+        n_hb = len(host.heartbeats)
+        host.sim_control(command=SimCommand.REBOOT, target_node=host.node.node_id)
+        states = [hb["state"] for hb in host.heartbeats[n_hb:]]
+        assert states[:2] == [NodeState.BOOT, NodeState.READY], states
+        assert host.node.state is NodeState.READY and host.zero()
+        speeds = []
+        for _ in range(10):  # Syncs only: nobody commands the rebooted node
+            host.sync(timeout=1.0)
+            speeds.append(float(host.node.true_state()[1]))
+            assert host.zero(), f"the rebooted node applies {host.node.adapter.command}"
+        assert host.node.state is NodeState.READY
+        # 8 N on the cart would add about 8 / 0.9 * 0.05 = 0.4 m/s per period; friction and
+        # the pole alone change the coasting speed far less.
+        assert max(speeds) - speeds[0] < 0.1, speeds
+        s = host.sync(timeout=1.0)
+        host.bus.send(host.cmd.frame(values, s))
+        _settle(host)
+        assert host.node.state is NodeState.ACTIVE
+        _settle(host, 4)
+        assert host.node.state is NodeState.FAULT and host.zero()
+        assert host.node.stats.watchdog_trips == 1
+    finally:
+        host.close()
