@@ -8,6 +8,7 @@ metadata (no pickling).
 from __future__ import annotations
 
 import warnings
+from abc import ABC, abstractmethod
 from typing import Any
 
 import numpy as np
@@ -33,22 +34,26 @@ DEFAULT_BATCH = 4096
 SINGULAR_RTOL = 1e-8
 
 
-class Basis:
-    """Interface shared by the bases."""
+class Basis(ABC):
+    """Interface shared by the bases. A basis implements :attr:`n_features`,
+    :meth:`_features_scaled` and :meth:`to_arrays`; a subclass that misses one cannot be
+    instantiated (TypeError)."""
 
     kind: str = ""
     scaler: StateScaler
 
     @property
+    @abstractmethod
     def n_features(self) -> int:
-        raise NotImplementedError
+        """How many features (columns) :meth:`transform` gives."""
 
     @property
     def state_dim(self) -> int:
         return self.scaler.n_dims
 
+    @abstractmethod
     def _features_scaled(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
-        raise NotImplementedError
+        """Features (n, n_features) of already-scaled states (n, d)."""
 
     def _features_counted(self, z: NDArray[np.float64]) -> tuple[NDArray[np.float64], int]:
         """Features of scaled states and how many of them needed a safe value (no warning);
@@ -74,8 +79,9 @@ class Basis:
             _warn_singular(n_singular, x.shape[0])
         return out
 
+    @abstractmethod
     def to_arrays(self) -> tuple[dict[str, Any], dict[str, NDArray[Any]]]:
-        raise NotImplementedError
+        """(metadata, arrays): what the policy file stores of this basis."""
 
 
 class PVFBasis(Basis):

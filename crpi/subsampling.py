@@ -33,6 +33,7 @@ fcm           fuzzy C-means centres (:func:`crpi.fcm.fuzzy_cmeans`, Algorithm 3)
 from __future__ import annotations
 
 import inspect
+from abc import ABCMeta, abstractmethod
 from collections.abc import Iterator, Mapping
 from typing import TYPE_CHECKING, Any, ClassVar, Self
 
@@ -81,12 +82,12 @@ def _frame(scaler: StateScaler | None, d: int) -> tuple[NDArray[np.float64], NDA
     return offset, scale
 
 
-class Subsampler(BaseEstimator):
+class Subsampler(BaseEstimator, metaclass=ABCMeta):
     """Base class: ``fit(x)`` sets ``subset_indices_``.
 
     A subclass sets ``name`` (its key in ``SUBSAMPLERS``), ``method`` (the
     :class:`crpi.CRPI` method it serves) and ``trainer_settings``, and implements
-    ``_select``.
+    ``_select`` (abstract: a subclass without it cannot be instantiated).
     """
 
     name: ClassVar[str] = ""
@@ -122,8 +123,9 @@ class Subsampler(BaseEstimator):
         self.subset_indices_ = self._select(xa)
         return self
 
+    @abstractmethod
     def _select(self, x: NDArray[np.float64]) -> NDArray[np.int64]:
-        raise NotImplementedError
+        """The indices of the subset of the scaled states ``x`` (n, d)."""
 
     def set_params(self, **params: Any) -> Self:
         """Set ``__init__`` parameters by name (``BaseEstimator.set_params``); returns

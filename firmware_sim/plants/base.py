@@ -10,6 +10,7 @@ lists. The node (``firmware_sim.node``) and the CLI know plants only through tha
 from __future__ import annotations
 
 import copy
+from abc import ABC, abstractmethod
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -46,7 +47,7 @@ def copy_plant(plant: Any, shared: Iterable[object] = ()) -> Any:
     return new
 
 
-class NodePlant:
+class NodePlant(ABC):
     """A plant as the node firmware drives it: apply a command, advance, sample, reset.
 
     ``params`` (the plant's parameter dataclass, or None for its defaults) is used for every
@@ -67,9 +68,9 @@ class NodePlant:
     def _zero(self) -> tuple[float, ...]:
         return (0.0,) * len(self.command_signals)
 
+    @abstractmethod
     def build(self) -> Any:
         """A new plant from ``self.params``, ``self.rng`` and ``self.noise``."""
-        raise NotImplementedError
 
     def make(self) -> None:
         self.plant = self.build()
@@ -94,9 +95,9 @@ class NodePlant:
         if dt > 0:
             self.plant.step(*self.command, dt)
 
+    @abstractmethod
     def sample(self) -> dict[str, float]:
         """The measurement frame's physical signals, as its encoders report them."""
-        raise NotImplementedError
 
     def reset(self, state: np.ndarray) -> None:
         self.zero()

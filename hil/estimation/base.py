@@ -10,6 +10,7 @@ discretisation) and :func:`check_params` (the validation of a model dataclass).
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import fields
 from typing import Any
@@ -44,7 +45,7 @@ def check_params(obj: Any, name: str, may_be_zero: tuple[str, ...]) -> None:
                 raise ValueError(f"{name}.{f.name} must be {bound}, got {value!r}")
 
 
-class Estimator:
+class Estimator(ABC):
     """The interface of the loop's state estimators; a template method around a Kalman filter.
 
     :meth:`step` does the shared work (validates its input, counts missing frames, raises
@@ -171,9 +172,9 @@ class Estimator:
         """The current full estimate, :attr:`state_names` (a copy)."""
         return self._output(self.kf.x[:, 0])
 
+    @abstractmethod
     def policy_state(self) -> NDArray[np.float64]:
         """The task's state vector from the current estimate, :attr:`policy_state_names`."""
-        raise NotImplementedError
 
     @property
     def x_prior(self) -> NDArray[np.float64]:
@@ -236,9 +237,9 @@ class Estimator:
 
     # -- what a subclass provides ---------------------------------------------------------
 
+    @abstractmethod
     def _rest_command(self) -> tuple[float, ...]:
         """The command of a resting actuator (``enable`` = 0)."""
-        raise NotImplementedError
 
     def _initial_command(self) -> tuple[float, ...]:
         """The command assumed in force until one is given."""
@@ -247,14 +248,17 @@ class Estimator:
     def _saturate(self, command: tuple[float, ...]) -> tuple[float, ...]:
         return command
 
+    @abstractmethod
     def _initialise(self, z: tuple[float, ...] | None) -> None:
-        raise NotImplementedError
+        """Set the filter's start from the first measurement (None: no measurement)."""
 
+    @abstractmethod
     def _predict(self, command: tuple[float, ...]) -> None:
-        raise NotImplementedError
+        """The filter's prediction over one period under ``command``."""
 
+    @abstractmethod
     def _update(self, z: tuple[float, ...]) -> None:
-        raise NotImplementedError
+        """The filter's update with the measurement ``z``."""
 
     def _output(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         return np.array(x, dtype=np.float64)
