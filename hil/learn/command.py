@@ -130,8 +130,33 @@ def _resume_settings(args: argparse.Namespace, lf: LearnFolder, task: Task) -> d
     for key, value in (("max_resets", args.max_resets), ("max_minutes", args.max_minutes)):
         if value is not None:  # a resumed run may be given a larger budget
             settings[key] = value
-    settings["interface"], settings["channel"] = args.interface, args.channel
+    # The mode and the bus may change (a new pty, the rig after the emulator): a flag left
+    # out takes the recorded value; one given that differs is said on stderr.
+    recorded_mode = settings.get("mode") or "realtime"
+    if args.mode is None:
+        args.mode = recorded_mode
+    elif args.mode != recorded_mode:
+        say(
+            f"hil learn: --mode {args.mode} differs from the run being resumed "
+            f"({recorded_mode}): it goes on in {args.mode}"
+        )
     settings["mode"] = args.mode
+    if args.interface is None and args.channel is None and settings.get("interface"):
+        args.interface, args.channel = settings["interface"], settings.get("channel")
+        from hil.bus import check_transport
+
+        check_transport(args.interface, allow_network=args.allow_network)
+        say(
+            f"hil learn: the bus of the run being resumed: --interface {args.interface}"
+            + (f" --channel {args.channel}" if args.channel is not None else "")
+        )
+    elif (args.interface, args.channel) != (settings.get("interface"), settings.get("channel")):
+        say(
+            f"hil learn: the bus differs from the run being resumed (--interface "
+            f"{settings.get('interface')} --channel {settings.get('channel')}): it goes on on "
+            f"--interface {args.interface} --channel {args.channel}"
+        )
+    settings["interface"], settings["channel"] = args.interface, args.channel
     return settings
 
 
@@ -142,11 +167,11 @@ def learn_command(args: argparse.Namespace) -> int:
     from hil.recording import default_run_folder, write_json_atomic
 
     task = get_task(args.task)
-    _check(args, task)
     if args.resume is not None:
         root = Path(args.resume)
         lf, history = LearnFolder.load(root)
         settings = _resume_settings(args, lf, task)
+        _check(args, task)
         while lf.iterations and lf.iterations[-1].get("evaluation") is None:
             lf.iterations.pop()  # a fit the budget left unevaluated: evaluated now
             lf.best_iteration = lf.iterations[-1]["best_iteration"] if lf.iterations else None
@@ -154,6 +179,9 @@ def learn_command(args: argparse.Namespace) -> int:
         root = Path(args.record) if args.record else default_run_folder(f"{task.name}-learn")
         if root.exists() and any(root.iterdir()):
             raise LearnError(f"--record {root} exists and is not empty (use --resume to continue)")
+        _check(args, task)
+        if args.mode is None:
+            args.mode = "realtime"
         settings = {
             "task": task.name,
             "method": args.method or "crpi-kmeans",
@@ -318,8 +346,8 @@ def add_parser(sub: Any) -> None:
     p.add_argument(
         "--mode",
         choices=("realtime", "lockstep"),
-        default="realtime",
-        help="realtime (a rig) or lockstep (the emulator, one period per Sync) [realtime]",
+        help="realtime (a rig) or lockstep (the emulator, one period per Sync) [realtime; "
+        "with --resume, the recorded run's]",
     )
     p.add_argument(
         "--manual-reset",

@@ -352,3 +352,44 @@ def test_the_task_strategy_is_the_default_and_dyna_another_name_for_it(tmp_path)
     assert _resume_settings(parse(*resume, "--strategy", "task"), lf, get_task("cartpole"))
     with pytest.raises(LearnError, match="--strategy plain differs"):
         _resume_settings(parse(*resume, "--strategy", "plain"), lf, get_task("cartpole"))
+
+
+def test_a_resume_keeps_the_recorded_mode_and_bus_unless_given_and_says_a_change(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A run learned in lockstep resumes in lockstep when --mode is left out (it used to
+    resume in realtime and rewrite learn.json to say so); a --mode or a bus that differs from
+    the record is named on stderr."""
+    from hil.cli import build_parser
+    from hil.learn import LearnFolder
+    from hil.learn.command import _resume_settings
+    from hil.tasks import get_task
+
+    recorded = {
+        "task": "cartpole", "method": "crpi-kmeans", "seed": 0, "goal_cycles": 2000,
+        "max_resets": 50, "max_minutes": 10, "mode": "lockstep", "manual_reset": False,
+        "interface": "slcan", "channel": "/dev/pts/3", "learner": {"strategy": "plain"},
+    }  # fmt: skip
+    task = get_task("cartpole")
+
+    def resume(*extra: str) -> tuple[dict[str, Any], Any, str]:
+        args = build_parser().parse_args(
+            ["learn", "--task", "cartpole", "--resume", str(tmp_path), "--out", "p.npz", *extra]
+        )
+        settings = _resume_settings(
+            args, LearnFolder(tmp_path, json.loads(json.dumps(recorded))), task
+        )
+        return settings, args, capsys.readouterr().err
+
+    settings, args, err = resume()
+    assert settings["mode"] == args.mode == "lockstep", err
+    assert (settings["interface"], settings["channel"]) == ("slcan", "/dev/pts/3")
+    assert "differs" not in err
+    settings, args, err = resume("--interface", "slcan", "--channel", "/dev/pts/3")
+    assert settings["mode"] == "lockstep" and err == ""
+    settings, args, err = resume(
+        "--mode", "realtime", "--interface", "slcan", "--channel", "/dev/pts/9"
+    )
+    assert settings["mode"] == "realtime"
+    assert "--mode realtime differs from the run being resumed (lockstep)" in err, err
+    assert "the bus differs from the run being resumed" in err and "/dev/pts/9" in err, err
