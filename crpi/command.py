@@ -151,6 +151,25 @@ def error_line(exc: BaseException, known: tuple[type[BaseException], ...] = ()) 
     return f"error: {text}"
 
 
+def subcommands(parser: argparse.ArgumentParser) -> dict[str, str]:
+    """The parser's subcommands and the one line of help each has (empty: none)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            # the listed ones: a subcommand made without help (a moved one) is not
+            return {a.dest: a.help or "" for a in action._choices_actions}
+    return {}
+
+
+def command_list(parser: argparse.ArgumentParser) -> str:
+    """``usage``, then every subcommand with its line of help, then how to get more."""
+    commands = subcommands(parser)
+    width = max(len(n) for n in [*commands, "help"])
+    lines = [parser.format_usage().rstrip(), "", f"{parser.prog} commands:"]
+    lines += [f"  {name:{width}s}  {text}" for name, text in commands.items()]
+    lines.append(f"  {'help':{width}s}  this list; help COMMAND: that command's options")
+    return "\n".join(lines)
+
+
 def run_command(
     parser: argparse.ArgumentParser,
     argv: Sequence[str] | None,
@@ -160,8 +179,27 @@ def run_command(
 ) -> int:
     """Parse ``argv`` and run ``dispatch(args)``; its return value is the exit code. An
     exception becomes one ``error:`` line and exit code 2 (``--debug``: raised instead);
-    Ctrl-C is ``error: interrupted`` and 130. argparse's own errors exit 2 as usual."""
-    args = parser.parse_args(argv)
+    Ctrl-C is ``error: interrupted`` and 130. argparse's own errors exit 2 as usual.
+
+    The command alone lists its subcommands (on stderr, exit 2: a subcommand is missing);
+    ``help`` lists them on stdout and ``help COMMAND`` prints that one's ``--help``."""
+    arg_list = list(sys.argv[1:] if argv is None else argv)
+    commands = subcommands(parser)
+    if commands and not arg_list:
+        print(command_list(parser), file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if commands and arg_list[0] == "help":
+        if len(arg_list) == 1:
+            print(command_list(parser))
+            return EXIT_OK
+        name = arg_list[1]
+        if name not in commands or len(arg_list) > 2:
+            near = difflib.get_close_matches(name, list(commands), n=1)
+            hint = f" (did you mean {near[0]}?)" if near else ""
+            parser.error(f"help takes one command, one of {', '.join(commands)}; got "
+                         f"{' '.join(arg_list[1:])}{hint}")  # fmt: skip
+        parser.parse_args([name, "--help"])  # prints the command's help and exits 0
+    args = parser.parse_args(arg_list)
     try:
         return int(dispatch(args))
     except KeyboardInterrupt:

@@ -376,3 +376,38 @@ def test_a_demo_that_misses_a_goal_says_failed_and_names_the_rerun_that_works(en
     exe = replay.split()[1]
     assert Path(exe).is_file() and os.access(exe, os.X_OK), replay
     assert Path(exe).resolve() == (venv / "rerun").resolve()
+
+
+MODULES = {"hil": "hil.cli", "crpi": "crpi.cli", "firmware-sim": "firmware_sim.cli"}
+
+
+@pytest.mark.parametrize("prog", list(CLIS))
+def test_a_bare_command_and_help_list_the_subcommands(prog: str, env) -> None:
+    """``hil`` alone, ``hil help`` and ``hil help run``: the subcommands with one line each,
+    and a command's own help; ``help`` of something else names what it takes."""
+
+    def cli(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", MODULES[prog], *args], capture_output=True,
+                              text=True, env=env, timeout=60)  # fmt: skip
+
+    listed = {
+        name: text
+        for name, text in (
+            (a.dest, a.help) for a in next(
+                x for x in CLIS[prog]()._actions if isinstance(x, argparse._SubParsersAction)
+            )._choices_actions
+        )
+    }  # fmt: skip
+    bare, helped = cli(), cli("help")
+    assert bare.returncode == 2 and helped.returncode == 0, (bare.stderr, helped.stderr)
+    for text in (bare.stderr, helped.stdout):
+        assert f"{prog} commands:" in text, text
+        for name, line in listed.items():
+            assert f"  {name} " in text and line in text, (name, text)
+        assert "help COMMAND" in text
+    first = next(iter(listed))
+    one = cli("help", first)
+    assert one.returncode == 0 and one.stdout.startswith(f"usage: {prog} {first}"), one
+    assert one.stdout == cli(first, "--help").stdout
+    wrong = cli("help", first[:-1] + "x")
+    assert wrong.returncode == 2 and f"(did you mean {first}?)" in wrong.stderr, wrong.stderr
