@@ -142,12 +142,14 @@ def check_arguments(args: argparse.Namespace) -> None:
     if args.command in ("run", "collect", "learn") or (
         args.command == "demo" and args.interface is not None
     ):
-        from hil.bus import check_transport, configured_interface
+        from hil.bus import check_bus_name, check_transport, configured_interface
 
         check_transport(
             configured_interface(args.interface, args.channel),
             allow_network=args.allow_network,
         )
+        if not getattr(args, "resume", None):  # a resume may take the recorded bus
+            check_bus_name(args.interface, args.channel)
 
 
 def error_line(exc: BaseException) -> str:

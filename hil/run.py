@@ -1,10 +1,11 @@
 """``hil run``: one controller run against a node, recorded.
 
 Exit codes (:class:`hil.loop.ExitCode`): 0 the run ended as asked; 2 bad input (nothing
-moved); 3 a safety check stopped the run (the stop command was sent); 4 no link: the bus could
-not be opened, or no node answered in the first cycles; 5 a FAULT with the bus gone during the
-run (e.g. the emulator and its pty died), so the stop command could not be sent; 130 SIGINT and
-143 SIGTERM (the stop command was sent in both cases).
+moved; a bus that what was typed cannot name included: an unknown interface, none at all, a pty
+that does not exist); 3 a safety check stopped the run (the stop command was sent); 4 no link:
+the bus named could not be opened, or no node answered in the first cycles; 5 a FAULT with
+the bus gone during the run (e.g. the emulator and its pty died), so the stop command could not
+be sent; 130 SIGINT and 143 SIGTERM (the stop command was sent in both cases).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hil.bus import add_bus_options, close_bus, open_bus
+from hil.bus import BusNameError, add_bus_options, close_bus, open_bus
 from hil.loop import Controller, ExitCode, LoopConfig, install_signal_handlers
 from hil.loop.config import LOCKSTEP_TIMEOUT
 from hil.loop.readers import READERS
@@ -115,6 +116,8 @@ def execute(
     estimator = task.make_estimator(config.period)
     try:
         bus = open_bus(interface, channel)
+    except BusNameError as exc:  # what was typed names no bus: bad input, nothing made
+        return {"error": str(exc), "exit_code": int(ExitCode.BAD_INPUT)}
     except ConnectionError as exc:  # no run folder is made for a bus that never opened
         return {"error": str(exc), "exit_code": int(ExitCode.NO_LINK)}
     recorder = None
@@ -287,7 +290,8 @@ def add_parser(sub: Any) -> None:
         help="run the controller against a node",
         description="Run the 20 Hz controller: Sync, read the node's frame, Kalman filter, "
         "policy, command. Records the CAN traffic, a rerun recording and summary.json. "
-        "Exit codes: 0 done, 2 bad input, 3 fault (stop command sent; also an unexpected "
+        "Exit codes: 0 done, 2 bad input (an unknown interface or a channel that does not exist "
+        "too), 3 fault (stop command sent; also an unexpected "
         "error during the run, reported in one error line), 4 no bus or no node answered, "
         "5 fault with the bus lost (stop command not sent), 130 SIGINT, 143 SIGTERM.",
     )

@@ -432,6 +432,51 @@ ROWS: list[tuple[str, str, list[str], str]] = [
         ["serve", "--plant", "cartpole", "--seed", "-1"],
         "--seed must be >= 0",
     ),
+    # a bus that what was typed cannot name (exit 2; 4 is a bus that was there and is not)
+    (
+        "run-interface-typo",
+        "hil",
+        ["run", "--task", "cartpole", "--interface", "slcn", "--channel", "/dev/pts/0"],
+        "unknown interface 'slcn' (did you mean slcan?)",
+    ),
+    (
+        "run-no-such-pty",
+        "hil",
+        ["run", "--task", "cartpole", "--interface", "slcan", "--channel", "/dev/pts/999"],
+        "give the channel of the emulator's ready line",
+    ),
+    (
+        "collect-no-such-pty",
+        "hil",
+        [
+            "collect",
+            "--task",
+            "cartpole",
+            "--episodes",
+            "1",
+            "--interface",
+            "slcan",
+            "--channel",
+            "/dev/pts/999",
+        ],
+        "no pty /dev/pts/999",
+    ),
+    (
+        "learn-interface-typo",
+        "hil",
+        [
+            "learn",
+            "--task",
+            "cartpole",
+            "--out",
+            "out.npz",
+            "--interface",
+            "slcn",
+            "--channel",
+            "x",
+        ],
+        "unknown interface 'slcn' (did you mean slcan?)",
+    ),
     # transports that reach the network
     (
         "run-udp-multicast",

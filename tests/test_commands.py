@@ -226,19 +226,23 @@ def no_can_config(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
     ("args", "said"),
     [
         (["--interface", "slcan", "--channel", "/dev/no-such-pty"], "could not open port"),
+        (["--interface", "slcan", "--channel", "/dev/pts/999"],
+         "no pty /dev/pts/999 ([Errno 2] could not open port /dev/pts/999: No such file or "
+         "directory): give the channel of the emulator's ready line"),
         (["--interface", "slcann", "--channel", "x"],
          "unknown interface 'slcann' (did you mean slcan?); python-can knows canalystii, "),
         ([], "cannot open the CAN bus: no bus was named: give --interface and --channel"),
         (["--interface", "kvaser"], "interface kvaser needs --channel"),
     ],
-    ids=["missing-pty", "typo", "nothing", "no-channel"],
+    ids=["missing-pty", "no-such-pts", "typo", "nothing", "no-channel"],
 )  # fmt: skip
 def test_a_bus_that_cannot_be_opened_leaves_no_run_folder(
     no_can_config: Path, capsys: pytest.CaptureFixture[str], args: list[str], said: str
 ) -> None:
+    """What was typed names no bus: bad input, exit 2 (4 is for a bus that was there)."""
     rc = hil.cli.main(["run", "--task", "cartpole", *args])
     err = capsys.readouterr().err
-    assert rc == 4, err
+    assert rc == 2, err
     assert said in err, err
     if "python-can knows" in said:
         assert "slcan, socketcan, socketcand" in err and "virtual" in err  # the whole list

@@ -18,13 +18,22 @@ from hil.bus.guard import (
     configured_interface,
     non_loopback_interfaces,
 )
-from hil.bus.open import add_bus_options, bus_error_detail, close_bus, open_bus
+from hil.bus.open import (
+    BusNameError,
+    add_bus_options,
+    bus_error_detail,
+    check_bus_name,
+    close_bus,
+    open_bus,
+)
 
 __all__ = [
     "NETWORK_INTERFACES",
+    "BusNameError",
     "TransportError",
     "add_bus_options",
     "bus_error_detail",
+    "check_bus_name",
     "check_transport",
     "close_bus",
     "configured_interface",

@@ -17,8 +17,10 @@ from hil.bus.guard import NETWORK_INTERFACES
 __all__ = [
     "ALLOW_NETWORK_HELP",
     "SOCKETCAN_RECEIVE_BUFFER",
+    "BusNameError",
     "add_bus_options",
     "bus_error_detail",
+    "check_bus_name",
     "close_bus",
     "deepen_receive_queue",
     "open_bus",
@@ -52,6 +54,42 @@ def deepen_receive_queue(bus: Any, size: int = SOCKETCAN_RECEIVE_BUFFER) -> int:
     return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
 
 
+class BusNameError(ConnectionError):
+    """The bus named cannot be opened because of what was typed: an interface python-can
+    does not know, no interface at all, no ``--channel`` where one is needed, or a channel
+    that does not exist. Bad input (exit code 2), not a lost link."""
+
+
+#: The interfaces whose channel is a serial port (a pty of the emulator's adapter included).
+SERIAL_INTERFACES = frozenset({"slcan", "fast_slcan", "serial", "seeedstudio", "robotell"})
+
+
+def check_bus_name(interface: str | None, channel: str | None) -> None:
+    """Before anything starts: :class:`BusNameError` for a bus that what was typed cannot
+    name (an unknown interface, none given and none configured, a serial port or pty that
+    does not exist). What only opening can tell is left to :func:`open_bus`."""
+    import os
+
+    import can
+
+    from hil.bus.guard import configured_interface
+
+    resolved = configured_interface(interface, channel)
+    if interface is None and resolved is None:
+        exc: BaseException = can.CanInterfaceNotImplementedError("no interface")
+        raise BusNameError(f"cannot open the CAN bus: {bus_error_detail(None, channel, exc)}")
+    where = f" (interface {interface}, channel {channel})"
+    if interface is not None and interface not in can.interfaces.VALID_INTERFACES:
+        exc = ValueError(f"Unknown interface type {interface!r}")
+        raise BusNameError(f"cannot open the CAN bus{where}: "
+                           f"{bus_error_detail(interface, channel, exc)}")  # fmt: skip
+    port = (channel or "").split("@", 1)[0]
+    if resolved in SERIAL_INTERFACES and port.startswith("/dev/") and not os.path.exists(port):
+        exc = FileNotFoundError(2, f"could not open port {port}: No such file or directory")
+        raise BusNameError(f"cannot open the CAN bus{where}: "
+                           f"{bus_error_detail(interface, channel, exc)}")  # fmt: skip
+
+
 def open_bus(interface: str | None, channel: str | None, **options: Any) -> Any:
     """``can.Bus`` for ``--interface``/``--channel`` (python-can's own configuration when
     neither is given), ``options`` passed on (e.g. ``can_filters``); ConnectionError with what
@@ -75,7 +113,8 @@ def open_bus(interface: str | None, channel: str | None, **options: Any) -> Any:
         where = f" (interface {asked}, channel {channel})"
         if asked is None and channel is None:
             where = ""
-        raise ConnectionError(f"cannot open the CAN bus{where}: {detail}") from None
+        kind = BusNameError if _is_bad_input(asked, channel, exc) else ConnectionError
+        raise kind(f"cannot open the CAN bus{where}: {detail}") from None
     if type(bus).__name__ == "SocketcanBus":  # python-can's socketcan (Linux only)
         deepen_receive_queue(bus)
     return bus
@@ -118,6 +157,39 @@ def add_bus_options(parser: Any, *, interface_group: Any = None) -> None:
     parser.add_argument("--allow-network", action="store_true", help=ALLOW_NETWORK_HELP)
 
 
+def _no_such_file(exc: BaseException) -> bool:
+    """Whether opening failed because the channel's file does not exist (a serial port or
+    pty: pyserial's error, kept as the cause or context of python-can's)."""
+    import errno
+
+    seen: BaseException | None = exc
+    for _ in range(4):
+        if seen is None:
+            break
+        if isinstance(seen, FileNotFoundError) or getattr(seen, "errno", None) == errno.ENOENT:
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return "No such file or directory" in str(exc)
+
+
+def _is_bad_input(interface: str | None, channel: str | None, exc: BaseException) -> bool:
+    """What was typed cannot name a bus (:class:`BusNameError`); anything else (no kernel
+    CAN, a port that exists but will not open) is no link."""
+    import errno
+
+    import can
+
+    if interface is None and isinstance(exc, can.CanInterfaceNotImplementedError):
+        return True  # nothing named, and python-can has no configuration
+    if interface is not None and interface not in can.interfaces.VALID_INTERFACES:
+        return True
+    if isinstance(exc, TypeError) and channel is None:
+        return True
+    if interface == "socketcan" and getattr(exc, "errno", None) == errno.ENODEV:
+        return True
+    return channel is not None and _no_such_file(exc)
+
+
 def bus_error_detail(interface: str | None, channel: str | None, exc: BaseException) -> str:
     """What went wrong when ``can.Bus(interface, channel)`` raised ``exc``, and what to do
     about it, in one sentence: python-can's own messages name neither the interfaces it
@@ -152,4 +224,12 @@ def bus_error_detail(interface: str | None, channel: str | None, exc: BaseExcept
         return f"no CAN network device {channel!r} ({text}); ip -details link show lists them"
     if isinstance(exc, TypeError) and channel is None and "channel" in text:
         return f"interface {interface} needs --channel ({text})"
+    if channel is not None and channel.startswith("/dev/pts/") and _no_such_file(exc):
+        return (
+            f"no pty {channel} ({text}): give the channel of the emulator's ready line "
+            '({"ready": true, ..., "channel": "/dev/pts/N"} on firmware-sim serve\'s stdout), '
+            "and check that it still runs"
+        )
+    if channel is not None and _no_such_file(exc):
+        return f"no device {channel} ({text}): is the adapter plugged in, under that name?"
     return text
