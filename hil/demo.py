@@ -290,6 +290,7 @@ def _signal_name(code: Any) -> str:
 def format_summary(res: dict[str, Any]) -> str:
     """A few lines a person reads: what happened, where the recordings are, and a closing
     line that says whether the demo worked (:func:`closing_line`)."""
+    from hil.loop import LoopConfig
     from hil.tasks import get_task
 
     lines = [f"hil demo ({res['mode']}), recordings in {res['folder']}/"]
@@ -301,8 +302,10 @@ def format_summary(res: dict[str, Any]) -> str:
         state = s["state"] if s.get("fault_reason") is None else f"FAULT: {s['fault_reason']}"
         if s.get("exit_code") in INTERRUPTED:
             state = f"INTERRUPTED by {_signal_name(s['exit_code'])} (the stop command was sent)"
+        warm = min(int(s["cycles"]), LoopConfig.warmup_cycles)
         lines.append(
-            f"           {s['cycles']} cycles, ended {state}; overruns {s['overruns']}, "
+            f"           {s['cycles']} cycles (the first {warm}: the filter's warm-up, read at "
+            f"rest, not acted on), ended {state}; overruns {s['overruns']}, "
             f"stale {s['stale_cycles']}, crc errors {s['crc_errors']}; period error p99 "
             f"{_ms(s['period_error_ms'], 'p99')}, Sync->command p99 {_ms(s['latency_ms'], 'p99')}"
         )

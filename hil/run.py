@@ -214,6 +214,38 @@ def ended_line(command: str, summary: dict[str, Any]) -> str | None:
     return None
 
 
+def verdict_line(command: str, task: Task, summary: dict[str, Any], warmup: int) -> str:
+    """The run's outcome in one plain line: what the task did, the cycles (and which of them
+    were the filter's warm-up, read at rest and not acted on), how it ended, the exit code."""
+    cycles, acted = int(summary.get("cycles", 0)), int(summary.get("active_cycles", 0))
+    w = min(warmup, cycles)
+    others = cycles - acted - w
+    unacted = f"the first {w} the filter's warm-up (read at rest, not acted on)"
+    if others > 0:
+        unacted += f", {others} more not acted on"
+    reason = summary.get("fault_reason")
+    ended = "stopped" if reason is None else f"FAULT: {reason}"
+    return (
+        f"{command}: {task.summary_line(summary)}; {cycles} cycles, {unacted}; ended {ended}, "
+        f"exit {summary.get('exit_code')}"
+    )
+
+
+def fault_hint(command: str, task: Task, summary: dict[str, Any]) -> str | None:
+    """What to do when the plant was outside the safe range within the first cycles: most
+    often it is where the last run left it (a fallen pole after hil collect)."""
+    reason = str(summary.get("fault_reason") or "")
+    if not reason.startswith("unsafe state") or int(summary.get("active_cycles", 0)) > 3:
+        return None
+    zeros = ",".join("0" for _ in task.plant_state_names)
+    return (
+        f"{command}: the {task.name} left the safe range in its first cycles, so it did not "
+        f"start at rest inside it (it is where the last run left it?): "
+        f"{task.reset_instructions(None)}; on the emulator, --start {zeros} sets it there "
+        "through SimControl first"
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     from crpi import load_policy
     from crpi.errors import CRPIError
@@ -278,8 +310,11 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     line = ended_line("hil run", summary)
-    if line is not None:
-        print(line, file=sys.stderr, flush=True)
+    if line is None:
+        line = verdict_line("hil run", task, summary, config.warmup_cycles)
+        hint = fault_hint("hil run", task, summary)
+        line += "" if hint is None else "\n" + hint
+    print(line, file=sys.stderr, flush=True)
     print(json.dumps(summary), flush=True)
     return int(summary["exit_code"])
 

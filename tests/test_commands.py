@@ -415,3 +415,27 @@ def test_a_bare_command_and_help_list_the_subcommands(prog: str, env) -> None:
     assert one.stdout == cli(first, "--help").stdout
     wrong = cli("help", first[:-1] + "x")
     assert wrong.returncode == 2 and f"(did you mean {first}?)" in wrong.stderr, wrong.stderr
+
+
+def test_hil_run_ends_with_a_verdict_line_and_a_fallen_pole_names_start(env, tmp_path) -> None:
+    """A run ends with one plain line on stderr (what the task did, the warm-up cycles, how it
+    ended, the exit code); a plant outside the safe range from the start gets its limit as
+    people read it and what to do about it (--start, or set it by hand)."""
+    run = ["run", "--task", "cartpole", "--mode", "lockstep", "--no-record", "--cycles", "100"]
+    with ServeProcess.slcan("cartpole", env=env) as node:
+        bus = ["--interface", "slcan", "--channel", node.channel]
+        fallen = hil_cmd(*run, *bus, "--start", "0,0,1.0,0", env=env)
+        upright = hil_cmd(*run, *bus, "--start", "0,0,0,0", env=env)
+    assert fallen.returncode == 3, fallen.stderr
+    assert "outside +-0.785 rad (45 deg)" in fallen.stderr, fallen.stderr
+    last = fallen.stderr.strip().splitlines()[-1]
+    assert last.startswith("hil run: the cartpole left the safe range in its first cycles"), last
+    assert "hold the pole upright" in last and "--start 0,0,0,0" in last, last
+    assert upright.returncode == 0, upright.stderr
+    verdict = upright.stderr.strip().splitlines()[-1]
+    assert verdict == (
+        "hil run: balanced 98 of 98 acted cycles (4.9 s inside |theta| <= 12 deg, |x| <= 0.4 m); "
+        "100 cycles, the first 2 the filter's warm-up (read at rest, not acted on); ended "
+        "stopped, exit 0"
+    ), verdict
+    assert json.loads(upright.stdout.strip().splitlines()[-1])["exit_code"] == 0

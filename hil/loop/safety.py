@@ -83,5 +83,21 @@ class SafetyRules:
         names = list(names)
         for name, limit in self.limits.items():
             if name in names and abs(state[names.index(name)]) > limit:
-                return f"{name} = {state[names.index(name)]:.3f} outside +-{limit}"
+                unit = _unit(name)
+                value = state[names.index(name)]
+                return f"{name} = {value:.3f} {unit} outside +-{_limit_text(limit, unit)}"
         return None
+
+
+def _unit(name: str) -> str:
+    """The unit of a state component, by its name: angles in rad, positions in m."""
+    return "rad" if name.startswith("theta") else "m"
+
+
+def _limit_text(limit: float, unit: str) -> str:
+    """A limit as people read it: ``0.785 rad (45 deg)``, ``0.45 m``."""
+    import math
+
+    if unit == "rad":
+        return f"{limit:.3f} rad ({math.degrees(limit):.0f} deg)"
+    return f"{limit:g} {unit}"

@@ -351,7 +351,7 @@ class BalancingTask(Task):
         o, n = summary.get("outcome", {}), summary.get("active_cycles", 0)
         kept = o.get("cycles_balanced", 0)
         return (
-            f"balanced {kept} of {n} cycles ({kept * summary['period']:.1f} s inside "
+            f"balanced {kept} of {n} acted cycles ({kept * summary['period']:.1f} s inside "
             f"{self.region_text})"
         )
 

@@ -95,7 +95,7 @@ def test_demo_prints_a_human_summary_and_where_the_recordings_are(
     out = tmp_path / "demo"
     proc = run_hil(["demo", "--lockstep", "--cartpole-seconds", "5", "--out", str(out)], cli_env)
     assert proc.returncode == 0, proc.stderr
-    assert "balanced 98 of 98 cycles" in proc.stdout
+    assert "balanced 98 of 98 acted cycles" in proc.stdout
     assert "reached the path y = 1 m from (0, 0, 0)" in proc.stdout
     assert f"rerun {out}/cartpole/run.rrd {out}/p3at/run.rrd" in proc.stdout
     assert "firmware-sim serve on /dev/pts/" in proc.stderr  # progress goes to stderr
