@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from hil.bus import add_bus_options
-from hil.episodes import Episodes, Stopped
+from hil.episodes import Episodes, Stopped, say
 from hil.learning.policies import RandomPolicy
 from hil.loop import LoopConfig
 from hil.tasks import Task, get_task
@@ -60,6 +60,12 @@ def collect(args: argparse.Namespace) -> int:
     if args.manual_reset and not sys.stdin.isatty():
         print("hil collect: --manual-reset reads the confirmations from stdin", file=sys.stderr)
     record = Path(args.record) if args.record else default_run_folder(f"{task.name}-explore")
+    print(
+        f"hil collect: task {task.name}, {args.episodes} episodes, mode "
+        f"{mode_text(args.mode, task.period)}",
+        file=sys.stderr,
+        flush=True,
+    )  # before the bar: a line written while it is drawn would be glued onto it
     bar = tqdm(total=args.episodes, unit="episode", disable=args.quiet, file=sys.stderr, leave=True)
 
     def progress(steps: int) -> None:
@@ -74,11 +80,6 @@ def collect(args: argparse.Namespace) -> int:
         status_interval=0,
         outcome=False,
     )
-    print(
-        f"hil collect: task {task.name}, {args.episodes} episodes, mode "
-        f"{mode_text(args.mode, task.period)}",
-        file=sys.stderr,
-    )
     try:
         summary = execute(
             task,
@@ -89,6 +90,7 @@ def collect(args: argparse.Namespace) -> int:
             record=record,
             metadata={"collect": True, "episodes": args.episodes, "seed": args.seed},
             episodes=episodes,
+            log=say,  # the controller's lines above the bar, not glued onto it
         )
     except Stopped as exc:  # stdin closed at the operator's prompt
         print(f"error: {exc}", file=sys.stderr)

@@ -11,6 +11,7 @@ import contextlib
 import io
 import json
 import os
+import re
 import select
 import signal
 import subprocess
@@ -439,3 +440,32 @@ def test_hil_run_ends_with_a_verdict_line_and_a_fallen_pole_names_start(env, tmp
         "stopped, exit 0"
     ), verdict
     assert json.loads(upright.stdout.strip().splitlines()[-1])["exit_code"] == 0
+
+
+GLUED = re.compile(r"\][^\n\r]*?hil (collect|learn):")  # a bar's "[00:00<...]" then a message
+
+
+def test_messages_are_not_glued_onto_the_progress_bar(env, tmp_path, capsys) -> None:
+    """hil collect's first line and hil learn's "stopping once ..." start a line of their
+    own: they are written before the bar, or through tqdm above it."""
+    from tqdm import tqdm
+
+    from hil.learn.signals import Signals
+
+    with ServeProcess.slcan("cartpole", env=env) as node:
+        proc = hil_cmd("collect", "--task", "cartpole", "--episodes", "3", "--interface", "slcan",
+                       "--channel", node.channel, "--mode", "lockstep", "--record",
+                       str(tmp_path / "x"), env=env)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "episode/s" in proc.stderr  # the bar was drawn
+    assert "hil collect: task cartpole" in proc.stderr and not GLUED.search(proc.stderr), (
+        proc.stderr
+    )
+    capsys.readouterr()
+    bar = tqdm(total=50, initial=8, unit="reset", file=sys.stderr, leave=True)
+    bar.update(0)
+    Signals().handler(signal.SIGINT, None)  # between episodes: no controller, no prompt
+    bar.close()
+    err = capsys.readouterr().err
+    assert "hil learn: stopping once the work in progress" in err and "8/50" in err, err
+    assert not GLUED.search(err), err

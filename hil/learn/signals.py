@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import signal
-import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from hil.episodes import Stopped
+from hil.episodes import Stopped, say
 
 __all__ = ["Signals"]
 
@@ -47,11 +46,10 @@ class Signals:
             raise Stopped(code, "interrupted")  # the operator's prompt: nothing else runs
         if not self._told and not self._raised:
             self._told = True
-            print(
+            # above the progress bar (tqdm's lock is re-entrant: safe in this handler)
+            say(
                 "hil learn: stopping once the work in progress (a training, or writing the "
-                "run folder) ends",
-                file=sys.stderr,
-                flush=True,
+                "run folder) ends"
             )
 
     def check(self) -> None:
