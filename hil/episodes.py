@@ -27,10 +27,14 @@ import numpy as np
 from hil.protocol import SimCommand
 from hil.tasks import Task
 
-__all__ = ["MAX_START_REFUSALS", "Episodes", "Stopped", "ask_operator", "say"]
+__all__ = ["ASK", "MAX_START_REFUSALS", "Episodes", "Stopped", "ask_operator", "say"]
 
 #: The most starts the check refuses in a row before the run stops.
 MAX_START_REFUSALS = 20
+
+#: The operator's prompt after its header: the stop command has just gone out, and the loop
+#: reads its warm-up frames as soon as Enter is pressed (it ends with "press Enter").
+ASK = "the actuator is off; {what}; let go as the loop starts, when you press Enter"
 
 
 class Stopped(BaseException):
@@ -140,7 +144,7 @@ class Episodes:
             what = self.instructions
             if what is None:
                 what = self.task.reset_instructions(self.start)
-            self._ask(controller, f"{self.header(self.started)}: {what}, then press Enter")
+            self._ask(controller, f"{self.header(self.started)}: {ASK.format(what=what)}")
         elif self.start is not None:
             from hil.run import stage_start
 

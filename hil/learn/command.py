@@ -198,6 +198,8 @@ def learn_command(args: argparse.Namespace) -> int:
         history = []
         lf = LearnFolder(root, settings)
     learner = make_learner_from(settings)  # bad settings fail here, before anything moves
+    if not args.quiet and hasattr(learner, "progress"):  # what a training does, above the bar
+        learner.progress = lambda text: say(f"hil learn: {text}")
     if args.resume is None and hasattr(learner, "recorded_options"):
         # every option, so that a rebuild or a resume uses these, not later defaults
         settings["learner"].update(learner.recorded_options())

@@ -15,7 +15,7 @@ from hil.learning import EpisodeRequest, EpisodeResult
 from hil.learning.api import WARMUP_CYCLES
 from hil.tasks import Task
 
-__all__ = ["CanRig", "episode_samples", "episode_trace"]
+__all__ = ["CanRig", "episode_samples", "episode_trace", "label_words"]
 
 
 class CanRig:
@@ -60,7 +60,7 @@ class CanRig:
             start = np.asarray(request.start, dtype=np.float64)
         elif not self.manual_reset:
             start = self.task.person_start(np.random.default_rng([self.seed, 7, index]))
-        header = f"hil learn: episode {index + 1} ({request.label or request.kind})"
+        header = f"hil learn: episode {index + 1} ({label_words(request.label or request.kind)})"
         manual = self.manual_reset
         hook = Episodes(
             self.task,
@@ -139,6 +139,23 @@ class CanRig:
             log=say,
             signals=self.signals is None,  # hil learn's own handler forwards them
         )
+
+
+def label_words(label: str) -> str:
+    """An episode's label (``learn.json``'s ``label``) with what it means, for the prompt:
+    ``explore 0.2: exploration 2 of iteration 0``."""
+    import re
+
+    m = re.match(r"explore (\d+)\.(\d+)\b", label)
+    if m:
+        return f"{label}: exploration {m[2]} of iteration {m[1]}"
+    m = re.match(r"evaluate (\d+)$", label)
+    if m:
+        return f"{label}: a test of iteration {m[1]}'s policy"
+    m = re.match(r"fixed gains (\d+)$", label)
+    if m:
+        return f"{label}: a run of gain set {m[1]}, for the number to beat"
+    return label
 
 
 def episode_samples(task: Task, folder: Path) -> dict[str, np.ndarray]:

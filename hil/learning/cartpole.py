@@ -58,6 +58,10 @@ class CartPoleLearner:
     #: kind of its own): it fits its model to their readings.
     fits_logs = True
 
+    #: Told what a fit is doing, one phrase at a time (``hil learn``, ``hil train``); None:
+    #: nothing is said.
+    progress: Callable[[str], None] | None = None
+
     def __init__(self, task: Any, *, seed: int = 0, **options: Any) -> None:
         self.task = task
         self.seed = int(seed)
@@ -75,6 +79,10 @@ class CartPoleLearner:
         return recorded(self.options)
 
     # -- helpers ---------------------------------------------------------------------------
+
+    def _say(self, text: str) -> None:
+        if self.progress is not None:
+            self.progress(text)
 
     def _rng(self, iteration: int, purpose: int, *more: int) -> np.random.Generator:
         return np.random.default_rng([self.seed, iteration, purpose, *more])
@@ -216,6 +224,7 @@ class CartPoleLearner:
             real["rewards"] = self._reward(real["next_states"])
         info: dict[str, Any] = {"real_samples": len(real.get("actions", ()))}
         data = dict(real)
+        self._say(f"fitting the model on {len(episodes)} episodes ({info['real_samples']} samples)")
         self.models = self._fit_models(iteration, episodes, real) if real else []
         if self.models:
             info["models"] = [m.describe() for m in self.models[:1]]
@@ -223,6 +232,7 @@ class CartPoleLearner:
                 info["model_spread"] = constants_spread(self.models)
             if int(o["dyna_episodes"]) > 0:
                 box = task.start_spread if o["dyna_box"] is None else o["dyna_box"]
+                self._say(f"simulating {int(o['dyna_episodes']):,} synthetic episodes")
                 syn = self._simulate(
                     self.models, int(o["dyna_episodes"]), box, self._rng(iteration, _DYNA),
                     int(o["dyna_steps"]),
@@ -234,6 +244,15 @@ class CartPoleLearner:
                     for k in real
                 }
         champ = self._champion(episodes, iteration) if o["champion"] else None
+        rank = (
+            f", ranking each over {int(o['select_steps']):,} model steps"
+            if self._rollable()
+            else ""
+        )
+        self._say(
+            f"training {max(1, int(o['candidates']))} candidates on "
+            f"{len(data['actions']):,} samples{rank}"
+        )
         chosen, policy, tinfo, tseed, scores = self._train_select(iteration, data, champ)
         if chosen == "champion":
             assert champ is not None

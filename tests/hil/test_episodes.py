@@ -74,7 +74,10 @@ def test_the_operator_is_asked_after_the_stop_command_and_a_refused_start_again(
     )  # fmt: skip
     assert hook.begin(c)
     assert c.events == ["stop", "prompt"]
-    assert asked[0] == f"episode 1: {CARTPOLE.reset_instructions(None)}, then press Enter"
+    assert asked[0] == (
+        f"episode 1: the actuator is off; {CARTPOLE.reset_instructions(None)}; let go as the "
+        "loop starts, when you press Enter"
+    )
     tilted = np.array([0.0, 0.0, 0.2, 0.0])
     assert not hook.check_start(tilted, tilted)
     c.stats.cycles = 7
