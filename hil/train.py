@@ -166,16 +166,35 @@ def extract_command(args: argparse.Namespace) -> int:
 
 def task_defaults_help() -> dict[str, str]:
     """The defaults ``hil train --help`` shows: for each setting some task sets in its
-    ``train_settings``, every task's value (crpi's where the task leaves it)."""
+    ``train_settings``, every task's value (crpi's where the task leaves it), as its own
+    learner trains (the default) and, where that differs, as ``--learner plain`` does."""
     from crpi.train import DEFAULTS
+    from hil.learning import make_learner
     from hil.tasks import TASKS
 
+    # --learner task (the default) trains with the learner's settings where the task's
+    # learner fits logs (the cart-pole's: 200 PVFs), with the task's train_settings elsewhere
+    own: dict[str, dict[str, Any]] = {}
+    for t in TASKS.values():
+        learner = make_learner(t)
+        if getattr(learner, "fits_logs", False):
+            own[t.name] = {**t.train_settings, **dict(learner.options.get("train") or {})}
     keys = sorted({k for t in TASKS.values() for k in t.train_settings}, key=list(DEFAULTS).index)
-    return {
-        key: "the task's: "
-        + ", ".join(f"{t.name} {t.train_settings.get(key, DEFAULTS[key])}" for t in TASKS.values())
-        for key in keys
-    }
+
+    def values(key: str, learner: bool) -> str:
+        def one(t: Any) -> Any:
+            base = t.train_settings.get(key, DEFAULTS[key])
+            return own.get(t.name, {}).get(key, base) if learner else base
+
+        return ", ".join(f"{t.name} {one(t)}" for t in TASKS.values())
+
+    out = {}
+    for key in keys:
+        text = f"the task's: {values(key, True)}"
+        if values(key, True) != values(key, False):
+            text += f"; with --learner plain: {values(key, False)}"
+        out[key] = text
+    return out
 
 
 def add_parsers(sub: Any) -> None:

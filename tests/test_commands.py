@@ -122,6 +122,18 @@ def test_help_says_the_defaults_that_apply() -> None:
             assert f"{t.name} {value}" in train, (t.name, key)
     assert "[the task's: cartpole 600, p3at" in train
     assert "[100]" in _help("crpi", "train")  # crpi's own defaults where they apply
+    # --learner task (the default) trains with the learner's own settings: the help says
+    # those first (the cart-pole learner's 200 PVFs), the plain ones after
+    from hil.cli import build_parser
+    from hil.train import _learner_for
+
+    args = build_parser().parse_args(["train", "--from-logs", "x", "--out", "y.npz"])
+    learner = _learner_for(args, TASKS["cartpole"])
+    pvfs = learner.options["train"]["n_features"]
+    assert pvfs != TASKS["cartpole"].train_settings["n_features"]
+    flat = " ".join(train.split())
+    assert f"proto-value functions [the task's: cartpole {pvfs}," in flat, flat
+    assert "with --learner plain: cartpole 100," in flat
 
 
 # ------------------------------------------------------------------ real processes
