@@ -58,11 +58,6 @@ PTY_PLACEHOLDER = re.compile(r"/dev/pts/(?:N|\d+)\b")
 SKETCHES = {
     ("estimation.md", "est = make_estimator"): "a sketch of the API: first_frame, frame and "
     "u_prev stand for what the text around it names",
-    ("recording.md", "from hil.recording import RunRecorder"): "a sketch of the recorder's "
-    "calls: n, sync, encoders, command and x_filtered stand for a loop's own values",
-    ("recording.md", '{"path": ...'): "the report read_can_log returns, shown as output",
-    ("slcan.md", "from firmware_sim.slcan import SlcanPtyBus"): "a sketch of the two ends of "
-    "the pty: msg and reply stand for frames the text describes",
 }
 
 
