@@ -26,7 +26,16 @@ while [ $# -gt 0 ]; do
   esac
 done
 if [ ! -e "/sys/class/net/$channel" ]; then
-  echo "error: no $channel here: scripts/vcan_setup.sh $channel brings it up (Linux)" >&2
+  if [ -d /sys/module/vcan ] || modinfo vcan >/dev/null 2>&1; then
+    echo "error: no $channel here: scripts/vcan_setup.sh $channel brings it up" >&2
+  else
+    cat >&2 <<EOF
+error: no $channel here, and this machine's kernel has no vcan module to make one
+(scripts/vcan_setup.sh cannot help). Two ways on:
+  - a VM with a Linux kernel that has CAN: scripts/vm -- scripts/vcan_demo.sh --lockstep;
+  - the emulator's SLCAN adapter on a pty, which needs no kernel CAN: hil demo (docs/demo.md).
+EOF
+  fi
   exit 2
 fi
 firmware_sim="$(command -v firmware-sim || true)"

@@ -15,8 +15,22 @@
 set -euo pipefail
 name="${1:-vcan0}"
 as_root() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi; }
+no_vcan() {
+  cat >&2 <<EOF
+error: this machine's kernel has no vcan module (modprobe vcan: $1), so no virtual CAN
+bus can be made here. Two ways on:
+  - a VM with a Linux kernel that has CAN: scripts/vm -- scripts/vcan_demo.sh --lockstep
+    (docs/protocol.md, "socketcan");
+  - no kernel CAN at all: the emulator's SLCAN adapter on a pty, e.g. hil demo, or
+    firmware-sim serve --plant cartpole (it prints the pty) and
+    hil run --task cartpole --interface slcan --channel /dev/pts/N (docs/slcan.md).
+EOF
+  exit 1
+}
 if [ ! -d /sys/module/vcan ]; then
-  as_root modprobe vcan
+  if ! out="$(as_root modprobe vcan 2>&1)"; then
+    no_vcan "$(echo "$out" | tail -n 1)"
+  fi
 fi
 if [ ! -e "/sys/class/net/$name" ]; then
   as_root ip link add dev "$name" type vcan
