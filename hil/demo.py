@@ -316,6 +316,13 @@ def format_summary(res: dict[str, Any]) -> str:
     rrds = [f"{s['record']}/run.rrd" for s in res["runs"].values() if "record" in s]
     if rrds:
         lines.append(f"  replay: {rerun_command()} {' '.join(rrds)}")
+        if not has_display():
+            lines.append(
+                f"  (a window, which needs a display; here there is none: {rerun_command()} "
+                f"--serve-web {' '.join(rrds)} serves the viewer to a browser at "
+                f"http://127.0.0.1:9090 until Ctrl-C, {rerun_command()} rrd print FILE prints "
+                "one as text)"
+            )
     lines.append(closing_line(res))
     return "\n".join(lines)
 
@@ -344,6 +351,16 @@ def closing_line(res: dict[str, Any]) -> str:
         what += [f"{n} did not run" for n in skipped]
         return f"hil demo: FAILED: {'; '.join(what) or 'nothing ran'}"
     return f"hil demo: it worked: every run met its goal ({', '.join(runs)})"
+
+
+def has_display() -> bool:
+    """Whether a window can open here (the rerun viewer's needs X11 or Wayland; macOS and
+    Windows always have one)."""
+    import os
+
+    if not sys.platform.startswith("linux"):
+        return True
+    return any(os.environ.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
 
 
 def rerun_command() -> str:
