@@ -24,6 +24,10 @@ folder, except those declared sketches below, with the reason. Inline code spans
 with ``hil``, ``crpi``, ``firmware-sim`` or ``python -m benchmarks.`` are checked against the
 command's parser (or ``--help``): each flag they name must exist.
 
+A fenced ``sh netns`` block is a recipe for a shell in a loopback-only network namespace
+(python-can's ``udp_multicast`` shared by several processes): it runs whole, as one bash
+script under ``unshare -n``, in ``test_the_netns_recipes_run_as_written``.
+
 A command the test does not know how to run fails the test: teach it here, so a documented
 command never goes unchecked.
 """
@@ -481,3 +485,46 @@ def test_the_main_job_line_installs_and_runs(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "hil demo: it worked" in proc.stdout, proc.stdout
+
+
+def netns_blocks() -> list[Block]:
+    """The ``sh netns`` blocks of every document (``blocks`` leaves them out)."""
+    out = []
+    for doc in DOCS:
+        lines = doc.read_text().splitlines()
+        for i, line in enumerate(lines):
+            if line.strip() == "```sh netns":
+                end = next(j for j in range(i + 1, len(lines)) if lines[j].startswith("```"))
+                out.append(Block(doc, "sh", i + 1, "\n".join(lines[i + 1 : end])))
+    return out
+
+
+def test_there_is_a_netns_recipe() -> None:
+    assert any(b.doc.name == "logs.md" for b in netns_blocks())
+
+
+@pytest.mark.parametrize("block", netns_blocks(), ids=lambda b: f"{b.doc.name}:{b.line}")
+def test_the_netns_recipes_run_as_written(block: Block, tmp_path: Path) -> None:
+    """The block, as a person pastes it into ``unshare -n bash`` (the venv's bin first on
+    PATH, in a fresh folder): every command must succeed, and what it trains must load."""
+    import shutil
+
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        pytest.skip("unshare or ip is not installed")
+    probe = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True)
+    if probe.returncode != 0:
+        pytest.skip(f"network namespaces are not allowed here: {probe.stderr.strip()[:200]}")
+    script = tmp_path / "recipe.sh"
+    script.write_text(block.text + "\n")
+    env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}"}
+    env["PYTHONPATH"] = str(ROOT)
+    proc = subprocess.run(
+        ["unshare", "-n", "bash", "-e", str(script)], cwd=tmp_path, env=env,
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, f"{block.doc.name}:{block.line}: {proc.stderr[-3000:]}"
+    from crpi import load_policy
+
+    for made in tmp_path.glob("*.npz"):
+        assert load_policy(made).n_actions >= 2, made
+    assert list(tmp_path.glob("*.npz")), "the recipe trained nothing"
