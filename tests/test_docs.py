@@ -528,3 +528,32 @@ def test_the_netns_recipes_run_as_written(block: Block, tmp_path: Path) -> None:
     for made in tmp_path.glob("*.npz"):
         assert load_policy(made).n_actions >= 2, made
     assert list(tmp_path.glob("*.npz")), "the recipe trained nothing"
+
+
+def test_the_operator_prompts_in_learn_md_are_the_ones_printed() -> None:
+    """docs/learn.md ("At the rig") quotes the operator's prompt and its re-prompt: they are
+    what hil learn prints, built here from the code that prints them."""
+    import numpy as np
+
+    from hil.episodes import ASK, Episodes
+    from hil.learn.rig import label_words
+    from hil.tasks import CARTPOLE
+
+    text = " ".join((ROOT / "docs" / "learn.md").read_text().split())
+    header = f"hil learn: episode 3 ({label_words('explore 0.2')})"
+    prompt = f"{header}: {ASK.format(what=CARTPOLE.reset_instructions(None))}"
+    assert f"`{prompt}`" in text, prompt
+    hook = Episodes(CARTPOLE, max_steps=1, header=lambda n: header, manual=True, check=True)
+    tilted = np.array([0.0, 0.0, 0.21, 0.0])
+    assert not hook.check_start(tilted, tilted)
+    asked: list[str] = []
+    hook.prompt = asked.append
+
+    class Controller:
+        stats = type("Stats", (), {"cycles": 0})()
+
+        def send_stop(self) -> bool:
+            return True
+
+    assert hook.begin(Controller())
+    assert f"`{asked[0]}`" in text, asked[0]
