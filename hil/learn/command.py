@@ -172,6 +172,9 @@ def learn_command(args: argparse.Namespace) -> int:
         lf, history = LearnFolder.load(root)
         settings = _resume_settings(args, lf, task)
         _check(args, task)
+        from hil.bus import check_bus_name
+
+        check_bus_name(args.interface, args.channel)  # the recorded one's pty may be gone
         while lf.iterations and lf.iterations[-1].get("evaluation") is None:
             lf.iterations.pop()  # a fit the budget left unevaluated: evaluated now
             lf.best_iteration = lf.iterations[-1]["best_iteration"] if lf.iterations else None
