@@ -103,13 +103,13 @@ def _train_with_learner(args: argparse.Namespace) -> int | None:
     from hil.learning import EpisodeResult, RecordedEpisode
     from hil.logs import logged_episodes
 
-    print("hil train: reading the CAN logs", file=sys.stderr, flush=True)
     task, episodes = logged_episodes(args.from_logs, args.task)
     learner = _learner_for(args, task)
     if learner is None:
         return None
     if hasattr(learner, "progress"):  # what the fit is doing: it takes seconds to minutes
         learner.progress = lambda text: print(f"hil train: {text}", file=sys.stderr, flush=True)
+        learner.progress(f"read {len(episodes)} {task.name} episodes from the CAN logs")
     _, report = samples_from_logs(args.from_logs, task.name, None)  # its warnings, its counts
     records = [
         RecordedEpisode(
