@@ -290,6 +290,7 @@ def _signal_name(code: Any) -> str:
 def format_summary(res: dict[str, Any]) -> str:
     """A few lines a person reads: what happened, where the recordings are, and a closing
     line that says whether the demo worked (:func:`closing_line`)."""
+    from hil.loop import LoopConfig
     from hil.tasks import get_task
 
     lines = [f"hil demo ({res['mode']}), recordings in {res['folder']}/"]
@@ -301,8 +302,10 @@ def format_summary(res: dict[str, Any]) -> str:
         state = s["state"] if s.get("fault_reason") is None else f"FAULT: {s['fault_reason']}"
         if s.get("exit_code") in INTERRUPTED:
             state = f"INTERRUPTED by {_signal_name(s['exit_code'])} (the stop command was sent)"
+        warm = min(int(s["cycles"]), LoopConfig.warmup_cycles)
         lines.append(
-            f"           {s['cycles']} cycles, ended {state}; overruns {s['overruns']}, "
+            f"           {s['cycles']} cycles (the first {warm}: the filter's warm-up, read at "
+            f"rest, not acted on), ended {state}; overruns {s['overruns']}, "
             f"stale {s['stale_cycles']}, crc errors {s['crc_errors']}; period error p99 "
             f"{_ms(s['period_error_ms'], 'p99')}, Sync->command p99 {_ms(s['latency_ms'], 'p99')}"
         )
@@ -313,6 +316,13 @@ def format_summary(res: dict[str, Any]) -> str:
     rrds = [f"{s['record']}/run.rrd" for s in res["runs"].values() if "record" in s]
     if rrds:
         lines.append(f"  replay: {rerun_command()} {' '.join(rrds)}")
+        if not has_display():
+            lines.append(
+                f"  (a window, which needs a display; here there is none: {rerun_command()} "
+                f"--serve-web {' '.join(rrds)} serves the viewer to a browser at "
+                f"http://127.0.0.1:9090 until Ctrl-C, {rerun_command()} rrd print FILE prints "
+                "one as text)"
+            )
     lines.append(closing_line(res))
     return "\n".join(lines)
 
@@ -341,6 +351,16 @@ def closing_line(res: dict[str, Any]) -> str:
         what += [f"{n} did not run" for n in skipped]
         return f"hil demo: FAILED: {'; '.join(what) or 'nothing ran'}"
     return f"hil demo: it worked: every run met its goal ({', '.join(runs)})"
+
+
+def has_display() -> bool:
+    """Whether a window can open here (the rerun viewer's needs X11 or Wayland; macOS and
+    Windows always have one)."""
+    import os
+
+    if not sys.platform.startswith("linux"):
+        return True
+    return any(os.environ.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
 
 
 def rerun_command() -> str:

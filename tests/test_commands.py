@@ -11,6 +11,7 @@ import contextlib
 import io
 import json
 import os
+import re
 import select
 import signal
 import subprocess
@@ -121,6 +122,18 @@ def test_help_says_the_defaults_that_apply() -> None:
             assert f"{t.name} {value}" in train, (t.name, key)
     assert "[the task's: cartpole 600, p3at" in train
     assert "[100]" in _help("crpi", "train")  # crpi's own defaults where they apply
+    # --learner task (the default) trains with the learner's own settings: the help says
+    # those first (the cart-pole learner's 200 PVFs), the plain ones after
+    from hil.cli import build_parser
+    from hil.train import _learner_for
+
+    args = build_parser().parse_args(["train", "--from-logs", "x", "--out", "y.npz"])
+    learner = _learner_for(args, TASKS["cartpole"])
+    pvfs = learner.options["train"]["n_features"]
+    assert pvfs != TASKS["cartpole"].train_settings["n_features"]
+    flat = " ".join(train.split())
+    assert f"proto-value functions [the task's: cartpole {pvfs}," in flat, flat
+    assert "with --learner plain: cartpole 100," in flat
 
 
 # ------------------------------------------------------------------ real processes
@@ -226,19 +239,23 @@ def no_can_config(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
     ("args", "said"),
     [
         (["--interface", "slcan", "--channel", "/dev/no-such-pty"], "could not open port"),
+        (["--interface", "slcan", "--channel", "/dev/pts/999"],
+         "no pty /dev/pts/999 ([Errno 2] could not open port /dev/pts/999: No such file or "
+         "directory): give the channel of the emulator's ready line"),
         (["--interface", "slcann", "--channel", "x"],
          "unknown interface 'slcann' (did you mean slcan?); python-can knows canalystii, "),
         ([], "cannot open the CAN bus: no bus was named: give --interface and --channel"),
         (["--interface", "kvaser"], "interface kvaser needs --channel"),
     ],
-    ids=["missing-pty", "typo", "nothing", "no-channel"],
+    ids=["missing-pty", "no-such-pts", "typo", "nothing", "no-channel"],
 )  # fmt: skip
 def test_a_bus_that_cannot_be_opened_leaves_no_run_folder(
     no_can_config: Path, capsys: pytest.CaptureFixture[str], args: list[str], said: str
 ) -> None:
+    """What was typed names no bus: bad input, exit 2 (4 is for a bus that was there)."""
     rc = hil.cli.main(["run", "--task", "cartpole", *args])
     err = capsys.readouterr().err
-    assert rc == 4, err
+    assert rc == 2, err
     assert said in err, err
     if "python-can knows" in said:
         assert "slcan, socketcan, socketcand" in err and "virtual" in err  # the whole list
@@ -376,3 +393,91 @@ def test_a_demo_that_misses_a_goal_says_failed_and_names_the_rerun_that_works(en
     exe = replay.split()[1]
     assert Path(exe).is_file() and os.access(exe, os.X_OK), replay
     assert Path(exe).resolve() == (venv / "rerun").resolve()
+
+
+MODULES = {"hil": "hil.cli", "crpi": "crpi.cli", "firmware-sim": "firmware_sim.cli"}
+
+
+@pytest.mark.parametrize("prog", list(CLIS))
+def test_a_bare_command_and_help_list_the_subcommands(prog: str, env) -> None:
+    """``hil`` alone, ``hil help`` and ``hil help run``: the subcommands with one line each,
+    and a command's own help; ``help`` of something else names what it takes."""
+
+    def cli(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", MODULES[prog], *args], capture_output=True,
+                              text=True, env=env, timeout=60)  # fmt: skip
+
+    listed = {
+        name: text
+        for name, text in (
+            (a.dest, a.help) for a in next(
+                x for x in CLIS[prog]()._actions if isinstance(x, argparse._SubParsersAction)
+            )._choices_actions
+        )
+    }  # fmt: skip
+    bare, helped = cli(), cli("help")
+    assert bare.returncode == 2 and helped.returncode == 0, (bare.stderr, helped.stderr)
+    for text in (bare.stderr, helped.stdout):
+        assert f"{prog} commands:" in text, text
+        for name, line in listed.items():
+            assert f"  {name} " in text and line in text, (name, text)
+        assert "help COMMAND" in text
+    first = next(iter(listed))
+    one = cli("help", first)
+    assert one.returncode == 0 and one.stdout.startswith(f"usage: {prog} {first}"), one
+    assert one.stdout == cli(first, "--help").stdout
+    wrong = cli("help", first[:-1] + "x")
+    assert wrong.returncode == 2 and f"(did you mean {first}?)" in wrong.stderr, wrong.stderr
+
+
+def test_hil_run_ends_with_a_verdict_line_and_a_fallen_pole_names_start(env, tmp_path) -> None:
+    """A run ends with one plain line on stderr (what the task did, the warm-up cycles, how it
+    ended, the exit code); a plant outside the safe range from the start gets its limit as
+    people read it and what to do about it (--start, or set it by hand)."""
+    run = ["run", "--task", "cartpole", "--mode", "lockstep", "--no-record", "--cycles", "100"]
+    with ServeProcess.slcan("cartpole", env=env) as node:
+        bus = ["--interface", "slcan", "--channel", node.channel]
+        fallen = hil_cmd(*run, *bus, "--start", "0,0,1.0,0", env=env)
+        upright = hil_cmd(*run, *bus, "--start", "0,0,0,0", env=env)
+    assert fallen.returncode == 3, fallen.stderr
+    assert "outside +-0.785 rad (45 deg)" in fallen.stderr, fallen.stderr
+    last = fallen.stderr.strip().splitlines()[-1]
+    assert last.startswith("hil run: the cartpole left the safe range in its first cycles"), last
+    assert "hold the pole upright" in last and "--start 0,0,0,0" in last, last
+    assert upright.returncode == 0, upright.stderr
+    verdict = upright.stderr.strip().splitlines()[-1]
+    assert verdict == (
+        "hil run: balanced 98 of 98 acted cycles (4.9 s inside |theta| <= 12 deg, |x| <= 0.4 m); "
+        "100 cycles, the first 2 the filter's warm-up (read at rest, not acted on); ended "
+        "stopped, exit 0"
+    ), verdict
+    assert json.loads(upright.stdout.strip().splitlines()[-1])["exit_code"] == 0
+
+
+GLUED = re.compile(r"\][^\n\r]*?hil (collect|learn):")  # a bar's "[00:00<...]" then a message
+
+
+def test_messages_are_not_glued_onto_the_progress_bar(env, tmp_path, capsys) -> None:
+    """hil collect's first line and hil learn's "stopping once ..." start a line of their
+    own: they are written before the bar, or through tqdm above it."""
+    from tqdm import tqdm
+
+    from hil.learn.signals import Signals
+
+    with ServeProcess.slcan("cartpole", env=env) as node:
+        proc = hil_cmd("collect", "--task", "cartpole", "--episodes", "3", "--interface", "slcan",
+                       "--channel", node.channel, "--mode", "lockstep", "--record",
+                       str(tmp_path / "x"), env=env)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "episode/s" in proc.stderr  # the bar was drawn
+    assert "hil collect: task cartpole" in proc.stderr and not GLUED.search(proc.stderr), (
+        proc.stderr
+    )
+    capsys.readouterr()
+    bar = tqdm(total=50, initial=8, unit="reset", file=sys.stderr, leave=True)
+    bar.update(0)
+    Signals().handler(signal.SIGINT, None)  # between episodes: no controller, no prompt
+    bar.close()
+    err = capsys.readouterr().err
+    assert "hil learn: stopping once the work in progress" in err and "8/50" in err, err
+    assert not GLUED.search(err), err
