@@ -74,9 +74,9 @@ __all__ = [
 ]
 
 
-def make_estimator(task: Any, period: float = 0.05) -> Estimator:
+def make_estimator(task: Any, period: float | None = None) -> Estimator:
     """The estimator of ``task`` (a ``hil.tasks`` task or its name) with its defaults:
-    ``Task.make_estimator``."""
+    ``Task.make_estimator``, for ``period`` (s; None: the task's own period)."""
     from hil.tasks import get_task
 
     return (

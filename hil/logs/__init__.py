@@ -20,6 +20,7 @@ Layout, one module per job; each imports only those listed before it:
 
 from __future__ import annotations
 
+import functools
 import itertools
 import os
 from collections.abc import Sequence
@@ -64,9 +65,17 @@ def _actions(task: Task, cyc: ReplayCycle, resolution: dict[str, float]) -> list
 
 
 def command_resolution(task: Task, codec: Codec | None = None) -> dict[str, float]:
-    """The quantum of each actuator signal of ``task``'s command frame, from the DBC."""
-    msg = (codec or Codec()).message(task.command_message)
-    return {s.name: float(s.scale) for s in msg.signals}
+    """The quantum of each actuator signal of ``task``'s command frame, from the DBC (the
+    DBC read once, whatever the number of calls: ``hil replay`` asks every cycle)."""
+    if codec is not None:
+        msg = codec.message(task.command_message)
+        return {s.name: float(s.scale) for s in msg.signals}
+    return dict(_resolution(task.command_message))
+
+
+@functools.cache
+def _resolution(command_message: str) -> tuple[tuple[str, float], ...]:
+    return tuple((s.name, float(s.scale)) for s in Codec().message(command_message).signals)
 
 
 def action_of(task: Task, cyc: ReplayCycle) -> int | None:

@@ -42,14 +42,37 @@ def _is_line_garbage(exc: BaseException) -> bool:
     return isinstance(exc, can.CanError) and isinstance(exc.__cause__, UnicodeDecodeError)
 
 
-def _drop_bad_line(bus: can.BusABC) -> None:
-    """python-can 4.6.1's ``slcan`` keeps a line that does not decode as text in its line
-    buffer and fails again on every later read: drop that line (up to its terminator),
-    keeping what was read after it."""
+def _release(version: str) -> tuple[int, ...]:
+    """(major, minor) of a python-can version string ("4.6.1" -> (4, 6))."""
+    parts = []
+    for piece in version.split(".")[:2]:
+        digits = "".join(c for c in piece if c.isdigit()) or "0"
+        parts.append(int(digits))
+    return tuple(parts)
+
+
+#: The python-can releases whose ``slcan`` keeps a line that does not decode as text in its
+#: private line buffer (``slcanBus._read`` decodes the buffer before it clears it), and so
+#: fails again on every later read: 4.4 (the oldest this project admits) to 4.6, each read
+#: in its source. A newer release's private state is not touched: if it kept the bad line,
+#: every read would fail and the error-rate rule would FAULT the run (docs/safety.md).
+KEEPS_BAD_LINE = ((4, 4), (4, 6))
+
+
+def _drop_bad_line(bus: can.BusABC, version: str | None = None) -> bool:
+    """Drop a line python-can's ``slcan`` kept in its buffer because it does not decode as
+    text (up to its terminator, keeping what was read after it), on the releases of
+    :data:`KEEPS_BAD_LINE` only (``version``: python-can's, by default the installed one).
+    True when something was dropped."""
+    low, high = KEEPS_BAD_LINE
+    if not low <= _release(can.__version__ if version is None else version) <= high:
+        return False
     buf = getattr(bus, "_buffer", None)
     if isinstance(buf, bytearray):
         ends = [i for i in (buf.find(b"\r"), buf.find(b"\x07")) if i >= 0]
         del buf[: min(ends) + 1 if ends else len(buf)]
+        return True
+    return False
 
 
 def _recv(bus: can.BusABC, timeout: float) -> can.Message | None:
