@@ -30,6 +30,31 @@ def machine() -> dict[str, Any]:
     }
 
 
+def revision() -> dict[str, Any]:
+    """The commit the code ran at (``git rev-parse HEAD``) and whether the work tree had
+    changes to tracked files; ``None`` for each outside a git checkout."""
+    import subprocess
+
+    def git(*args: str) -> str | None:
+        try:
+            out = subprocess.run(
+                ["git", "-C", str(ROOT), *args], capture_output=True, text=True, timeout=30
+            )
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return out.stdout.strip() if out.returncode == 0 else None
+
+    head = git("rev-parse", "HEAD")
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return {"commit": head, "dirty": None if status is None else bool(status)}
+
+
+def stamped(payload: dict[str, Any]) -> dict[str, Any]:
+    """``payload`` with :func:`revision`'s ``commit`` and ``dirty`` (this run's) beside its
+    command and seconds."""
+    return {**payload, **revision()}
+
+
 def parse_ranges(text: str) -> list[int]:
     """``"1-10"``, ``"1,4,7"`` or ``"1-3,11"`` -> the integers they name, in order."""
     out: list[int] = []
@@ -40,7 +65,9 @@ def parse_ranges(text: str) -> list[int]:
 
 
 def write_json(name: str, payload: dict[str, Any]) -> Path:
-    """Write ``benchmarks/results/<name>.json`` atomically and return its path."""
+    """Write ``benchmarks/results/<name>.json`` atomically (:func:`stamped`: with the commit
+    it ran at) and return its path."""
+    payload = stamped(payload)
     RESULTS_DIR.mkdir(parents=True, exist_ok=True)
     target = RESULTS_DIR / f"{name}.json"
     fd, tmp = tempfile.mkstemp(dir=RESULTS_DIR, prefix=f".{name}.", suffix=".tmp")

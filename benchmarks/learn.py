@@ -550,7 +550,7 @@ def cartpole_tables(rows: list[dict[str, Any]], from_logs: list[dict[str, Any]])
 
 
 def main(argv: list[str] | None = None) -> int:
-    from benchmarks._report import parse_ranges
+    from benchmarks._report import parse_ranges, revision, stamped
 
     ap = argparse.ArgumentParser(
         prog="python -m benchmarks.learn", description=__doc__.split("\n\n")[0]
@@ -621,6 +621,7 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(cartpole_variant(v, work, extra=extra, methods=ms))
             result["cartpole"] = rows
             result["cartpole_command"] = command
+            result["cartpole_revision"] = revision()
             result["cartpole_seconds"] = round(time.perf_counter() - t0, 1)
             result["cartpole_summary"] = {
                 name: {m: _summary([r for r in rows if r["set"] == name], m) for m in methods}
@@ -632,6 +633,7 @@ def main(argv: list[str] | None = None) -> int:
                 from_logs_variant(v, args.from_logs, work) for v in (0, *HELD_OUT[:3])
             ]
             result["from_logs_command"] = command
+            result["from_logs_revision"] = revision()
             result["from_logs_seconds"] = round(time.perf_counter() - t1, 1)
         if "p3at" in tasks:
             t_p3at = time.perf_counter()
@@ -646,12 +648,13 @@ def main(argv: list[str] | None = None) -> int:
                 )
             result["p3at"] = rows
             result["p3at_command"] = command
+            result["p3at_revision"] = revision()
             result["p3at_seconds"] = round(time.perf_counter() - t_p3at, 1)
     result["seconds"] = round(time.perf_counter() - t0, 1)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     # The tasks not run here keep what the file had (read now: another run may have written).
     old = json.loads(out_path.read_text()) if out_path.is_file() else {}
-    result = {**old, **result, "command": command}
+    result = stamped({**old, **result, "command": command})
     out_path.write_text(json.dumps(result, indent=1) + "\n")
     figures(result, "-quick" if args.quick else "")
     print(json.dumps({"out": str(out_path), "seconds": result["seconds"]}))

@@ -324,10 +324,11 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": round(time.perf_counter() - t0, 1),
         "runs": runs,
     }
+    from benchmarks._report import machine, stamped, write_json
+
+    summary = stamped(summary)
     text = json.dumps(summary, indent=1)
     if args.save:
-        from benchmarks._report import machine, write_json
-
         write_json(f"learn_sim-{args.save}", {**summary, "machine": machine()})
     if args.out:
         with open(args.out, "w") as fh:

@@ -549,6 +549,9 @@ def report(paths: list[str]) -> str:
 
 
 def _write(doc: dict[str, Any], path: str) -> None:
+    from benchmarks._report import stamped
+
+    doc.update(stamped({}))
     if path:
         with open(path, "w") as f:
             f.write(json.dumps(doc, indent=1).replace("Infinity", "null") + "\n")

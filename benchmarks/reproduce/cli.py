@@ -62,7 +62,7 @@ import sys
 import time
 from typing import Any
 
-from benchmarks._report import ROOT, emit, machine, update_section, write_json
+from benchmarks._report import ROOT, emit, machine, revision, update_section, write_json
 from benchmarks.reproduce.cartpole import cartpole_figure, cartpole_section, cartpole_table
 from benchmarks.reproduce.p3at import p3at_figure, p3at_section, p3at_table
 from benchmarks.reproduce.pendulum import figure, pendulum_section, table
@@ -187,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
             runs, args.quick, n_jobs=args.jobs, scheduler=args.scheduler, workers=workers
         )
         cp["command"] = full_cmd
+        cp.update(revision())
         result["cartpole"] = cp
         timing["cartpole"] = cp["seconds"] = time.perf_counter() - t0
         out["cartpole"] = {k: v for k, v in cp.items() if k != "runs"}
@@ -200,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
             rig_runs, n_jobs=args.jobs, scheduler=args.scheduler, workers=workers, quick=args.quick
         )
         rig["command"] = full_cmd
+        rig.update(revision())
         result["rig"] = rig
         timing["rig"] = rig["seconds"] = time.perf_counter() - t0
         out["rig"] = {k: v for k, v in rig.items() if k not in ("runs", "traces")}
