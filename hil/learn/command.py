@@ -234,6 +234,9 @@ def learn_command(args: argparse.Namespace) -> int:
         )
 
     def on_iteration(row: dict[str, Any], best: Any) -> None:
+        if row.get("explored_instead"):
+            why = row["training"].get("instead", "the learner asked for an exploration episode")
+            say(f"hil learn: iteration {row['iteration']}: {why}")
         with signals.bookkeeping():
             lf.iterations.append(row)
             if row["best_iteration"] != lf.best_iteration and best is not None:

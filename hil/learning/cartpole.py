@@ -12,13 +12,17 @@ encoders' rounding and the loop's own Kalman filter with its nominal constants (
 policy will see on the rig), together with every real transition.
 
 Several CRPI candidates (seeds) are trained each iteration. Each, and the **champion** (the
-policy whose rig evaluations were the best so far), is rolled out in every model of the
+policy with the best record on the rig so far, :mod:`hil.learning.record`: the most passed
+evaluations, then the most cycles balanced on average), is rolled out in every model of the
 ensemble from person-like starts for ``select_steps`` (10,000) steps, and scored by a graded
 score (the share of the steps it stays inside, less a margin term for how near the track
 limit the cart comes); a candidate's score is its worst over the models. A new candidate goes
-to the rig only where it ranks above the champion; otherwise the champion is evaluated again
-from a new start. A policy that runs out an evaluation is confirmed from new starts
-(``confirm``); the written policy is the best confirmed one, or the best evaluated one.
+to the rig only where it ranks above the champion and scores at least ``model_floor``;
+otherwise the champion is evaluated again from a new start, or, with no champion yet, the
+best candidate runs an exploration episode (with ``epsilon`` random actions) instead of an
+evaluation, and says so (``instead`` in the iteration's training info). A policy that runs
+out an evaluation is confirmed from new starts (``confirm``); the written policy is the
+confirmed one with the best record, else the champion.
 
 Every decision is a function of (seed, iteration, episodes): the generators are seeded from
 ``(seed, iteration, purpose)``, so a resumed run replays the same fits.
@@ -41,6 +45,7 @@ from hil.learning.loop import RecordedEpisode
 from hil.learning.model import ArxModel, BatchFilter, filtered_episodes, synthetic_episodes
 from hil.learning.plain import warm_startable
 from hil.learning.policies import EpsilonPolicy, RandomPolicy
+from hil.learning.record import RigRecord, best_record
 
 __all__ = ["CartPoleLearner", "for_task"]
 
@@ -67,6 +72,7 @@ class CartPoleLearner:
         self._policies: dict[int, Any] = {}  # iteration -> the policy it evaluated
         self._origin: dict[int, int] = {}  # iteration -> the iteration that trained it
         self._subsamplers: dict[int, Any] = {}
+        self._instead: dict[int, str] = {}  # iteration -> why it explores instead
         self.models: list[Any] = []
         self._filter: Any = None
 
@@ -132,17 +138,22 @@ class CartPoleLearner:
                 out.setdefault(self._origin[e.iteration], []).append(e.result)
         return out
 
-    def _rig_score(self, results: Sequence[EpisodeResult]) -> float:
-        """A policy's worst evaluation (steps inside, capped at the goal)."""
-        return float(min(self.score(r) for r in results))
+    def records(self, episodes: Sequence[RecordedEpisode], before: int) -> dict[int, RigRecord]:
+        """Each trained policy's record on the rig (:mod:`hil.learning.record`): its passed
+        evaluations, and the mean of the cycles they balanced (each capped at its cap)."""
+        return {
+            k: RigRecord(
+                sum(self._passed(r) for r in rs),
+                len(rs),
+                float(np.mean([self.score(r) for r in rs])),
+            )
+            for k, rs in self._evaluations(episodes, before).items()
+        }
 
     def _champion(self, episodes: Sequence[RecordedEpisode], before: int) -> int | None:
-        """The trained policy (its training iteration) with the best worst evaluation so far;
-        the later one on a tie (it was ranked above the other in the models)."""
-        evals = self._evaluations(episodes, before)
-        if not evals:
-            return None
-        return max(evals, key=lambda k: (self._rig_score(evals[k]), k))
+        """The trained policy (its training iteration) with the best record so far
+        (:func:`best_record`: the most passes, then the most cycles balanced on average)."""
+        return best_record(self.records(episodes, before))
 
     def _pending_confirmation(self, episodes: Sequence[RecordedEpisode], before: int) -> int | None:
         """A policy that passed every evaluation so far but fewer than ``1 + confirm``."""
@@ -153,20 +164,15 @@ class CartPoleLearner:
         return None
 
     def best(self, episodes: Sequence[RecordedEpisode]) -> tuple[Any, int] | None:
-        """The policy to write and the iteration that trained it: a confirmed one (every
-        evaluation passed, at least ``1 + confirm`` of them) if there is one, else the
-        champion."""
+        """The policy to write and the iteration that trained it: the confirmed one (every
+        evaluation passed, at least ``1 + confirm`` of them) with the best record if there is
+        one, else the one with the best record (the champion)."""
         before = 1 + max((e.iteration for e in episodes), default=-1)
-        evals = self._evaluations(episodes, before)
+        recs = self.records(episodes, before)
         need = 1 + int(self.options["confirm"])
-        confirmed = [
-            k for k, rs in evals.items() if len(rs) >= need and all(self._passed(r) for r in rs)
-        ]
-        if confirmed:
-            k = confirmed[0]
-            return self._policies[k], k
-        champ = self._champion(episodes, before)
-        return None if champ is None else (self._policies[champ], champ)
+        confirmed = [k for k, r in recs.items() if r.confirmed_by >= need]
+        k = best_record(recs, confirmed) if confirmed else best_record(recs)
+        return None if k is None else (self._policies[k], k)
 
     # -- the Learner protocol --------------------------------------------------------------
 
@@ -205,6 +211,7 @@ class CartPoleLearner:
     def fit(
         self, iteration: int, episodes: Sequence[RecordedEpisode]
     ) -> tuple[Any, dict[str, Any]]:
+        self._instead.pop(iteration, None)
         pending = self._pending_confirmation(episodes, iteration)
         if pending is not None:
             n = len(self._evaluations(episodes, iteration)[pending])
@@ -241,6 +248,13 @@ class CartPoleLearner:
         else:
             self._policies[iteration] = policy
             self._origin[iteration] = iteration
+            floor = o["model_floor"]
+            if scores is not None and floor is not None and scores[int(chosen)]["score"] < floor:
+                self._instead[iteration] = info["instead"] = (
+                    f"the best candidate scored {scores[int(chosen)]['score']:.3f} in the "
+                    f"models, below the floor of {float(floor):g}: an exploration episode "
+                    "instead of an evaluation"
+                )
         info.update(
             {
                 "samples": len(data["actions"]),
@@ -405,12 +419,25 @@ class CartPoleLearner:
         )
         values = [sc["score"] for sc in scores]
         best = int(np.argmax(values[:n_cand]))
-        if champion is not None and values[-1] >= values[best]:
+        floor = o["model_floor"]
+        below = floor is not None and values[best] < float(floor)
+        if champion is not None and (values[-1] >= values[best] or below):
             return "champion", self._policies[champion], {}, -1, scores
         policy, tinfo, tseed = cands[best]
         return best, policy, tinfo, tseed, scores
 
     def evaluate_request(self, iteration: int, policy: Any) -> EpisodeRequest:
+        """The evaluation of ``policy``, or, where its model score was below the floor, an
+        exploration episode of it with ``epsilon`` random actions (kind "explore")."""
+        o = self.options
+        if iteration in self._instead:
+            seed = (self.seed, iteration, _EXPLORE, int(o["explore"]))
+            return EpisodeRequest(
+                "explore",
+                EpsilonPolicy(policy, self.task.n_actions, o["epsilon"], seed),
+                int(o["explore_steps"]),
+                label=f"explore {iteration} (instead of an evaluation)",
+            )
         return EpisodeRequest(
             "evaluate", policy, int(self.options["eval_steps"]), label=f"evaluate {iteration}"
         )

@@ -49,6 +49,10 @@ DEFAULTS: dict[str, Any] = {
     "select_noise": 1.0,  # the models' force error times this in the ranking rollouts
     "margin_weight": 0.25,  # the score's margin term: max |x| / x_lim times this
     "champion": True,  # the best evaluated policy competes in the ranking
+    # A new candidate goes to the rig only when its score in the models is at least this;
+    # below it the champion is evaluated again, or with no champion an exploration episode
+    # of the candidate with epsilon random actions runs instead (None: no floor)
+    "model_floor": 0.5,
     "n_jobs": 2,  # candidates trained in parallel processes (1: in this process)
     # A policy whose evaluation runs out is evaluated again from new starts, this many times,
     # without retraining, before the goal counts: one run from one start says little about

@@ -2,7 +2,9 @@
 
 Iteration i runs the exploration episodes the learner plans for it, retrains on every
 episode so far (evaluations included: they are data too), then runs one evaluation episode
-of the new greedy policy. It stops when an evaluation meets the task's goal or when the next
+of the new greedy policy, or the exploration episode the learner asks for instead (an
+``evaluate_request`` of kind "explore": the row records ``explored_instead`` and no
+evaluation). It stops when an evaluation meets the task's goal or when the next
 episode would exceed the budget. Everything the learner decides is a function of its seed
 and the episodes so far, so that a run can be resumed from its recorded episodes
 (:func:`learn` with ``history``) and its final policy rebuilt from its logs.
@@ -145,7 +147,7 @@ def learn(
     (its episodes and its per-iteration rows): the learner's fits are replayed first."""
     episodes = list(history)
     rows = list(rows)
-    while rows and rows[-1].get("evaluation") is None:
+    while rows and rows[-1].get("evaluation") is None and not rows[-1].get("explored_instead"):
         rows.pop()  # a fit the budget left unevaluated: this run evaluates it
     out = LearnResult(episodes=episodes, rows=rows)
     best = -float("inf")
@@ -168,7 +170,10 @@ def learn(
         it = int(row["iteration"])
         prefix = episodes[: int(row["episodes_for_fit"])]
         policy, _ = learner.fit(it, prefix)
-        upto = _evaluation_end(episodes, it)
+        if row.get("explored_instead"):
+            upto = int(row["episodes_for_fit"]) + 1
+        else:
+            upto = _evaluation_end(episodes, it)
         score = None if row.get("score") is None else float(row["score"])
         keep_best(policy, it, score, bool(row.get("goal")), upto)
         if row.get("goal"):
@@ -187,10 +192,14 @@ def learn(
             episodes.append(rec)
             if on_episode is not None:
                 on_episode(rec)
-        # Resumed after this iteration's evaluation was recorded but before its row was: the
-        # fit sees what it saw then (the episodes before the evaluation), and the recorded
-        # evaluation is used instead of a new one.
+        # Resumed after this iteration's evaluation (or the exploration run instead of one:
+        # the one past those planned) was recorded but before its row was: the fit sees what
+        # it saw then (the episodes before it), and the recorded episode is used instead of a
+        # new one.
         recorded = [e for e in episodes if e.iteration == iteration and e.kind == "evaluate"]
+        recorded += [e for e in episodes if e.iteration == iteration and e.kind == "explore"][
+            len(planned) :
+        ]
         n_fit = episodes.index(recorded[0]) if recorded else len(episodes)
         t0 = time.perf_counter()
         policy, info = learner.fit(iteration, episodes[:n_fit])
@@ -212,11 +221,22 @@ def learn(
                     if on_iteration is not None:
                         on_iteration(row, policy)
                 return out
-            rec = RecordedEpisode(iteration, "evaluate", request.label, rig.run_episode(request))
+            kind = "explore" if request.kind == "explore" else "evaluate"
+            rec = RecordedEpisode(iteration, kind, request.label, rig.run_episode(request))
             episodes.append(rec)
             if on_episode is not None:
                 on_episode(rec)
         upto = episodes.index(rec) + 1
+        if rec.kind == "explore":  # explored instead of an evaluation: nothing to judge
+            keep_best(policy, iteration, None, False, upto)
+            row = _row(iteration, episodes, n_fit, train_s, info, None, None, False)
+            row["explored_instead"] = rec.label
+            row["best_iteration"] = out.best_iteration
+            out.rows.append(row)
+            if on_iteration is not None:
+                on_iteration(row, out.policy)
+            iteration += 1
+            continue
         score = float(learner.score(rec.result))
         goal = bool(learner.goal_reached(rec.result, episodes[:upto]))
         keep_best(policy, iteration, score, goal, upto)

@@ -26,7 +26,9 @@ The strategy (:class:`P3atLearner`), iteration by iteration:
   the median of its evaluations has fewer cycles than the number to beat. The evaluations stop
   as soon as the median is decided: two passes of three decide it whatever the third gives,
   and so do two failures. Every evaluation is one reset. The written policy (``best``) is the
-  one that reached the goal, else the one with the best median so far.
+  one that reached the goal, else the one with the best record on the rig
+  (:mod:`hil.learning.record`: the most evaluations that beat the number, then the fewest
+  median cycles).
 * Later iterations explore with ``explore_per_iteration`` episodes until the path: the last
   policy with one block of a random other gain set (random start and length), from (0, 0, 0).
 * ``fit`` learns from a **grey-box model** of the robot's odometry (:mod:`hil.learning.
@@ -81,12 +83,13 @@ from hil.learning.p3at_goal import (
     cycles_to_path,
     fixed_runs,
     fixed_target,
-    median,
+    rig_records,
     runs_needed,
     verdict,
 )
 from hil.learning.p3at_model import P3atOdometryModel, fit_constants, time_to_path
 from hil.learning.policies import FixedAction, PerturbedPolicy
+from hil.learning.record import best_record
 from hil.tasks import P3AT
 
 __all__ = [
@@ -222,16 +225,15 @@ class P3atLearner:
         return self._verdict(self._origin[episodes[-1].iteration], episodes) == "goal"
 
     def best(self, episodes: Sequence[RecordedEpisode]) -> tuple[Any, int] | None:
-        """The policy to write: the one with the goal's verdict, else the one with the
-        fewest median cycles over its evaluations (the later one on a tie)."""
+        """The policy to write: the one with the goal's verdict, else the best record."""
         evals = self._evaluations(episodes)
         if not evals:
             return None
         for k in evals:
             if self._verdict(k, episodes) == "goal":
                 return self._policies[k], k
-        k = min(evals, key=lambda j: (median(evals[j]), -j))
-        return self._policies[k], k
+        best = best_record(rig_records(evals, self.target(episodes)[0]))
+        return None if best is None else (self._policies[best], best)
 
     def score(self, result: EpisodeResult) -> float:
         c = cycles_to_path(result)

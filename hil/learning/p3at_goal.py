@@ -11,6 +11,7 @@ import numpy as np
 
 from hil.learning.api import EpisodeResult
 from hil.learning.loop import RecordedEpisode
+from hil.learning.record import RigRecord
 from hil.tasks import P3AT
 
 __all__ = [
@@ -19,6 +20,7 @@ __all__ = [
     "fixed_runs",
     "fixed_target",
     "median",
+    "rig_records",
     "runs_needed",
     "verdict",
 ]
@@ -100,3 +102,12 @@ def verdict(cycles: Sequence[float], target: float | None, n_evals: int = 3) -> 
     if fails > int(n_evals) - majority:
         return "fail"
     return None
+
+
+def rig_records(evaluations: dict[int, list[float]], target: float | None) -> dict[int, RigRecord]:
+    """Each policy's record on the rig (:mod:`hil.learning.record`) from its evaluations'
+    cycles to the path: those that beat ``target``, and minus their median."""
+    return {
+        k: RigRecord(0 if target is None else sum(c < target for c in cs), len(cs), -median(cs))
+        for k, cs in evaluations.items()
+    }
