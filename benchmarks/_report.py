@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import platform
@@ -32,13 +33,20 @@ def machine() -> dict[str, Any]:
 
 def revision() -> dict[str, Any]:
     """The commit the code ran at (``git rev-parse HEAD``) and whether the work tree had
-    changes to tracked files; ``None`` for each outside a git checkout."""
+    changes to tracked files; ``None`` for each outside a git checkout. Read once per
+    process and checkout (this module reads it on import): a long run's results name the
+    commit it started at, not one made while it ran."""
+    return dict(_revision(str(ROOT)))
+
+
+@functools.cache
+def _revision(root: str) -> tuple[tuple[str, Any], ...]:
     import subprocess
 
     def git(*args: str) -> str | None:
         try:
             out = subprocess.run(
-                ["git", "-C", str(ROOT), *args], capture_output=True, text=True, timeout=30
+                ["git", "-C", root, *args], capture_output=True, text=True, timeout=30
             )
         except (OSError, subprocess.SubprocessError):
             return None
@@ -46,7 +54,10 @@ def revision() -> dict[str, Any]:
 
     head = git("rev-parse", "HEAD")
     status = git("status", "--porcelain", "--untracked-files=no")
-    return {"commit": head, "dirty": None if status is None else bool(status)}
+    return (("commit", head), ("dirty", None if status is None else bool(status)))
+
+
+revision()
 
 
 def stamped(payload: dict[str, Any]) -> dict[str, Any]:

@@ -35,9 +35,11 @@ def test_a_written_result_names_its_commit_and_a_dirty_tree(tmp_path, monkeypatc
                    "dirty": False}  # fmt: skip
 
     (repo / "a.txt").write_text("two\n")
-    # An older run's commit in the payload is replaced by this run's.
+    # Read once: the commit the run started at, not the tree as it is when it writes ...
     doc = json.loads(report.write_json("x", {"commit": "0" * 40}).read_text())
-    assert doc == {"commit": head, "dirty": True}
+    assert doc == {"commit": head, "dirty": False}  # ... and not an older run's commit
+    report._revision.cache_clear()  # a new process sees the changed tree
+    assert report.revision() == {"commit": head, "dirty": True}
 
 
 def test_outside_a_checkout_the_commit_is_unknown(tmp_path, monkeypatch) -> None:
