@@ -5,7 +5,7 @@ policy checked from new starts.
 
     python -m benchmarks.learn [--tasks cartpole,p3at] [--variants 1-20] [--quick]
         [--methods crpi-kmeans,rpi-random,lspi-rbf] [--baseline-variants 11-20]
-        [--from-logs 300]
+        [--from-logs 300] [--realtime-variants 1,11] [--scheduler [ADDRESS]] [--workers 2]
 
 Cart-pole, per variant: ``hil learn --method M`` (person-like resets staged through
 SimControl, at most 50 resets and 10 minutes of rig time), then ``hil run --cycles 10003
@@ -28,8 +28,24 @@ slower than the fastest from a pose once): medians of the cycles to the path. Th
 that any gain schedule can win are found by the feasibility search of
 ``benchmarks.learn_sim_p3at`` on the variant's noise-free emulator.
 
-Everything runs in lockstep, so rig time is cycles x 0.05 s, not the wall clock. Results go
-to ``benchmarks/results/learn.json`` (``--out``); ``docs/RESULTS.md`` reads them.
+Everything runs in lockstep, so rig time is cycles x 0.05 s, not the wall clock, except the
+cart-pole variants of ``--realtime-variants``: those are learned once more with ``hil learn
+--mode realtime`` against ``firmware-sim serve --mode realtime`` (the node applies a command
+when it arrives and integrates in real time, as a rig does), then checked in lockstep like
+the others; their rows (``cartpole_realtime``) sit beside the lockstep rows of the same
+variants.
+
+Each variant (and each realtime variant, and each from-logs variant) is one task with its
+own emulator, pty and folder. The tasks run one after another in this process, or with
+``--scheduler`` on a Dask cluster: a local one of ``--workers`` processes, or the scheduler
+at ``--scheduler ADDRESS`` (its workers must import this checkout, and ``--keep`` must be a
+folder they can all write, else each task uses a temporary folder of its own). Everything is
+seeded, so the JSON is the same either way except for the seconds, the paths of temporary
+folders and ``ran_in``. ``cartpole_seconds`` (and the other parts' seconds) are the sum of
+the part's task times; ``seconds`` is the wall time of the whole command.
+
+Results go to ``benchmarks/results/learn.json`` (``--out``), with the command, the seconds
+and the commit they ran at; ``docs/RESULTS.md`` reads them.
 """
 
 from __future__ import annotations
@@ -49,7 +65,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 CHECK_CYCLES = 10_000
-REUSE = False  # --reuse
 P3AT_POSES = 20
 P3AT_CAP = 3000
 ORIGIN_RUNS = 4  # more runs from (0, 0, 0) per policy, for the medians
@@ -64,10 +79,10 @@ def _env() -> dict[str, str]:
 
 
 def _learn(
-    task: str, channel: str, folder: Path, seed: int, extra: list[str]
+    task: str, channel: str, folder: Path, seed: int, extra: list[str], reuse: bool = False
 ) -> tuple[dict[str, Any], float]:
     out = folder.with_suffix(".npz")
-    if REUSE and (folder / "learn.json").is_file() and out.is_file():
+    if reuse and (folder / "learn.json").is_file() and out.is_file():
         # --reuse: the learning run is already there; only the checks run again.
         doc = json.loads((folder / "learn.json").read_text())
         line = {
@@ -113,7 +128,7 @@ def _hil_run(
     return summary
 
 
-def _balanced(summary: dict[str, Any]) -> dict[str, Any]:
+def _balanced(summary: dict[str, Any], cycles: int = CHECK_CYCLES) -> dict[str, Any]:
     o = summary.get("outcome", {})
     active = int(summary.get("active_cycles", 0))
     return {
@@ -121,8 +136,8 @@ def _balanced(summary: dict[str, Any]) -> dict[str, Any]:
         "cycles_balanced": int(o.get("cycles_balanced", 0)),
         "longest_balanced_run": int(o.get("longest_balanced_run", 0)),
         "fault": summary.get("fault_reason"),
-        "success": active >= CHECK_CYCLES
-        and int(o.get("cycles_balanced", 0)) >= CHECK_CYCLES
+        "success": active >= cycles
+        and int(o.get("cycles_balanced", 0)) >= cycles
         and not summary.get("fault_reason"),
     }
 
@@ -142,18 +157,29 @@ def check_starts(variant: int) -> list[list[float]]:
     ]
 
 
-def _checks(channel: str, policy: Path, variant: int) -> dict[str, Any]:
+def _checks(channel: str, policy: Path, variant: int, cycles: int = CHECK_CYCLES) -> dict[str, Any]:
     runs = [
-        _balanced(_hil_run("cartpole", channel, policy, start, CHECK_CYCLES + 3))
+        _balanced(_hil_run("cartpole", channel, policy, start, cycles + 3), cycles)
         for start in check_starts(variant)
     ]
     return {"runs": runs, "success": all(r["success"] for r in runs)}
 
 
 def cartpole_variant(
-    variant: int, work: Path, *, extra: list[str], methods: list[str]
-) -> dict[str, Any]:
-    """``hil learn`` with each method on one variant, then its 3 checks."""
+    variant: int, work: Path | None, *, extra: list[str], methods: list[str],
+    mode: str = "lockstep", check_cycles: int = CHECK_CYCLES, reuse: bool = False,
+) -> dict[str, Any]:  # fmt: skip
+    """``hil learn`` with each method on one variant, then its 3 checks: one task with its
+    own emulator and pty (and its own temporary folder when ``work`` is None). ``mode``
+    "realtime": ``hil learn --mode realtime`` against ``firmware-sim serve --mode realtime``
+    (the command applied when it arrives); the checks run in lockstep all the same, on an
+    emulator of their own, so that they are the lockstep rows' checks."""
+    if work is None:
+        with tempfile.TemporaryDirectory() as tmp:
+            return cartpole_variant(
+                variant, Path(tmp), extra=extra, methods=methods, mode=mode,
+                check_cycles=check_cycles,
+            )  # fmt: skip
     from hil.emulator import ServeProcess
 
     out: dict[str, Any] = {
@@ -162,17 +188,28 @@ def cartpole_variant(
         "check_starts": check_starts(variant),
         "methods": {},
     }
-    with ServeProcess.slcan(
-        "cartpole", mode="lockstep", seed=1000 + variant, env=_env(), variant=variant
-    ) as node:
+    if mode != "lockstep":
+        out["mode"] = mode
+        extra = [*extra, "--mode", mode]
+    tag = "" if mode == "lockstep" else f"-{mode}"
+
+    def emulator(m: str) -> Any:
+        return ServeProcess.slcan(
+            "cartpole", mode=m, seed=1000 + variant, env=_env(), variant=variant
+        )
+
+    with emulator(mode) as node:
         for method in methods:
             suffix = "" if method == "crpi-kmeans" else f"-{method}"
-            folder = work / f"cartpole-v{variant}{suffix}"
+            folder = work / f"cartpole-v{variant}{suffix}{tag}"
             line, wall = _learn(
-                "cartpole", node.channel, folder, variant, [*extra, "--method", method]
+                "cartpole", node.channel, folder, variant, [*extra, "--method", method], reuse
             )
             row: dict[str, Any] = {"learn": {**line, "wall_seconds": round(wall, 1)}}
-            row["check"] = _checks(node.channel, folder.with_suffix(".npz"), variant)
+            if mode == "lockstep":
+                row["check"] = _checks(
+                    node.channel, folder.with_suffix(".npz"), variant, check_cycles
+                )
             doc = json.loads((folder / "learn.json").read_text())
             row["curve"] = [
                 {
@@ -184,16 +221,29 @@ def cartpole_variant(
                 for r in doc["iterations"]
             ]
             out["methods"][method] = row
-            print(
-                json.dumps({"cartpole": variant, "method": method, "learn": line,
-                            "check": row["check"]["success"]}),
-                file=sys.stderr, flush=True,
-            )  # fmt: skip
+    if mode != "lockstep":
+        with emulator("lockstep") as node:
+            for method, row in out["methods"].items():
+                suffix = "" if method == "crpi-kmeans" else f"-{method}"
+                policy = work / f"cartpole-v{variant}{suffix}{tag}.npz"
+                row["check"] = _checks(node.channel, policy, variant, check_cycles)
+    for method, row in out["methods"].items():
+        print(
+            json.dumps({"cartpole": variant, "mode": mode, "method": method,
+                        "learn": row["learn"], "check": row["check"]["success"]}),
+            file=sys.stderr, flush=True,
+        )  # fmt: skip
     return out
 
 
-def from_logs_variant(variant: int, episodes: int, work: Path) -> dict[str, Any]:
-    """Collect ``episodes`` with can_logger recording, train from its file, check."""
+def from_logs_variant(
+    variant: int, episodes: int, work: Path | None, check_cycles: int = CHECK_CYCLES
+) -> dict[str, Any]:
+    """Collect ``episodes`` with can_logger recording, train from its file, check (one task;
+    its own temporary folder when ``work`` is None)."""
+    if work is None:
+        with tempfile.TemporaryDirectory() as tmp:
+            return from_logs_variant(variant, episodes, Path(tmp), check_cycles)
     from hil.emulator import ServeProcess
 
     folder = work / f"from-logs-v{variant}"
@@ -230,7 +280,7 @@ def from_logs_variant(variant: int, episodes: int, work: Path) -> dict[str, Any]
     with ServeProcess.slcan(
         "cartpole", mode="lockstep", seed=3000 + variant, env=_env(), variant=variant
     ) as node:
-        out["check"] = _checks(node.channel, policy, variant)
+        out["check"] = _checks(node.channel, policy, variant, check_cycles)
     return out
 
 
@@ -275,13 +325,19 @@ def _path_of(folder: Path) -> list[list[float]]:
     ]
 
 
-def p3at_variant(variant: int, work: Path, *, extra: list[str], poses: int) -> dict[str, Any]:
+def p3at_variant(
+    variant: int, work: Path | None, *, extra: list[str], poses: int, reuse: bool = False
+) -> dict[str, Any]:
     """``hil learn`` on P3-AT variant ``variant``, then the learned schedule and each fixed
     gain set driven by ``hil run``'s code: ``ORIGIN_RUNS`` + 1 times from (0, 0, 0), and
     ``P3AT_POSE_RUNS`` times from each of ``poses`` seeded poses of the paper's box (a fixed
     set clearly slower than the fastest there once, ``benchmarks.learn_sim_p3at.
     repeated_runs``); the medians are compared. Which poses any schedule can win is the
-    feasibility search on the variant's noise-free emulator (in process)."""
+    feasibility search on the variant's noise-free emulator (in process). One task; its own
+    temporary folder when ``work`` is None."""
+    if work is None:
+        with tempfile.TemporaryDirectory() as tmp:
+            return p3at_variant(variant, Path(tmp), extra=extra, poses=poses, reuse=reuse)
     from benchmarks.learn_sim_p3at import feasibility, pose_table, repeated_runs
     from crpi import load_policy
     from hil.emulator import ServeProcess
@@ -297,7 +353,7 @@ def p3at_variant(variant: int, work: Path, *, extra: list[str], poses: int) -> d
     with ServeProcess.slcan(
         "p3at", mode="lockstep", seed=2000 + variant, env=_env(), variant=variant
     ) as node:
-        line, wall = _learn("p3at", node.channel, folder, variant, extra)
+        line, wall = _learn("p3at", node.channel, folder, variant, extra, reuse)
         out["learn"] = {**line, "wall_seconds": round(wall, 1)}
         learned = load_policy(folder.with_suffix(".npz"))
         policies: dict[str, Any] = {"learned": learned}
@@ -477,9 +533,36 @@ def tables(result: dict[str, Any]) -> str:
     rows = result.get("cartpole") or []
     if rows:
         out += cartpole_tables(rows, result.get("from_logs") or [])
+    if result.get("cartpole_realtime"):
+        out += realtime_table(rows, result["cartpole_realtime"])
     if result.get("p3at"):
         out += p3at_tables(result["p3at"])
     return "\n".join(out)
+
+
+def realtime_table(rows: list[dict[str, Any]], realtime: list[dict[str, Any]]) -> list[str]:
+    """The variants learned in realtime beside the same variants' lockstep runs: resets, rig
+    time, the goal and the (lockstep) checks."""
+    lock = {
+        r["variant"]: r["methods"]["crpi-kmeans"] for r in rows if "crpi-kmeans" in r["methods"]
+    }
+    out = [
+        "| variant | mode | resets | rig time (s) | learning goal | 3 x 10,000 cycles |",
+        "|---:|---|---:|---:|---|---|",
+    ]
+    for r in realtime:
+        pairs = [("lockstep", lock.get(r["variant"])), ("realtime", r["methods"]["crpi-kmeans"])]
+        for mode, m in pairs:
+            if m is None:
+                continue
+            lr = m["learn"]
+            out.append(
+                f"| {r['variant']} | {mode} | {lr['resets']} | {lr['rig_seconds']:.0f} | "
+                f"{'reached' if lr['goal_reached'] else 'not reached'} | "
+                f"{_check_cell(m['check'])} |"
+            )
+    out.append("")
+    return out
 
 
 def _check_cell(check: dict[str, Any]) -> str:
@@ -549,6 +632,46 @@ def cartpole_tables(rows: list[dict[str, Any]], from_logs: list[dict[str, Any]])
     return out
 
 
+Call = tuple[Any, tuple[Any, ...], dict[str, Any]]
+
+
+def _timed(fn: Any, *args: Any, **kw: Any) -> tuple[Any, float]:
+    """``fn(*args, **kw)`` and the seconds it took (where it ran)."""
+    t0 = time.perf_counter()
+    out = fn(*args, **kw)
+    return out, time.perf_counter() - t0
+
+
+def run_tasks(calls: list[Call], scheduler: str | None, workers: int = 2) -> list[Any]:
+    """Each (function, args, kwargs) of ``calls``: in this process one after another
+    (``scheduler`` None), on a local Dask cluster of ``workers`` processes ("local"), or on
+    the Dask cluster at the address ``scheduler``; the results in the order of ``calls``
+    either way. A cluster's workers must import ``benchmarks`` (a local one gets this
+    checkout on its PYTHONPATH)."""
+    if scheduler is None:
+        return [fn(*a, **kw) for fn, a, kw in calls]
+    from distributed import Client, LocalCluster
+
+    def gather(client: Any) -> list[Any]:
+        futures = [client.submit(fn, *a, **kw, pure=False) for fn, a, kw in calls]
+        return list(client.gather(futures))
+
+    if scheduler != "local":
+        with Client(scheduler) as client:
+            return gather(client)
+    path = os.environ.get("PYTHONPATH", "")
+    if str(ROOT) not in path.split(os.pathsep):
+        os.environ["PYTHONPATH"] = str(ROOT) + (os.pathsep + path if path else "")
+    with (
+        LocalCluster(
+            n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+            dashboard_address=None,
+        ) as cluster,
+        Client(cluster) as client,
+    ):  # fmt: skip
+        return gather(client)
+
+
 def main(argv: list[str] | None = None) -> int:
     from benchmarks._report import parse_ranges, revision, stamped
 
@@ -592,71 +715,137 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--out", type=Path, help="the JSON results [benchmarks/results/learn(-quick).json]"
     )
+    ap.add_argument(
+        "--realtime-variants",
+        default="",
+        help="cart-pole variants also learned in realtime (hil learn --mode realtime against "
+        "firmware-sim serve --mode realtime; checked in lockstep) [none]",
+    )
+    ap.add_argument(
+        "--scheduler",
+        nargs="?",
+        const="local",
+        metavar="ADDRESS",
+        help="run each variant as a task on a Dask cluster: a local one of --workers "
+        "processes (no ADDRESS), or the scheduler at ADDRESS, e.g. tcp://host:8786 "
+        "[one after another in this process]",
+    )
+    ap.add_argument("--workers", type=int, default=2, help="the local cluster's processes [2]")
+    ap.add_argument(
+        "--check-cycles",
+        type=int,
+        default=CHECK_CYCLES,
+        help=f"acted cycles of each check run (smoke runs: fewer) [{CHECK_CYCLES:,}]",
+    )
+    ap.add_argument(
+        "--hil-learn-args",
+        default="",
+        metavar="ARGS",
+        help='more arguments for every hil learn, e.g. "--max-resets 9" (smoke runs)',
+    )
+    ap.add_argument("--no-figures", action="store_true", help="do not redraw docs/figures")
     args = ap.parse_args(argv)
     tasks = args.tasks.split(",")
-    cv = parse_ranges(args.variants or ("1,11" if args.quick else "1-20"))
+    try:
+        cv = parse_ranges(args.variants or ("1,11" if args.quick else "1-20"))
+        baseline_variants = set(parse_ranges(args.baseline_variants))
+        pv = parse_ranges(args.p3at_variants or ("1-2" if args.quick else "1-5"))
+        rv = parse_ranges(args.realtime_variants) if args.realtime_variants else []
+    except ValueError as exc:
+        ap.error(f"a list of variants: {exc}")
+    if args.workers < 1 or args.check_cycles < 1:
+        ap.error("--workers and --check-cycles must be at least 1")
     methods = args.methods.split(",")
-    baseline_variants = set(parse_ranges(args.baseline_variants))
-    pv = parse_ranges(args.p3at_variants or ("1-2" if args.quick else "1-5"))
     poses = 5 if args.quick else P3AT_POSES
     extra = ["--strategy", args.strategy] if args.strategy else []
+    extra += args.hil_learn_args.split()
     out_path = args.out or RESULTS / ("learn-quick.json" if args.quick else "learn.json")
-    global REUSE
-    REUSE = bool(args.reuse)
     if args.report:
         done = json.loads(out_path.read_text())
         figures(done, "-quick" if args.quick else "")
         print(tables(done))
         return 0
-    command = "python -m benchmarks.learn " + " ".join(argv or sys.argv[1:])
+    command = "python -m benchmarks.learn " + " ".join(sys.argv[1:] if argv is None else argv)
+    where = (
+        "one process"
+        if args.scheduler is None
+        else f"a local Dask cluster of {args.workers} processes"
+        if args.scheduler == "local"
+        else f"the Dask cluster at {args.scheduler}"
+    )
     result: dict[str, Any] = {}
     t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory() as tmp:
-        work = args.keep or Path(tmp)
+    work = args.keep
+    if work is not None:
         work.mkdir(parents=True, exist_ok=True)
-        if "cartpole" in tasks:
-            rows = []
-            for v in cv:
-                ms = [m for m in methods if m == "crpi-kmeans" or v in baseline_variants]
-                rows.append(cartpole_variant(v, work, extra=extra, methods=ms))
-            result["cartpole"] = rows
-            result["cartpole_command"] = command
-            result["cartpole_revision"] = revision()
-            result["cartpole_seconds"] = round(time.perf_counter() - t0, 1)
-            result["cartpole_summary"] = {
-                name: {m: _summary([r for r in rows if r["set"] == name], m) for m in methods}
-                for name in ("tuned", "held-out")
-            }
-        if args.from_logs:
-            t1 = time.perf_counter()
-            result["from_logs"] = [
-                from_logs_variant(v, args.from_logs, work) for v in (0, *HELD_OUT[:3])
-            ]
-            result["from_logs_command"] = command
-            result["from_logs_revision"] = revision()
-            result["from_logs_seconds"] = round(time.perf_counter() - t1, 1)
-        if "p3at" in tasks:
-            t_p3at = time.perf_counter()
-            rows = []
-            for v in pv:
-                row = p3at_variant(v, work, extra=extra, poses=poses)
-                rows.append(row)
-                print(
-                    json.dumps({"p3at": v, "origin": row["origin_median"], "box": row["box"]}),
-                    file=sys.stderr,
-                    flush=True,
-                )
-            result["p3at"] = rows
-            result["p3at_command"] = command
-            result["p3at_revision"] = revision()
-            result["p3at_seconds"] = round(time.perf_counter() - t_p3at, 1)
+    calls: list[Call] = []
+    cart = list(cv) if "cartpole" in tasks else []
+    rv = rv if "cartpole" in tasks else []
+    for v in cart:
+        ms = [m for m in methods if m == "crpi-kmeans" or v in baseline_variants]
+        kw = {"extra": extra, "methods": ms, "check_cycles": args.check_cycles,
+              "reuse": args.reuse}  # fmt: skip
+        calls.append((cartpole_variant, (v, work), kw))
+    for v in rv:
+        kw = {"extra": extra, "methods": ["crpi-kmeans"], "mode": "realtime",
+              "check_cycles": args.check_cycles, "reuse": args.reuse}  # fmt: skip
+        calls.append((cartpole_variant, (v, work), kw))
+    logs = list((0, *HELD_OUT[:3])) if args.from_logs else []
+    for v in logs:
+        calls.append((from_logs_variant, (v, args.from_logs, work, args.check_cycles), {}))
+    p3 = pv if "p3at" in tasks else []
+    for v in p3:
+        calls.append((p3at_variant, (v, work), {"extra": extra, "poses": poses,
+                                                "reuse": args.reuse}))  # fmt: skip
+    print(f"benchmarks.learn: {len(calls)} task(s) in {where}", file=sys.stderr, flush=True)
+    done = run_tasks([(_timed, (fn, *a), kw) for fn, a, kw in calls], args.scheduler, args.workers)
+    parts: list[list[Any]] = []
+    seconds: list[float] = []  # each part's: the sum of its tasks' (the wall time, one by one)
+    at = 0
+    for n in (len(cart), len(rv), len(logs), len(p3)):
+        parts.append([r for r, _ in done[at : at + n]])
+        seconds.append(round(float(sum(s for _, s in done[at : at + n])), 1))
+        at += n
+    rows, rt_rows, fl_rows, p3_rows = parts
+    revision_now = revision()
+    if "cartpole" in tasks:
+        result["cartpole"] = rows
+        result["cartpole_command"] = command
+        result["cartpole_revision"] = revision_now
+        result["cartpole_seconds"] = seconds[0]
+        result["cartpole_summary"] = {
+            name: {m: _summary([r for r in rows if r["set"] == name], m) for m in methods}
+            for name in ("tuned", "held-out")
+        }
+        if rv:
+            result["cartpole_realtime"] = rt_rows
+            result["cartpole_realtime_command"] = command
+            result["cartpole_realtime_seconds"] = seconds[1]
+    if args.from_logs:
+        result["from_logs"] = fl_rows
+        result["from_logs_command"] = command
+        result["from_logs_revision"] = revision_now
+        result["from_logs_seconds"] = seconds[2]
+    if "p3at" in tasks:
+        for row in p3_rows:
+            print(
+                json.dumps({"p3at": row["variant"], "origin": row["origin_median"],
+                            "box": row["box"]}),
+                file=sys.stderr, flush=True,
+            )  # fmt: skip
+        result["p3at"] = p3_rows
+        result["p3at_command"] = command
+        result["p3at_revision"] = revision_now
+        result["p3at_seconds"] = seconds[3]
+    result["ran_in"] = where
     result["seconds"] = round(time.perf_counter() - t0, 1)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     # The tasks not run here keep what the file had (read now: another run may have written).
     old = json.loads(out_path.read_text()) if out_path.is_file() else {}
     result = stamped({**old, **result, "command": command})
     out_path.write_text(json.dumps(result, indent=1) + "\n")
-    figures(result, "-quick" if args.quick else "")
+    if not args.no_figures:
+        figures(result, "-quick" if args.quick else "")
     print(json.dumps({"out": str(out_path), "seconds": result["seconds"]}))
     return 0
 
