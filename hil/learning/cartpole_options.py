@@ -11,8 +11,9 @@ DEFAULTS: dict[str, Any] = {
     # the policy learner
     "method": "crpi-kmeans",
     # crpi.train settings: the task's train_settings with 200 PVFs instead of 100 (with the
-    # true constants as the model, 10 of 10 variants balanced 10,000 steps from 20 of 20
-    # person-like starts, against 9 of 10 with 100; docs/RESULTS.md)
+    # true constants as the model, 200 and 100 both balanced 10,000 steps from 20 of 20
+    # person-like starts in 10 of 10 variants, 300 in 3 of 10: benchmarks/results/
+    # learn_policy.json, docs/RESULTS.md)
     "train": {"n_subset": 600, "n_neighbors": 20, "n_features": 200},
     "gamma": None,  # None: the task's gamma (0.95)
     # "paper": 0 inside, -1 on leaving (the task's); "quadratic": also -w ((x/x_lim)^2 +
