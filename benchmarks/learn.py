@@ -53,6 +53,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -765,7 +766,9 @@ def main(argv: list[str] | None = None) -> int:
         figures(done, "-quick" if args.quick else "")
         print(tables(done))
         return 0
-    command = "python -m benchmarks.learn " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = shlex.join(
+        ["python", "-m", "benchmarks.learn", *(sys.argv[1:] if argv is None else argv)]
+    )
     where = (
         "one process"
         if args.scheduler is None
