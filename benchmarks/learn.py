@@ -532,23 +532,30 @@ def tables(result: dict[str, Any]) -> str:
     """The Markdown tables of docs/RESULTS.md, "Learning on the rig", from the JSON."""
     out: list[str] = []
     rows = result.get("cartpole") or []
+    cycles = int(result.get("check_cycles", CHECK_CYCLES))
     if rows:
-        out += cartpole_tables(rows, result.get("from_logs") or [])
+        out += cartpole_tables(rows, result.get("from_logs") or [], cycles)
     if result.get("cartpole_realtime"):
-        out += realtime_table(rows, result["cartpole_realtime"])
+        out += realtime_table(rows, result["cartpole_realtime"], cycles)
     if result.get("p3at"):
         out += p3at_tables(result["p3at"])
     return "\n".join(out)
 
 
-def realtime_table(rows: list[dict[str, Any]], realtime: list[dict[str, Any]]) -> list[str]:
+def _checks_head(cycles: int) -> str:
+    return f"3 x {cycles:,} cycles"
+
+
+def realtime_table(
+    rows: list[dict[str, Any]], realtime: list[dict[str, Any]], cycles: int = CHECK_CYCLES
+) -> list[str]:
     """The variants learned in realtime beside the same variants' lockstep runs: resets, rig
     time, the goal and the (lockstep) checks."""
     lock = {
         r["variant"]: r["methods"]["crpi-kmeans"] for r in rows if "crpi-kmeans" in r["methods"]
     }
     out = [
-        "| variant | mode | resets | rig time (s) | learning goal | 3 x 10,000 cycles |",
+        f"| variant | mode | resets | rig time (s) | learning goal | {_checks_head(cycles)} |",
         "|---:|---|---:|---:|---|---|",
     ]
     for r in realtime:
@@ -590,11 +597,13 @@ def _summary(rows: list[dict[str, Any]], method: str) -> dict[str, Any]:
     }
 
 
-def cartpole_tables(rows: list[dict[str, Any]], from_logs: list[dict[str, Any]]) -> list[str]:
+def cartpole_tables(
+    rows: list[dict[str, Any]], from_logs: list[dict[str, Any]], cycles: int = CHECK_CYCLES
+) -> list[str]:
     methods = [m for m in ("crpi-kmeans", "rpi-random", "lspi-rbf")
                if any(m in r["methods"] for r in rows)]  # fmt: skip
     out = [
-        "| variant | set | resets | rig time (s) | learning goal | 3 x 10,000 cycles: "
+        f"| variant | set | resets | rig time (s) | learning goal | {_checks_head(cycles)}: "
         + " | ".join(methods)
         + " |",
         "|---:|---|---:|---:|---|" + "---|" * len(methods),
@@ -622,8 +631,9 @@ def cartpole_tables(rows: list[dict[str, Any]], from_logs: list[dict[str, Any]])
                     f"{sm['max_rig_seconds']:.0f} |"
                 )
     if from_logs:
-        out += ["", "| variant | exploration episodes (can_logger) | collect (s) | "
-                "hil train (s) | 3 x 10,000 cycles |", "|---:|---:|---:|---:|---|"]  # fmt: skip
+        head = f"hil train (s) | {_checks_head(cycles)} |"
+        out += ["", "| variant | exploration episodes (can_logger) | collect (s) | " + head,
+                "|---:|---:|---:|---:|---|"]  # fmt: skip
         for f in from_logs:
             out.append(
                 f"| {f['variant']} | {f['episodes']} | {f['collect_seconds']:.0f} | "
@@ -763,7 +773,8 @@ def main(argv: list[str] | None = None) -> int:
     out_path = args.out or RESULTS / ("learn-quick.json" if args.quick else "learn.json")
     if args.report:
         done = json.loads(out_path.read_text())
-        figures(done, "-quick" if args.quick else "")
+        if not args.no_figures:
+            figures(done, "-quick" if args.quick else "")
         print(tables(done))
         return 0
     command = shlex.join(
@@ -841,6 +852,8 @@ def main(argv: list[str] | None = None) -> int:
         result["p3at_revision"] = revision_now
         result["p3at_seconds"] = seconds[3]
     result["ran_in"] = where
+    if "cartpole" in tasks or args.from_logs:
+        result["check_cycles"] = args.check_cycles
     result["seconds"] = round(time.perf_counter() - t0, 1)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     # The tasks not run here keep what the file had (read now: another run may have written).

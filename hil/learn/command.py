@@ -348,8 +348,10 @@ def add_parser(sub: Any) -> None:
     p.add_argument(
         "--goal-cycles",
         type=int,
-        help="cart-pole goal: an evaluation that stays inside |theta| <= pi/15, |x| <= 0.4 m "
-        "for this many cycles [2000]",
+        help="cart-pole goal: one policy's evaluations from 2 new person-like starts (the "
+        "first and one confirmation) each stay inside |theta| <= pi/15, |x| <= 0.4 m for "
+        "this many cycles without a fall [2000]. It promises those 2 runs, not longer ones: "
+        "docs/learn.md says how often such a policy also held 3 x 10,000 cycles",
     )
     from crpi.train import METHODS
 
