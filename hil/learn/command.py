@@ -74,6 +74,14 @@ def emulator_command(
     ]  # fmt: skip
 
 
+def instead_line(row: dict[str, Any]) -> str | None:
+    """The stderr line of an iteration row that explored instead of evaluating, else None."""
+    if not row.get("explored_instead"):
+        return None
+    why = row["training"].get("instead", "the learner asked for an exploration episode")
+    return f"hil learn: iteration {row['iteration']}: {why}"
+
+
 def _check(args: argparse.Namespace, task: Task) -> None:
     if args.max_resets is not None and args.max_resets < 1:
         raise LearnError(f"--max-resets must be >= 1, got {args.max_resets}")
@@ -234,9 +242,9 @@ def learn_command(args: argparse.Namespace) -> int:
         )
 
     def on_iteration(row: dict[str, Any], best: Any) -> None:
-        if row.get("explored_instead"):
-            why = row["training"].get("instead", "the learner asked for an exploration episode")
-            say(f"hil learn: iteration {row['iteration']}: {why}")
+        note = instead_line(row)
+        if note is not None:
+            say(note)
         with signals.bookkeeping():
             lf.iterations.append(row)
             if row["best_iteration"] != lf.best_iteration and best is not None:

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from hil.learn.command import instead_line
 from hil.learning import Budget, RecordedEpisode, learn, make_learner
 from hil.learning.p3at import make_p3at_learner
 from hil.learning.record import RigRecord, best_record
@@ -86,9 +87,14 @@ def test_below_the_floor_of_model_score_the_learner_explores_instead_and_says_so
         assert r["explored_instead"] == f"explore {r['iteration']} (instead of an evaluation)"
         assert "below the floor of 1.5" in r["training"]["instead"]
     assert any(e.label.endswith("(instead of an evaluation)") for e in res.episodes)
+    # hil learn prints the row's reason on stderr.
+    line = instead_line(later[0])
+    assert line is not None and line.startswith(f"hil learn: iteration {later[0]['iteration']}: ")
+    assert line.endswith("below the floor of 1.5: an exploration episode instead of an evaluation")
     free = _learn(None)
     assert any(e.kind == "evaluate" for e in free.episodes)
     assert all("explored_instead" not in r for r in free.rows)
+    assert all(instead_line(r) is None for r in free.rows)
 
 
 @pytest.mark.parametrize("stop_after", [4, 5])
