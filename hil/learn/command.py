@@ -74,6 +74,14 @@ def emulator_command(
     ]  # fmt: skip
 
 
+def instead_line(row: dict[str, Any]) -> str | None:
+    """The stderr line of an iteration row that explored instead of evaluating, else None."""
+    if not row.get("explored_instead"):
+        return None
+    why = row["training"].get("instead", "the learner asked for an exploration episode")
+    return f"hil learn: iteration {row['iteration']}: {why}"
+
+
 def _check(args: argparse.Namespace, task: Task) -> None:
     if args.max_resets is not None and args.max_resets < 1:
         raise LearnError(f"--max-resets must be >= 1, got {args.max_resets}")
@@ -267,6 +275,9 @@ def learn_command(args: argparse.Namespace) -> int:
         )
 
     def on_iteration(row: dict[str, Any], best: Any) -> None:
+        note = instead_line(row)
+        if note is not None:
+            say(note)
         with signals.bookkeeping():
             lf.iterations.append(row)
             if row["best_iteration"] != lf.best_iteration and best is not None:
@@ -378,8 +389,10 @@ def add_parser(sub: Any) -> None:
     p.add_argument(
         "--goal-cycles",
         type=int,
-        help="cart-pole goal: an evaluation that stays inside |theta| <= pi/15, |x| <= 0.4 m "
-        "for this many cycles [2000]",
+        help="cart-pole goal: one policy's evaluations from 2 new person-like starts (the "
+        "first and one confirmation) each stay inside |theta| <= pi/15, |x| <= 0.4 m for "
+        "this many cycles without a fall [2000]. It promises those 2 runs, not longer ones: "
+        "docs/learn.md says how often such a policy also held 3 x 10,000 cycles",
     )
     from crpi.train import METHODS
 

@@ -11,8 +11,9 @@ DEFAULTS: dict[str, Any] = {
     # the policy learner
     "method": "crpi-kmeans",
     # crpi.train settings: the task's train_settings with 200 PVFs instead of 100 (with the
-    # true constants as the model, 10 of 10 variants balanced 10,000 steps from 20 of 20
-    # person-like starts, against 9 of 10 with 100; docs/RESULTS.md)
+    # true constants as the model, 200 and 100 both balanced 10,000 steps from 20 of 20
+    # person-like starts in 10 of 10 variants, 300 in 3 of 10: benchmarks/results/
+    # learn_policy.json, docs/RESULTS.md)
     "train": {"n_subset": 600, "n_neighbors": 20, "n_features": 200},
     "gamma": None,  # None: the task's gamma (0.95)
     # "paper": 0 inside, -1 on leaving (the task's); "quadratic": also -w ((x/x_lim)^2 +
@@ -49,6 +50,10 @@ DEFAULTS: dict[str, Any] = {
     "select_noise": 1.0,  # the models' force error times this in the ranking rollouts
     "margin_weight": 0.25,  # the score's margin term: max |x| / x_lim times this
     "champion": True,  # the best evaluated policy competes in the ranking
+    # A new candidate goes to the rig only when its score in the models is at least this;
+    # below it the champion is evaluated again, or with no champion an exploration episode
+    # of the candidate with epsilon random actions runs instead (None: no floor)
+    "model_floor": 0.5,
     "n_jobs": 2,  # candidates trained in parallel processes (1: in this process)
     # A policy whose evaluation runs out is evaluated again from new starts, this many times,
     # without retraining, before the goal counts: one run from one start says little about
