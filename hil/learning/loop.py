@@ -17,7 +17,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from hil.learning.api import Budget, EpisodeRequest, EpisodeResult, Rig
+from hil.learning.api import WARMUP_CYCLES, Budget, EpisodeRequest, EpisodeResult, Rig
 
 __all__ = ["LearnResult", "Learner", "RecordedEpisode", "learn"]
 
@@ -90,8 +90,10 @@ def _fits(
     if len(done) + 1 > budget.max_resets:
         return "resets"
     used = sum(e.result.rig_seconds for e in done)
-    # An episode may run its whole cap (plus the warm-up at rest): it must fit entirely.
-    if used + (request.max_steps + 4) * period > budget.max_rig_seconds + 1e-9:
+    # An episode may run its whole cap: the warm-up at rest, its acted steps, and the cycle
+    # that ends it (measured, not acted on). It must fit entirely.
+    cycles = WARMUP_CYCLES + request.max_steps + 1
+    if used + cycles * period > budget.max_rig_seconds + 1e-9:
         return "rig time"
     return ""
 

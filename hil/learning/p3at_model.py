@@ -37,6 +37,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numpy.typing import NDArray
 
+from hil.protocol.units import wrap_angle
 from hil.tasks import P3AT
 from hil.tasks.p3at import OMEGA_MAX
 
@@ -49,10 +50,6 @@ __all__ = [
 ]
 
 _GAINS = np.asarray(P3AT.gains, dtype=np.float64)
-
-
-def _wrap(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    return np.asarray((a + math.pi) % (2 * math.pi) - math.pi, dtype=np.float64)
 
 
 def pd_omega(
@@ -97,7 +94,7 @@ class P3atOdometryModel:
         """States (n, 4) at rest at ``poses`` (n, 2) of (y, theta) or (n, 3) of (x, y, theta)."""
         p = np.asarray(poses, dtype=np.float64)
         p = p[:, 1:] if p.shape[1] == 3 else p
-        return np.column_stack([p[:, 0], _wrap(p[:, 1]), np.zeros(len(p)), np.zeros(len(p))])
+        return np.column_stack([p[:, 0], wrap_angle(p[:, 1]), np.zeros(len(p)), np.zeros(len(p))])
 
     def y_rate(self, states: NDArray[np.float64]) -> NDArray[np.float64]:
         return np.asarray(states[:, 2] * np.sin(states[:, 1]), dtype=np.float64)
@@ -128,7 +125,7 @@ class P3atOdometryModel:
             sinc = np.where(small, 1.0 - half * half / 6.0, np.sin(half) / np.where(small, 1, half))
             y = y + ds * sinc * np.sin(th + half)
             th = th + dth
-        return np.column_stack([y, _wrap(th), s, w])
+        return np.column_stack([y, wrap_angle(th), s, w])
 
     def closed_loop(
         self,
@@ -228,7 +225,7 @@ def fit_constants(
         for a, b in zip(edges[::2], edges[1::2], strict=True):
             if b - a >= 3:
                 rr, uu = r[a:b], u[a:b]
-                dth.append(_wrap(np.diff(rr[:, 2])))
+                dth.append(wrap_angle(np.diff(rr[:, 2])))
                 om.append(uu[:-1, 1])
                 pieces.append((rr, uu))
     if not dth or sum(len(a) for a in dth) < 10:
@@ -262,7 +259,7 @@ def fit_constants(
             vc = uu[t, 0]
             dist[t] = vc * h + (s - vc) * tau * (1.0 - d)
             s = vc + (s - vc) * d
-        mid = rr[:-1, 2] + 0.5 * _wrap(np.diff(rr[:, 2]))
+        mid = rr[:-1, 2] + 0.5 * wrap_angle(np.diff(rr[:, 2]))
         x = dist * np.sin(mid)
         num += float(x @ dy)
         den += float(x @ x)

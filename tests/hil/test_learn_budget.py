@@ -12,6 +12,7 @@ import sys
 import pytest
 
 from hil.emulator import ServeProcess
+from hil.learning.api import WARMUP_CYCLES
 from hil.learning.plain import PlainLearner
 from hil.tasks import get_task
 
@@ -44,5 +45,5 @@ def test_max_minutes_is_the_rig_time_budget(tmp_path, env):
     assert line["resets"] == len(doc["episodes"]) < 40  # not the resets' budget
     # It stopped because the next episode, run to its cap (plus the warm-up at rest), might
     # not fit: the plain learner's exploration episodes are the longest it asks for.
-    cap = PlainLearner(TASK).max_explore_steps + 4
+    cap = WARMUP_CYCLES + PlainLearner(TASK).max_explore_steps + 1
     assert used + cap * TASK.period > minutes * 60, (used, cap)
