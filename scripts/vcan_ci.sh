@@ -11,8 +11,11 @@
 # whose recordings tests/test_vcan.py then checks here, on the host, at native speed. Then it
 # checks both JUnit XMLs (some tests ran; no failure, no error, no skip; an expected failure
 # only where tests/test_vcan.py declares one: the realtime timing under TCG) and prints each
-# run's figures. Fails when the VM cannot boot, when the guest's command does
-# not finish in time, or when any check fails. The Python that runs is the one on PATH (CI's
+# run's figures, and each candump's end marker (a candump is stopped only once its log holds
+# the marker sent after the run: scripts/vcan_peers.py). Fails when the VM cannot boot, when
+# the guest's command does not finish in time, when any check fails, or when a candump was
+# stopped before it had read the whole run: then it prints which logger fell behind and by
+# how many frames. The Python that runs is the one on PATH (CI's
 # venv); OUT (default: a temporary folder) keeps the runs' recordings.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -38,8 +41,11 @@ import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+sys.path.insert(0, "scripts")
+from vcan_runs import Run, lagging  # noqa: E402
+
 out = Path(sys.argv[1])
-bad, skipped, xfailed, passed = [], [], [], []
+bad, skipped, xfailed, passed, fell_behind = [], [], [], [], []
 for junit in ("junit-vm.xml", "junit-host.xml"):
     if not (out / junit).is_file():
         sys.exit(f"error: no {junit}: the tests did not run")
@@ -80,7 +86,15 @@ for path in sorted((out / "runs").glob("*/vcan-run.json")):
         g = json.loads((path.parent / "cangen.json").read_text())
         print(f"    cangen {' '.join(g['argv'][2:])}: {g['frames']} frames at {g['rate']:.0f}"
               f"/s, {g['during_the_run']} while the controller was on the bus, all recorded")
-if bad or skipped or not passed:
+    for d in r.get("drained", []):
+        state = f"read after {d['waited_s']:.1f} s" if d["read"] else "NOT READ"
+        print(f"    {d['peer']} ({d['log']}): end marker {d['marker']} {state}")
+    for line in lagging(Run.load_from(path.parent)):
+        print(f"    ERROR {line}")
+        fell_behind.append(f"{path.parent.name}: {line}")
+for line in fell_behind:
+    print(f"  FELL BEHIND {line}")
+if bad or skipped or not passed or fell_behind:
     sys.exit("error: the vcan stage failed")
 PYEOF
 exit "$rc"

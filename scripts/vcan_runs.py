@@ -20,10 +20,16 @@ One after the other on vcan0 (``RUN_IDS``):
 start; it waits until serve has printed its ready line, then runs ``hil run`` in that
 process.
 
+Each candump is stopped only once it has read the whole run: after the run (and after the
+injection) ``scripts/vcan_peers.py`` sends an end marker (id 0x7FF) with cansend and waits
+until candump's log holds it; a candump that has not read it within 30 s is a failure that
+says which log fell behind and by how many frames (and this script exits 1).
+
 Each run leaves a folder ``OUT/<kind>-<task>``: ``candump.log``, the run's own ``run/``
-(can.log, run.rrd, summary.json), ``candump-cansend.log``, and ``vcan-run.json`` (the
-commands, exit codes, the summary, the node's statistics, the load, the injection, the
-seconds it took, and ``accel``: "tcg" inside ``scripts/vm``). ``tests/test_vcan.py`` checks
+(can.log, run.rrd, summary.json), ``candump-cansend.log`` and ``cansend.txt`` (what cansend
+sent), and ``vcan-run.json`` (the commands, exit codes, the summary, the node's statistics,
+the load, the injection, each candump's end marker (``drained``), the seconds it took, and
+``accel``: "tcg" inside ``scripts/vm``). ``tests/test_vcan.py`` checks
 them (on the host, where the checks run at native speed: ``CRPI_VCAN_RUNS=OUT``).
 """
 
@@ -45,6 +51,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import can  # noqa: E402
+from vcan_peers import behind, describe, drain  # noqa: E402
 
 from hil.demo import demo_tasks  # noqa: E402
 from hil.protocol import Codec, E2ESender  # noqa: E402
@@ -169,6 +176,7 @@ class Run:
     seconds: dict[str, float] = field(default_factory=dict)
     load: dict[str, Any] | None = None
     injected: dict[str, Any] | None = None
+    drained: list[dict[str, Any]] = field(default_factory=list)  # vcan_peers.drain, per candump
     task_name: str = ""
     accel: str | None = field(default_factory=lambda: os.environ.get("CRPI_VM_ACCEL"))
 
@@ -255,16 +263,21 @@ def _inject(task: Task, folder: Path, can_log: Path, node_id: int) -> dict[str, 
     steps += [("good_crc", cmd_id, good)]
     steps += [("sync", sync_id, bytes([k + n] + [0] * 7)) for n in range(3, 9)]
     times: dict[str, float] = {}
-    with (folder / "candump-cansend.log").open("w") as fh:
+    log = folder / "candump-cansend.log"
+    # what cansend sent, in canutils' format (vcan_peers.behind counts candump's log against it)
+    with log.open("w") as fh, (folder / "cansend.txt").open("w") as sent:
         dump = subprocess.Popen([_tool("candump"), *CANDUMP_OPTIONS, CHANNEL], stdout=fh)
         time.sleep(0.5)
         for name, fid, payload in steps:
-            times.setdefault(name, time.time())
-            subprocess.run([cansend, CHANNEL, f"{fid:03X}#{payload.hex().upper()}"], check=True)
+            now = time.time()
+            times.setdefault(name, now)
+            frame = f"{fid:03X}#{payload.hex().upper()}"
+            sent.write(f"({now:.6f}) {CHANNEL} {frame}\n")
+            subprocess.run([cansend, CHANNEL, frame], check=True)
             time.sleep(0.2)
-        time.sleep(0.3)
-        _stop(dump)
-    return {"times": times, "bad": bad.hex().upper(), "good": good.hex().upper()}
+        drained = drain(dump, log, CHANNEL, name="candump (cansend)")
+    return {"times": times, "bad": bad.hex().upper(), "good": good.hex().upper(),
+            "drained": drained}  # fmt: skip
 
 
 def _start_args(task: Task) -> str:
@@ -343,7 +356,8 @@ def cli_run(task: Task, folder: Path, env: dict[str, str], *, mode: str, load: b
                 if proc is not None and proc.poll() is None:
                     proc.kill()
                     proc.wait(10)
-            _stop(dump)
+            # candump is stopped once it has read the end marker, i.e. the whole run
+            drained = [drain(dump, folder / "candump.log", CHANNEL, name="candump")]
         injected = None
         try:
             if load:
@@ -358,7 +372,7 @@ def cli_run(task: Task, folder: Path, env: dict[str, str], *, mode: str, load: b
         node_stats=json.loads(stats[-1])["stats"] if stats else {}, node_id=task.node_id,
         commands={"serve": serve_argv, "hil_run": hil_argv}, stderr=err[-4000:],
         serve_ready=ready, seconds=seconds, load=load_info, injected=injected,
-        task_name=task.name,
+        drained=drained + ([injected["drained"]] if injected else []), task_name=task.name,
     )  # fmt: skip
     run.save()
     return run
@@ -378,7 +392,21 @@ def make_runs(root: Path, env: dict[str, str] | None = None) -> dict[str, Run]:
         mode, _, name = rid.partition("-")
         made[rid] = cli_run(get_task(name), root / rid, env, mode=mode, load=rid in LOADED)
         print(f"vcan_runs: {rid}: {made[rid].one_line()}", flush=True)
+        for line in lagging(made[rid]):
+            print(f"vcan_runs: {rid}: error: {line}", flush=True)
     return made
+
+
+def lagging(run: Run) -> list[str]:
+    """What went wrong with the run's loggers: each candump that had not read its end marker
+    when it was stopped, and then (counted from the logs) each logger that fell behind and
+    by how many frames. Empty when every candump read the whole run."""
+    errors = [d["error"] for d in run.drained if not d.get("read")]
+    if not run.drained:
+        errors.append("no candump was drained (a run of an older scripts/vcan_runs.py)")
+    if errors:
+        errors += describe(behind(run.folder, CONTROLLER_IDS, read_lines))
+    return errors
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -389,9 +417,9 @@ def main(argv: list[str] | None = None) -> int:
     root = Path(args[0])
     root.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    make_runs(root)
+    made = make_runs(root)
     print(f"vcan_runs: {len(RUN_IDS)} runs in {time.monotonic() - t0:.0f} s", flush=True)
-    return 0
+    return 1 if any(lagging(run) for run in made.values()) else 0
 
 
 if __name__ == "__main__":

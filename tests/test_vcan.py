@@ -16,6 +16,9 @@ What is checked, per run (``RUN_IDS``: realtime and lockstep, per demo task):
   stopped, never a whole period late, and the task's goal. A lockstep run: all its cycles,
   no stale cycle, the goal;
 * the recording, like any run's: summary.json, can.log and run.rrd, readable;
+* each candump read the whole run: its log holds the end marker sent after it
+  (scripts/vcan_peers.py); a failure names the logger that fell behind and by how many
+  frames;
 * candump's log against the run's own can.log, frame for frame: the frames the controller
   sent, in order, and every frame the kernel delivered while the controller was on the bus,
   in the bus's order, with the same receive timestamps (the kernel's, to the microsecond);
@@ -31,8 +34,9 @@ What is checked, per run (``RUN_IDS``: realtime and lockstep, per demo task):
 
 A run made under TCG (``accel`` "tcg": ``scripts/vm``, no KVM here) does not hold 20 Hz:
 the guest runs Python some 20-30x slower than the host. Its realtime summary check is then
-an expected failure (XFAIL, XPASS when it holds) unless ``CRPI_VCAN_STRICT_REALTIME=1``;
-everything else is checked in full.
+an expected failure (XFAIL, XPASS when it holds) unless ``CRPI_VCAN_STRICT_REALTIME=1``, and
+so is the cangen check of a realtime run that a missed deadline ended early (its load ended
+with it); everything else, candump's logs of the realtime runs included, is checked in full.
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ import pytest
 from hil.protocol import DBC_PATH, FaultBits, NodeState, crc8_sae_j1850
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+from vcan_peers import MARKER_ID, behind, describe
 from vcan_runs import (
     CHANNEL,
     CODEC,
@@ -65,6 +70,7 @@ from vcan_runs import (
     by_kernel_time,
     counter_of,
     decode,
+    lagging,
     make_runs,
     read_lines,
 )
@@ -198,24 +204,32 @@ def align_near_ties(want: list[Line], got: list[Line], tolerance_us: int = 2) ->
     return out
 
 
-def candump_may_lag(r: Run, request: pytest.FixtureRequest) -> None:
-    """A realtime run under TCG: candump is a process slowed as much as the loop, and over a
-    run of some length its socket's queue overflows (seen: 492 of 601 cycles in candump's
-    log). Expected to fail there, as the realtime checks are; a lockstep run must hold."""
-    if r.kind == "realtime" and r.accel == "tcg" and not STRICT_REALTIME:
-        request.applymarker(
-            pytest.mark.xfail(reason="candump under TCG may drop frames of a realtime run",
-                              strict=False)
-        )  # fmt: skip
+def fell_behind(r: Run) -> str:
+    """Which logger fell behind in the run, and by how many frames (for a check's message)."""
+    return "; ".join(describe(behind(r.folder, CONTROLLER_IDS, read_lines))) or "none fell behind"
 
 
 @SLOW
 @ALL
-def test_candump_matches_the_can_log_frame_for_frame(
-    rid: str, runs: dict[str, Run], request: pytest.FixtureRequest
-) -> None:
+def test_every_candump_read_the_whole_run(rid: str, runs: dict[str, Run]) -> None:
+    """Each candump (the run's, and the injection's in a loaded run) was stopped only after
+    its log held the end marker sent after the run (scripts/vcan_peers.py): it had read
+    everything the bus carried before. A failure names the logger that fell behind and by
+    how many frames."""
     r = runs[rid]
-    candump_may_lag(r, request)
+    assert [d["log"] for d in r.drained] == ["candump.log"] + (
+        ["candump-cansend.log"] if rid in LOADED else []
+    ), r.drained
+    assert not lagging(r), "\n".join(lagging(r))
+    for d in r.drained:  # the marker is in the log, and it is the marker's frame
+        marks = [ln for ln in read_lines(r.folder / d["log"]) if ln.can_id == MARKER_ID]
+        assert [f"{ln.can_id:03X}#{ln.data}" for ln in marks] == [d["marker"]], (d, marks)
+
+
+@SLOW
+@ALL
+def test_candump_matches_the_can_log_frame_for_frame(rid: str, runs: dict[str, Run]) -> None:
+    r = runs[rid]
     ours, dump = read_lines(r.can_log), by_kernel_time(read_lines(r.candump))
     sent = [ln.frame for ln in ours if ln.rx is False]
     assert sent and any(ln.rx for ln in ours)
@@ -223,12 +237,12 @@ def test_candump_matches_the_can_log_frame_for_frame(
     # controller's ids in between.
     dump_sent = [ln.frame for ln in dump if ln.can_id in CONTROLLER_IDS]
     k = dump_sent.index(sent[0])
-    assert dump_sent[k : k + len(sent)] == sent
+    assert dump_sent[k : k + len(sent)] == sent, fell_behind(r)
     # What the controller received: every frame the kernel delivered while it was on the
     # bus, in the bus's order, stamped with the kernel's receive time (python-can's float
     # of it may round the last microsecond).
     window, got = received_on_the_bus(r)
-    assert [ln.frame for ln in window] == [ln.frame for ln in got]
+    assert [ln.frame for ln in window] == [ln.frame for ln in got], fell_behind(r)
     cut = ours[0].micros
     late = [(a.stamp, b.stamp) for a, b in zip(window, got, strict=True)
             if b.micros > cut and abs(a.micros - b.micros) > 1]  # fmt: skip
@@ -247,7 +261,6 @@ def test_hil_replay_reads_the_candump_log_as_the_can_log(
     runs: dict[str, Run],
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
-    request: pytest.FixtureRequest,
 ) -> None:
     """``hil replay`` reads candump's log as it is; in the bus's order (by kernel time) its
     cycles are the can.log's: the same Syncs and commands, the same measurement wherever the
@@ -258,7 +271,6 @@ def test_hil_replay_reads_the_candump_log_as_the_can_log(
     from hil.logs import load_cycles
 
     r = runs[rid]
-    candump_may_lag(r, request)
     name = r.task.name
     out = tmp_path / "candump.rrd"
     assert main(["replay", str(r.candump), "--out", str(out), "--task", name]) == 0
@@ -288,22 +300,19 @@ def test_hil_replay_reads_the_candump_log_as_the_can_log(
 
 @SLOW
 @ALL
-def test_cantools_decodes_the_candump_log_with_the_dbc(
-    rid: str, runs: dict[str, Run], request: pytest.FixtureRequest
-) -> None:
+def test_cantools_decodes_the_candump_log_with_the_dbc(rid: str, runs: dict[str, Run]) -> None:
     """cantools alone (no code of ours but the DBC): every frame candump saw is a message of
     the DBC (or the foreign load), decodes, and its crc checks; the run's frames of each
     message are as many as in the can.log."""
     import cantools
 
     r = runs[rid]
-    candump_may_lag(r, request)
     db = cantools.database.load_file(str(DBC_PATH))
     by_id = {m.frame_id: m for m in db.messages}
     for ln in read_lines(r.candump):
         msg = by_id.get(ln.can_id)
         if msg is None:
-            assert ln.can_id == LOAD_ID, f"a frame outside the contract: {ln}"
+            assert ln.can_id in (LOAD_ID, MARKER_ID), f"a frame outside the contract: {ln}"
             continue
         data = bytes.fromhex(ln.data)
         values = msg.decode(data)
