@@ -20,6 +20,7 @@ these counts for a run that failed (``scripts/vcan_ci.sh``), and the checks name
 
 from __future__ import annotations
 
+import itertools
 import shutil
 import signal
 import subprocess
@@ -32,14 +33,12 @@ MARKER_ID = 0x7FF
 # How long a candump may take to read its queue after the run (at most some 10,000 frames:
 # its 8 MiB queue). Under TCG beside a busy host it took well under a second.
 DRAIN_SECONDS = 30.0
-_sent = 0
+_SENT = itertools.count(1)  # next() on it is atomic: the runs drain from threads side by side
 
 
 def marker_frame() -> str:
     """The next end marker, as cansend takes it (and candump -L writes it)."""
-    global _sent
-    _sent += 1
-    return f"{MARKER_ID:03X}#{_sent.to_bytes(8, 'little').hex().upper()}"
+    return f"{MARKER_ID:03X}#{next(_SENT).to_bytes(8, 'little').hex().upper()}"
 
 
 def _tail_holds(path: Path, offset: int, text: str) -> bool:
