@@ -20,7 +20,6 @@ these counts for a run that failed (``scripts/vcan_ci.sh``), and the checks name
 
 from __future__ import annotations
 
-import itertools
 import shutil
 import signal
 import subprocess
@@ -33,12 +32,14 @@ MARKER_ID = 0x7FF
 # How long a candump may take to read its queue after the run (at most some 10,000 frames:
 # its 8 MiB queue). Under TCG beside a busy host it took well under a second.
 DRAIN_SECONDS = 30.0
-_SENT = itertools.count(1)  # next() on it is atomic: the runs drain from threads side by side
+_sent = 0
 
 
 def marker_frame() -> str:
     """The next end marker, as cansend takes it (and candump -L writes it)."""
-    return f"{MARKER_ID:03X}#{next(_SENT).to_bytes(8, 'little').hex().upper()}"
+    global _sent
+    _sent += 1
+    return f"{MARKER_ID:03X}#{_sent.to_bytes(8, 'little').hex().upper()}"
 
 
 def _tail_holds(path: Path, offset: int, text: str) -> bool:

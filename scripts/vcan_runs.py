@@ -42,7 +42,6 @@ import signal
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,9 +58,6 @@ from hil.protocol import Codec, E2ESender  # noqa: E402
 from hil.tasks import Task, get_task  # noqa: E402
 
 CHANNEL = os.environ.get("CRPI_VCAN_CHANNEL", "vcan0")
-# One bus per run, the runs side by side (scripts/vm brings up vcan0-vcan3; the VM's tests use
-# vcan0 meanwhile); by default the runs take CHANNEL one after the other.
-CHANNELS = [c for c in os.environ.get("CRPI_VCAN_CHANNELS", "").split(",") if c] or [CHANNEL]
 SECONDS = float(os.environ.get("CRPI_VCAN_SECONDS", "60"))
 # 4,000 frames/s nominal; -p: when the kernel's queue is full (ENOBUFS), cangen waits up to
 # 1 s for room instead of exiting (a TCG guest on a loaded host falls behind now and then)
@@ -234,11 +230,11 @@ def _bus_open(can_log: Path) -> bool:
         return False
 
 
-def _cangen(channel: str, *extra: str) -> list[str]:
-    return [_tool("cangen"), channel, *extra, "-I", f"{LOAD_ID:X}", "-L", "8", "-D", "i"]
+def _cangen(*extra: str) -> list[str]:
+    return [_tool("cangen"), CHANNEL, *extra, "-I", f"{LOAD_ID:X}", "-L", "8", "-D", "i"]
 
 
-def _inject(task: Task, folder: Path, can_log: Path, node_id: int, channel: str) -> dict[str, Any]:
+def _inject(task: Task, folder: Path, can_log: Path, node_id: int) -> dict[str, Any]:
     """cansend, as any tool on the bus would: clear the node's faults, a Sync, then the
     task's command (enabled, answering that Sync, the next alive counter) with its crc
     flipped, two more Syncs, the same command with its crc right (answering the last Sync),
@@ -270,16 +266,16 @@ def _inject(task: Task, folder: Path, can_log: Path, node_id: int, channel: str)
     log = folder / "candump-cansend.log"
     # what cansend sent, in canutils' format (vcan_peers.behind counts candump's log against it)
     with log.open("w") as fh, (folder / "cansend.txt").open("w") as sent:
-        dump = subprocess.Popen([_tool("candump"), *CANDUMP_OPTIONS, channel], stdout=fh)
+        dump = subprocess.Popen([_tool("candump"), *CANDUMP_OPTIONS, CHANNEL], stdout=fh)
         time.sleep(0.5)
         for name, fid, payload in steps:
             now = time.time()
             times.setdefault(name, now)
             frame = f"{fid:03X}#{payload.hex().upper()}"
-            sent.write(f"({now:.6f}) {channel} {frame}\n")
-            subprocess.run([cansend, channel, frame], check=True)
+            sent.write(f"({now:.6f}) {CHANNEL} {frame}\n")
+            subprocess.run([cansend, CHANNEL, frame], check=True)
             time.sleep(0.2)
-        drained = drain(dump, log, channel, name="candump (cansend)")
+        drained = drain(dump, log, CHANNEL, name="candump (cansend)")
     return {"times": times, "bad": bad.hex().upper(), "good": good.hex().upper(),
             "drained": drained}  # fmt: skip
 
@@ -288,9 +284,7 @@ def _start_args(task: Task) -> str:
     return ",".join("0" for _ in task.plant_state_names)  # at rest at the origin
 
 
-def cli_run(
-    task: Task, folder: Path, env: dict[str, str], *, mode: str, load: bool, channel: str = CHANNEL
-) -> Run:
+def cli_run(task: Task, folder: Path, env: dict[str, str], *, mode: str, load: bool) -> Run:
     """``firmware-sim serve`` and ``hil run`` in ``mode``, candump from before the node boots
     to after the run; with ``load``, cangen during the run and cansend after it. Realtime:
     ``SECONDS`` long, the controller under SCHED_FIFO 50 (``hil run --rt``), the node 40 (as
@@ -304,7 +298,7 @@ def cli_run(
     seconds: dict[str, float] = {}
     serve_argv = [
         str(bindir / "firmware-sim"), "serve", "--plant", task.name,
-        "--interface", "socketcan", "--channel", channel, "--mode", mode, "--seed", "0",
+        "--interface", "socketcan", "--channel", CHANNEL, "--mode", mode, "--seed", "0",
     ]  # fmt: skip
     length = (
         ["--duration", f"{SECONDS:g}", "--rt"]
@@ -313,7 +307,7 @@ def cli_run(
     )
     hil_argv = [
         "hil", "run", "--task", task.name, "--policy", str(shipped_policy_path(task.name)),
-        "--interface", "socketcan", "--channel", channel, "--mode", mode, *length,
+        "--interface", "socketcan", "--channel", CHANNEL, "--mode", mode, *length,
         f"--start={_start_args(task)}", "--record", str(folder / "run"),
     ]  # fmt: skip
     # hil run's imports overlap the node's start (scripts/after_node.py), then it runs.
@@ -321,7 +315,7 @@ def cli_run(
     launch = [sys.executable, str(LAUNCHER), "--ready-file", str(ready_file), "--", *hil_argv]
     load_info: dict[str, Any] | None = None
     with (folder / "candump.log").open("w") as dump_file:
-        dump = subprocess.Popen([_tool("candump"), *CANDUMP_OPTIONS, channel], stdout=dump_file)
+        dump = subprocess.Popen([_tool("candump"), *CANDUMP_OPTIONS, CHANNEL], stdout=dump_file)
         time.sleep(0.5)  # candump has its socket bound before the node boots
         node = subprocess.Popen(
             serve_argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
@@ -342,9 +336,9 @@ def cli_run(
                 can_log = folder / "run" / "can.log"
                 _wait_for(lambda: _bus_open(can_log) or hil.poll() is not None, 900)
                 if mode == "realtime":
-                    argv = _cangen(channel, *CANGEN)
+                    argv = _cangen(*CANGEN)
                 else:
-                    argv = _cangen(channel, *CANGEN, "-n", str(LOCKSTEP_LOAD))
+                    argv = _cangen(*CANGEN, "-n", str(LOCKSTEP_LOAD))
                 cangen = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
                 started = time.time()
                 # Realtime: stop the load 3 s before the run's end (or when the run ends
@@ -363,11 +357,11 @@ def cli_run(
                     proc.kill()
                     proc.wait(10)
             # candump is stopped once it has read the end marker, i.e. the whole run
-            drained = [drain(dump, folder / "candump.log", channel, name="candump")]
+            drained = [drain(dump, folder / "candump.log", CHANNEL, name="candump")]
         injected = None
         try:
             if load:
-                injected = _inject(task, folder, folder / "run" / "can.log", task.node_id, channel)
+                injected = _inject(task, folder, folder / "run" / "can.log", task.node_id)
         finally:
             _stop(node, signal.SIGTERM)
             _, node_err = node.communicate()
@@ -385,33 +379,22 @@ def cli_run(
 
 
 def make_runs(root: Path, env: dict[str, str] | None = None) -> dict[str, Run]:
-    """All the runs (``RUN_IDS``) under ``root``: one after the other on ``CHANNEL``, or side
-    by side, each on a bus of its own, when ``CHANNELS`` names one per run."""
-    parallel = len(CHANNELS) >= len(RUN_IDS)
-    channels = CHANNELS[: len(RUN_IDS)] if parallel else [CHANNEL] * len(RUN_IDS)
-    for channel in sorted(set(channels)):
-        if not os.path.exists(f"/sys/class/net/{channel}"):
-            raise FileNotFoundError(f"no {channel} here (scripts/vm brings one up)")
+    """All the runs (``RUN_IDS``), one after the other on one bus, under ``root``."""
+    if not os.path.exists(f"/sys/class/net/{CHANNEL}"):
+        raise FileNotFoundError(f"no {CHANNEL} here (scripts/vm brings one up)")
     env = dict(os.environ if env is None else env)
     env["PYTHONPATH"] = str(ROOT) + (
         os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else ""
     )
     env["CI"] = "true"
-
-    def one(rid: str, channel: str) -> Run:
+    made: dict[str, Run] = {}
+    for rid in RUN_IDS:
         mode, _, name = rid.partition("-")
-        run = cli_run(get_task(name), root / rid, env, mode=mode, load=rid in LOADED,
-                      channel=channel)  # fmt: skip
-        print(f"vcan_runs: {rid} on {channel}: {run.one_line()}", flush=True)
-        for line in lagging(run):
+        made[rid] = cli_run(get_task(name), root / rid, env, mode=mode, load=rid in LOADED)
+        print(f"vcan_runs: {rid}: {made[rid].one_line()}", flush=True)
+        for line in lagging(made[rid]):
             print(f"vcan_runs: {rid}: error: {line}", flush=True)
-        return run
-
-    if not parallel:
-        return {rid: one(rid, c) for rid, c in zip(RUN_IDS, channels, strict=True)}
-    with ThreadPoolExecutor(len(RUN_IDS)) as pool:
-        futures = [pool.submit(one, rid, c) for rid, c in zip(RUN_IDS, channels, strict=True)]
-        return {rid: f.result() for rid, f in zip(RUN_IDS, futures, strict=True)}
+    return made
 
 
 def lagging(run: Run) -> list[str]:
