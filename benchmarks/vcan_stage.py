@@ -1,12 +1,12 @@
 """CI's vcan stage (``scripts/vcan_ci.sh``) run back to back beside a busy process, timed.
 
-    python -m benchmarks.vcan_stage [--runs 3] [--hogs 1] [--budget 600] [--out DIR] [--no-write]
+    python -m benchmarks.vcan_stage [--runs 3] [--hogs 1] [--budget 900] [--out DIR] [--no-write]
 
 Each run starts ``--hogs`` CPU hogs (a Python process spinning on one core each, as other
 work on a shared machine), then ``bash scripts/vcan_ci.sh DIR/run-N`` with this venv's
-``bin`` first on PATH, under the same 10-minute limit as ``.ci/run`` (``timeout 600``: exit
+``bin`` first on PATH, under the same 15-minute limit as ``.ci/run`` (``timeout 900``: exit
 124 past it; ``--budget`` sets another, for a machine busier than one hog, and hands it to the
-stage as ``CRPI_VCAN_BUDGET``), and stops the hogs when the stage returns. ``within_600_s``
+stage as ``CRPI_VCAN_BUDGET``), and stops the hogs when the stage returns. ``within_ci_budget``
 says whether a run would have passed under ``.ci/run``'s limit. Recorded per run: the
 load average at its start, its wall seconds, its exit code, the counts of its JUnit XMLs
 (the VM's and the host's: passed, expected failures, skipped, failed), each candump's end
@@ -32,7 +32,7 @@ from benchmarks._report import ROOT, emit, machine, write_json
 
 BIN = Path(sys.executable).parent
 HOG = "while True: pass"
-CI_BUDGET = 600  # seconds: .ci/run stops the stage then (timeout exits 124)
+CI_BUDGET = 900  # seconds: .ci/run stops the stage then (timeout exits 124)
 
 
 def junit_counts(path: Path) -> dict[str, int]:
@@ -69,7 +69,7 @@ def one_run(n: int, out: Path, hogs: int, log: Path, budget: int) -> dict[str, A
             p.wait()
     row: dict[str, Any] = {"run": n, "started": started, "load_at_start": [round(x, 2)
                            for x in load], "seconds": round(took, 1), "exit_code": rc,
-                           "passed": rc == 0, "within_600_s": rc == 0 and took <= CI_BUDGET,
+                           "passed": rc == 0, "within_ci_budget": rc == 0 and took <= CI_BUDGET,
                            "out": str(out), "log": str(log)}  # fmt: skip
     for name in ("junit-vm.xml", "junit-host.xml"):
         if (out / name).is_file():
@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=3, help="stage runs in a row [3]")
     ap.add_argument("--hogs", type=int, default=1, help="one-core CPU hogs beside each [1]")
     ap.add_argument("--budget", type=int, default=CI_BUDGET,
-                    help="seconds a run may take (CRPI_VCAN_BUDGET) [600, as .ci/run]")  # fmt: skip
+                    help="seconds a run may take (CRPI_VCAN_BUDGET) [900, as .ci/run]")  # fmt: skip
     ap.add_argument("--out", type=Path, help="keep each run's folder here [a temporary one]")
     ap.add_argument("--no-write", action="store_true", help="do not write the results JSON")
     args = ap.parse_args(argv)

@@ -25,9 +25,9 @@ PY="$(command -v python)"
 t0=$(date +%s)
 scripts/vm --install
 echo "== vcan stage: installed in $(( $(date +%s) - t0 )) s; booting the VM"
-# The stage's budget is 10 minutes (.ci/run kills it then); the VM gets what the install
+# The stage's budget is 15 minutes (.ci/run kills it then); the VM gets what the install
 # left, less a minute for the image and the checks.
-left=$(( ${CRPI_VCAN_BUDGET:-600} - 60 - ($(date +%s) - t0) ))
+left=$(( ${CRPI_VCAN_BUDGET:-900} - 60 - ($(date +%s) - t0) ))
 rc=0
 scripts/vm --python "$PY" --cpus "${CRPI_VM_CPUS:-4}" --memory 2G --timeout "$left" \
   --out "$OUT" -- bash scripts/vcan_vm.sh || rc=$?

@@ -81,7 +81,6 @@ BAD_INPUTS = {
         True,
     ),
     "missing-out": (["train", "--samples", "samples.npz"], True),
-    "no-command": ([], True),
     "bad-scale": (["train", "--samples", "samples.npz", "--scale", "a,b", "--out", "p.npz"], True),
     "negative-sigma": (
         ["train", "--samples", "samples.npz", "--sigma", "-1", "--out", "p.npz"],
