@@ -7,8 +7,7 @@ with a pickle-free file format. It never imports CAN, rerun, hil or firmware_sim
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
-
+from crpi._version import __version__
 from crpi.basis import PVFBasis, RBFBasis
 from crpi.errors import (
     ConvergenceWarning,

@@ -129,7 +129,7 @@ def add_version(parser: argparse.ArgumentParser, prog: str) -> None:
     try:
         version = metadata.version("crpi-hil")
     except metadata.PackageNotFoundError:  # run from a source tree that was never installed
-        from crpi import __version__ as version
+        from crpi._version import __version__ as version
     parser.add_argument("--version", action="version", version=f"{prog} {version}")
 
 

@@ -128,7 +128,7 @@ class Policy:
 
     # ------------------------------------------------------------------ file format
     def metadata(self) -> dict[str, Any]:
-        from crpi import __version__
+        from crpi._version import __version__
 
         basis_meta, _ = self.basis.to_arrays()
         return {

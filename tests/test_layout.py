@@ -8,6 +8,9 @@
   ``hil`` only the wire contract (``hil.protocol``), the bus (``hil.bus``) and the tasks
   (``hil.tasks``); nothing in ``crpi`` or ``hil`` imports ``benchmarks`` (an installed package
   has none);
+- no import circle, on a floor or across floors: counting imports inside functions and
+  under ``if TYPE_CHECKING:`` (a circle that an import inside a function hides is still one
+  that a reader has to untie);
 - no module of ``crpi``, ``hil`` or ``firmware_sim`` is over 500 lines.
 """
 
@@ -45,6 +48,10 @@ FLOORS: tuple[tuple[str, ...], ...] = (
      "hil.policies.build"),
     ("firmware_sim",),
 )  # fmt: skip
+#: Entries of FLOORS that name one module only, not the modules under it: the ``hil``
+#: package's own ``__init__`` is on floor 1, a new ``hil.*`` module is on no floor until one
+#: is chosen for it.
+EXACT = frozenset({"hil"})
 OURS = ("crpi", "hil", "firmware_sim")
 MAX_LINES = 500
 
@@ -60,9 +67,8 @@ def floor_of(module: str) -> int | None:
     best: tuple[int, int] | None = None  # (prefix length, floor)
     for floor, prefixes in enumerate(FLOORS):
         for prefix in prefixes:
-            if (module == prefix or module.startswith(prefix + ".")) and (
-                best is None or len(prefix) > best[0]
-            ):
+            under = module.startswith(prefix + ".") and prefix not in EXACT
+            if (module == prefix or under) and (best is None or len(prefix) > best[0]):
                 best = (len(prefix), floor)
     return None if best is None else best[1]
 
@@ -182,3 +188,80 @@ def test_no_module_is_over_500_lines(package: str) -> None:
         if (n := len(p.read_text(encoding="utf-8").splitlines())) > MAX_LINES
     }
     assert not long, f"modules over {MAX_LINES} lines (split them by job): {long}"
+
+
+def import_graph(replace: dict[str, str] | None = None) -> dict[str, set[str]]:
+    """Module -> the modules of ours it imports (anywhere in the file), each import resolved
+    to the longest module it names; ``replace`` gives a module's source instead of its file."""
+    paths = {module_name(p): p for pkg in PACKAGES for p in sources(pkg)}
+
+    def resolve(target: str) -> str | None:
+        while target not in paths:
+            if "." not in target:
+                return None
+            target = target.rsplit(".", 1)[0]
+        return target
+
+    graph: dict[str, set[str]] = {}
+    for name, path in paths.items():
+        source = (replace or {}).get(name)
+        found = {resolve(t) for _, t in imports(path, source=source) if t.split(".")[0] in OURS}
+        graph[name] = {m for m in found if m is not None and m != name}
+    return graph
+
+
+def circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan's algorithm)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_no_import_circle() -> None:
+    found = circles(import_graph())
+    assert not found, "import circles (imports inside functions counted):\n" + "\n".join(
+        " <-> ".join(c) for c in found
+    )
+
+
+def test_the_circle_check_sees_a_circle_through_a_type_checking_import() -> None:
+    path = ROOT / "hil" / "learning" / "p3at_data.py"
+    source = path.read_text(encoding="utf-8") + (
+        "\nif TYPE_CHECKING:\n    from hil.learning.p3at import P3atLearner\n"
+    )
+    found = circles(import_graph({"hil.learning.p3at_data": source}))
+    assert ["hil.learning.p3at", "hil.learning.p3at_data"] in found, found
+
+
+def test_a_new_hil_module_gets_no_floor_unasked() -> None:
+    assert floor_of("hil") == 1
+    assert floor_of("hil.something_new") is None
+    assert floor_of("hil.learning.something_new") == floor_of("hil.learning")

@@ -19,7 +19,7 @@ from hil.protocol.units import wrap_angle
 from hil.tasks import P3AT
 
 if TYPE_CHECKING:
-    from hil.learning.p3at import P3atLearnerOptions
+    from hil.learning.p3at_options import P3atLearnerOptions
 
 __all__ = [
     "Grid",
