@@ -24,7 +24,7 @@ the path; keep the best; repeat for 100 steps), whose result is never slower tha
 A pose is *winnable* when the best schedule found is more than 2 % faster than the best fixed
 set (or reaches the path where no fixed set does).
 
-The CLI learns with ``hil.learning.learn`` and ``hil.learning.p3at.make_p3at_learner`` on each
+The CLI learns with ``hil.learning.learn`` and ``hil.learning.make_learner`` on each
 plant variant, then checks on a test rig with other noise seeds (not part of the budget):
 every policy (learned, and each fixed set) ``--test-runs`` times from (0, 0, 0) and
 ``--pose-runs`` times from each of ``--poses`` seeded poses of the paper's box (a fixed set
@@ -363,12 +363,12 @@ def repeated_runs(
 
 
 def _one_variant(n: int, args: argparse.Namespace, feasible: dict[str, Any]) -> dict[str, Any]:
-    from hil.learning.p3at import make_p3at_learner
+    from hil.learning import make_learner
 
     params = variant_params(n)
     rig = SimP3atRig(params, seed=args.seed + 100 * n)
     options = json.loads(args.options) if args.options else {}
-    learner = make_p3at_learner(method=args.method, seed=args.seed + n, **options)
+    learner = make_learner("p3at", args.method, seed=args.seed + n, **options)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -465,7 +465,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--poses", type=int, default=20)
     ap.add_argument("--test-runs", type=int, default=5, help="runs from (0, 0, 0) per policy")
     ap.add_argument("--pose-runs", type=int, default=3, help="runs from each box pose")
-    ap.add_argument("--options", default="", help="JSON of make_p3at_learner options")
+    ap.add_argument(
+        "--options",
+        default="",
+        help="JSON of the P3-AT learner's options (hil.learning.p3at_options)",
+    )
     ap.add_argument("--quick", action="store_true", help="variant 0 only, 5 poses")
     ap.add_argument("--out", default="")
     ap.add_argument("--feasibility", action="store_true", help="the switching search only")

@@ -94,15 +94,11 @@ from hil.learning.record import best_record
 from hil.tasks import P3AT
 
 __all__ = [
-    "FixedGains",
     "P3atLearner",
-    "make_p3at_learner",
 ]
 
 # Purposes of the seeded generators (the third entry of the seed sequence).
 _EXPLORE, _SYNTHETIC, _RANK = 1, 2, 3
-
-FixedGains = FixedAction  # one fixed PD gain set, as a policy
 
 
 # ------------------------------------------------------------------------------ the learner
@@ -196,7 +192,7 @@ class P3atLearner:
 
         def fixed(a: int) -> EpisodeRequest:
             return EpisodeRequest(
-                "explore", FixedGains(a), o.max_steps, pose.copy(), f"{FIXED_LABEL} {a}"
+                "explore", FixedAction(a), o.max_steps, pose.copy(), f"{FIXED_LABEL} {a}"
             )
 
         if iteration == 0:
@@ -210,7 +206,7 @@ class P3atLearner:
             return out  # the same policy is evaluated again
         rng = np.random.default_rng([self.seed, iteration, _EXPLORE])
         last = max((k for k in self._policies if k < iteration), default=None)
-        base = self._policies[last] if last is not None else FixedGains(0)
+        base = self._policies[last] if last is not None else FixedAction(0)
         for j in range(o.explore_per_iteration):
             t0 = int(rng.integers(0, o.perturb_max_start))
             length = int(rng.integers(1, o.perturb_max_length + 1))
@@ -428,18 +424,20 @@ class P3atLearner:
         return policy, info
 
 
-def make_p3at_learner(method: str = "crpi-kmeans", seed: int = 0, **options: Any) -> P3atLearner:
-    """A :class:`P3atLearner`; ``options`` are the fields of :class:`P3atLearnerOptions`."""
+def for_task(
+    task: Any,
+    method: str = "crpi-kmeans",
+    *,
+    seed: int = 0,
+    goal_cycles: int | None = None,
+    **options: Any,
+) -> P3atLearner:
+    """The P3-AT's ``hil learn`` strategy (``Task.learner_entry``, made by
+    ``hil.learning.make_learner``): a :class:`P3atLearner` whose ``options`` are the fields of
+    :class:`~hil.learning.p3at_options.P3atLearnerOptions`. Its goal is the path, so
+    ``goal_cycles`` is not used."""
     names = {f.name for f in fields(P3atLearnerOptions)}
     unknown = set(options) - names
     if unknown:
         raise ValueError(f"unknown P3-AT learner option(s): {', '.join(sorted(unknown))}")
     return P3atLearner(method=method, seed=int(seed), options=P3atLearnerOptions(**options))
-
-
-def for_task(
-    task: Any, method: str, *, seed: int = 0, goal_cycles: int | None = None, **options: Any
-) -> P3atLearner:
-    """The P3-AT's ``hil learn`` strategy (``Task.learner_entry``); its goal is the path, so
-    ``goal_cycles`` is not used."""
-    return make_p3at_learner(method, seed=seed, **options)

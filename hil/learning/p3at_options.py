@@ -11,7 +11,8 @@ __all__ = ["P3atLearnerOptions"]
 
 @dataclass
 class P3atLearnerOptions:
-    """The learner's settings (every one a keyword of ``make_p3at_learner``)."""
+    """The learner's settings: every one a keyword of ``hil.learning.make_learner`` for the
+    P3-AT."""
 
     gamma: float = 0.999
     n_subset: int = 300  # K-means centres (graph vertices)

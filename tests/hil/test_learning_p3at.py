@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil.learning import Budget, EpisodeRequest, EpisodeResult, RecordedEpisode, learn
-from hil.learning.p3at import FixedGains, P3atLearner, make_p3at_learner
+from hil.learning import Budget, EpisodeRequest, EpisodeResult, RecordedEpisode, learn, make_learner
+from hil.learning.p3at import P3atLearner
 from hil.learning.p3at_goal import fixed_runs, fixed_target, verdict
 from hil.learning.p3at_model import (
     P3atConstants,
@@ -24,7 +24,7 @@ from hil.learning.p3at_model import (
     pd_omega,
     time_to_path,
 )
-from hil.learning.policies import PerturbedPolicy
+from hil.learning.policies import FixedAction, PerturbedPolicy
 from hil.tasks import P3AT
 
 SMALL: dict[str, Any] = {
@@ -158,10 +158,10 @@ def test_the_number_to_beat_is_the_median_of_the_fixed_sets_runs() -> None:
 
 
 def test_the_learner_repeats_the_fast_sets_and_takes_their_median() -> None:
-    learner = make_p3at_learner(**SMALL)
+    learner = make_learner("p3at", **SMALL)
     first = learner.explore_requests(0, [])
     assert [r.label for r in first] == ["fixed gains 0", "fixed gains 1", "fixed gains 2"]
-    assert all(isinstance(r.policy, FixedGains) for r in first)
+    assert all(isinstance(r.policy, FixedAction) for r in first)
     assert [r.policy.act(None) for r in first] == [0, 1, 2]
     assert all(np.array_equal(r.start, np.zeros(3)) for r in first)
     done = [_rec("fixed gains 0", 600), _rec("fixed gains 1", 800), _rec("fixed gains 2", 1300)]
@@ -175,7 +175,7 @@ def test_learning_compares_with_the_median_of_three_runs_of_the_fixed_set() -> N
     # On this rig set 0's runs take 700, 400 and 650 cycles: the number is 650 (the median),
     # not 400 (the fastest run) nor 700 (the first). An evaluation of 600 beats it.
     rig = ScriptedCycles({0: [700, 400, 650]}, evaluations=[600, 600, 600])
-    res = learn(rig, make_p3at_learner(**SMALL), Budget(12, 1e9), period=P3AT.period)
+    res = learn(rig, make_learner("p3at", **SMALL), Budget(12, 1e9), period=P3AT.period)
     assert res.goal_reached
     labels = [e.label for e in res.episodes]
     assert labels.count("fixed gains 0") == 3
@@ -186,7 +186,7 @@ def test_learning_compares_with_the_median_of_three_runs_of_the_fixed_set() -> N
     # Against the fastest run (400) or the mean (583) 600 would not have passed; against
     # the first run (700) 660 would.
     rig = ScriptedCycles({0: [700, 400, 650]}, evaluations=[660] * 6)
-    res = learn(rig, make_p3at_learner(**SMALL), Budget(12, 1e9), period=P3AT.period)
+    res = learn(rig, make_learner("p3at", **SMALL), Budget(12, 1e9), period=P3AT.period)
     assert not res.goal_reached
 
 
@@ -209,7 +209,7 @@ def test_a_candidate_reaches_the_goal_only_with_a_median_below_the_number() -> N
     # Set 0 takes 500 cycles every run. The first candidate's evaluations are 450 (a pass),
     # 600, 700 (two failures: its median fails); the next candidate 480 and 470.
     rig = ScriptedCycles({0: [500, 500, 500]}, evaluations=[450, 600, 700, 480, 470])
-    res = learn(rig, make_p3at_learner(**SMALL), Budget(30, 1e9), period=P3AT.period)
+    res = learn(rig, make_learner("p3at", **SMALL), Budget(30, 1e9), period=P3AT.period)
     assert res.goal_reached
     evals = [e for e in res.episodes if e.kind == "evaluate"]
     assert [e.result.outcome["cycles_to_path"] for e in evals] == [450, 600, 700, 480, 470]
@@ -221,7 +221,7 @@ def test_a_candidate_reaches_the_goal_only_with_a_median_below_the_number() -> N
     assert res.best_iteration == 3
     # A single pass that is never confirmed is not the goal: budget spent.
     rig = ScriptedCycles({0: [500, 500, 500]}, evaluations=[450, 600, 700] * 4)
-    res = learn(rig, make_p3at_learner(**SMALL), Budget(14, 1e9), period=P3AT.period)
+    res = learn(rig, make_learner("p3at", **SMALL), Budget(14, 1e9), period=P3AT.period)
     assert not res.goal_reached
 
 
@@ -263,7 +263,7 @@ def test_model_times_show_set_0_circling_where_its_command_saturates() -> None:
 
 # ---------------------------------------------------------------------- the learner's run
 def test_perturbed_policy_plays_its_block() -> None:
-    p = PerturbedPolicy(FixedGains(0), start=2, length=3, action=1)
+    p = PerturbedPolicy(FixedAction(0), start=2, length=3, action=1)
     assert [p.act(None) for _ in range(7)] == [0, 0, 1, 1, 1, 0, 0]
 
 
@@ -273,19 +273,19 @@ def _unbeatable() -> ScriptedCycles:
 
 def test_learn_is_deterministic_and_resumes_from_its_history() -> None:
     budget = Budget(max_resets=10, max_rig_seconds=1e9)
-    full = learn(_unbeatable(), make_p3at_learner(seed=0, **SMALL), budget, period=P3AT.period)
+    full = learn(_unbeatable(), make_learner("p3at", seed=0, **SMALL), budget, period=P3AT.period)
     assert full.episodes[0].label == "fixed gains 0"
-    again = learn(_unbeatable(), make_p3at_learner(seed=0, **SMALL), budget, period=P3AT.period)
+    again = learn(_unbeatable(), make_learner("p3at", seed=0, **SMALL), budget, period=P3AT.period)
     assert [e.label for e in again.episodes] == [e.label for e in full.episodes]
     assert [r["evaluation"] for r in again.rows] == [r["evaluation"] for r in full.rows]
-    other = learn(_unbeatable(), make_p3at_learner(seed=1, **SMALL), budget, period=P3AT.period)
+    other = learn(_unbeatable(), make_learner("p3at", seed=1, **SMALL), budget, period=P3AT.period)
     assert [e.label for e in other.episodes] != [e.label for e in full.episodes]
     # Resume after the first two iterations: the replayed fits give the same run.
     n_rows = 2
     assert len(full.rows) > n_rows, full.rows
     resumed = learn(
         _unbeatable(),
-        make_p3at_learner(seed=0, **SMALL),
+        make_learner("p3at", seed=0, **SMALL),
         budget,
         period=P3AT.period,
         history=[e for e in full.episodes if e.iteration < n_rows],
@@ -297,7 +297,7 @@ def test_learn_is_deterministic_and_resumes_from_its_history() -> None:
 
 
 def test_the_ranking_prefers_the_schedule_that_does_not_circle() -> None:
-    learner: P3atLearner = make_p3at_learner(**{**SMALL, "rank_poses": 20})
+    learner: P3atLearner = make_learner("p3at", **{**SMALL, "rank_poses": 20})
     rig = KinematicRig()
     eps = [RecordedEpisode(0, "explore", r.label, rig.run_episode(r))
            for r in learner.explore_requests(0, [])]  # fmt: skip
@@ -321,7 +321,7 @@ def test_the_ranking_prefers_the_schedule_that_does_not_circle() -> None:
 
 def test_unknown_option_is_refused_and_recorded_options_rebuild_the_learner() -> None:
     with pytest.raises(ValueError, match="unknown P3-AT learner option"):
-        make_p3at_learner(gama=0.9)
-    learner = make_p3at_learner(seed=2, hold=5, eval_pose=(0.0, 0.5, 0.0))
+        make_learner("p3at", gama=0.9)
+    learner = make_learner("p3at", seed=2, hold=5, eval_pose=(0.0, 0.5, 0.0))
     recorded = json.loads(json.dumps(learner.recorded_options()))
-    assert make_p3at_learner(seed=2, **recorded).options == learner.options
+    assert make_learner("p3at", seed=2, **recorded).options == learner.options

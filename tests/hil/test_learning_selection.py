@@ -11,7 +11,6 @@ import pytest
 
 from hil.learn.command import instead_line
 from hil.learning import Budget, RecordedEpisode, learn, make_learner
-from hil.learning.p3at import make_p3at_learner
 from hil.learning.record import RigRecord, best_record
 from hil.tasks import CARTPOLE
 from tests.hil.test_learning import SMALL, LinearRig, _eval, _trained
@@ -57,7 +56,7 @@ def test_the_p3at_learner_keeps_the_policy_that_beat_the_number_more_often() -> 
     policy beat it twice in four evaluations (median 580: undecided of five); iteration 4's
     beat it once, by far (median 300). The fewest median cycles would write the lucky one;
     the record keeps the other."""
-    learner = make_p3at_learner(eval_runs=5)
+    learner = make_learner("p3at", eval_runs=5)
     learner._policies = {i: object() for i in range(5)}
     learner._origin = {0: 0, 1: 0, 2: 0, 3: 0, 4: 4}
     fixed = [
