@@ -183,8 +183,7 @@ def episode_trace(task: Task, folder: Path) -> tuple[np.ndarray, np.ndarray]:
     """The raw encoder readings and the commands of one episode, cycle by cycle, replayed from
     its CAN log (:attr:`hil.learning.api.EpisodeResult.readings` and ``commands``): the cycles
     of the log's last episode (after the staged reset)."""
-    from hil.logs import LogError, command_resolution, load_cycles
-    from hil.logs import _episode_of as episode_of
+    from hil.logs import LogError, command_resolution, episode_of, load_cycles
 
     try:
         _, cycles, _ = load_cycles(folder, task.name)

@@ -50,6 +50,7 @@ __all__ = [
     "ReplayCycle",
     "action_of",
     "command_resolution",
+    "episode_of",
     "extract",
     "load_cycles",
     "log_files",
@@ -219,9 +220,12 @@ class LoggedEpisode:
     source: str = ""
 
 
-def _episode_of(
+def episode_of(
     task: Task, cycles: Sequence[ReplayCycle], resolution: dict[str, float]
 ) -> LoggedEpisode:
+    """One episode's samples, raw readings and commands from its replayed ``cycles``
+    (:func:`load_cycles`), with ``resolution`` the command's quanta
+    (:func:`command_resolution`)."""
     names = tuple(task.measured_signals)
     actuators = tuple(task.zero_command())
     readings = np.full((len(cycles), len(names)), np.nan)
@@ -272,7 +276,7 @@ def logged_episodes(
         task, task_name = t, t.name
         resolution = command_resolution(t)
         for _, group in itertools.groupby(cycles, key=lambda c: c.episode):
-            ep = _episode_of(t, list(group), resolution)
+            ep = episode_of(t, list(group), resolution)
             if ep.steps:
                 ep.source = str(f)
                 out.append(ep)
