@@ -62,12 +62,13 @@ def build_parser() -> argparse.ArgumentParser:
     plants_what = plants.add_mutually_exclusive_group()
     plants_what.add_argument(
         "--variant",
-        type=int,
         metavar="N",
-        help="with --plant: also show (or, with --json, print) the values of variant N",
+        help="with --plant: also show (or, with --json, print) the values of variant N (or rN)",
     )
     plants_what.add_argument(
-        "--variants", type=int, metavar="N", help="with --plant: the table of variants 0..N"
+        "--variants",
+        metavar="N",
+        help="with --plant: the table of variants 0..N; rN: of the rig-like variants r1..rN",
     )
     plants.add_argument(
         "--json", action="store_true", help="with --plant: JSON lines with every parameter"
@@ -105,11 +106,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     serve.add_argument(
         "--variant",
-        type=int,
-        default=0,
+        default="0",
         metavar="N",
         help="the plant's variant: 0 the nominal plant, N >= 1 a seeded, physically "
-        "consistent variant (firmware-sim plants --plant P --variants N lists them) [0]",
+        "consistent variant (firmware-sim plants --plant P --variants N lists them); rN "
+        "(N >= 1) a rig-like cart-pole variant, whose drive lags, is late and has a dead band "
+        "and whose cart has dry friction (--variants rN lists them) [0]",
     )
     serve.add_argument(
         "--plant-param",
@@ -215,20 +217,38 @@ def _plants(args: argparse.Namespace) -> int:
         for name, text in PLANTS.items():
             print(f"{name:16s} {text}")
         return 0
-    from firmware_sim.plants.params import params_class, params_dict
+    from firmware_sim.plants.params import params_class, params_dict, parse_variant, plant_params
 
     cls = params_class(args.plant)
+    if args.variant is not None:
+        args.variant = parse_variant(args.variant)
+        if isinstance(args.variant, str) and not hasattr(cls, "RIG_VARIATION"):
+            plant_params(args.plant, args.variant)  # its error names the plants that have them
     if args.variants is not None:
-        if not 0 <= args.variants <= 100_000:
-            raise ValueError(f"--variants must be in [0, 100000], got {args.variants}")
-        family = [(n, cls.variant(n)) for n in range(args.variants + 1)]
+        text = str(args.variants).strip()
+        rig = text.startswith("r")
+        try:
+            last = int(text[1:] if rig else text)
+        except ValueError:
+            last = -1
+        if not 0 <= last <= 100_000 or (rig and last < 1):
+            raise ValueError(
+                f"--variants must be in [0, 100000] (or rN, N in [1, 100000], for the rig-like "
+                f"variants), got {text!r}"
+            )
+        if rig and not hasattr(cls, "RIG_VARIATION"):
+            plant_params(args.plant, f"r{last}")  # its error names the plants that have them
+        names: list[int | str] = (
+            [f"r{n}" for n in range(1, last + 1)] if rig else list(range(last + 1))
+        )
+        family = [(n, cls.variant(n)) for n in names]
         if args.json:
             for n, p in family:
                 print(
                     json.dumps({"plant": args.plant, "variant": n, "plant_params": params_dict(p)})
                 )
             return 0
-        varied = list(cls.VARIATION)
+        varied = list(cls.RIG_VARIATION if rig else cls.VARIATION)
         print("| variant | " + " | ".join(f"`{v}`" for v in varied) + " |")
         print("|---:|" + "---:|" * len(varied))
         for n, p in family:
@@ -248,8 +268,12 @@ def _plants(args: argparse.Namespace) -> int:
         head += f" variant {args.variant}"
     print(f"{args.plant}: {cls.__name__} (firmware-sim serve --plant-param NAME=VALUE)")
     print(head.rstrip())
+    rig_variation = getattr(cls, "RIG_VARIATION", {})
     for name, value in nominal.items():
-        row = f"{name:24s} {value:12.6g}  {cls.VARIATION.get(name, 'nominal'):36s}"
+        how = cls.VARIATION.get(name, "nominal")
+        if name in rig_variation and rig_variation[name] != how:
+            how += f"; r1..: {rig_variation[name]}"
+        row = f"{name:24s} {value:12.6g}  {how:36s}"
         if shown_values is not None:
             row += f" {shown_values[name]:.6g}"
         print(row.rstrip())
@@ -284,8 +308,9 @@ def _serve(args: argparse.Namespace) -> int:
     check_transport(args.interface, allow_network=args.allow_network)
     if args.bus_load is not None and not 0 < args.bus_load <= 20_000:
         raise ValueError(f"--bus-load must be in (0, 20000] frames/s, got {args.bus_load:g}")
-    if args.variant < 0:
-        raise ValueError(f"--variant must be >= 0, got {args.variant}")
+    from firmware_sim.plants.params import parse_variant
+
+    args.variant = parse_variant(args.variant)
     if args.hands:
         from firmware_sim.hands import hands_plants, serves
 

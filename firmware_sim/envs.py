@@ -32,7 +32,7 @@ from hil.tasks import CARTPOLE, P3AT, Task
 __all__ = ["CartPoleEnv", "P3atEnv", "random_episodes"]
 
 
-def _resolve_params(plant: str, params: object, variant: int | None) -> Any:
+def _resolve_params(plant: str, params: object, variant: int | str | None) -> Any:
     """The plant's constants from ``params`` (a dataclass, a mapping of overrides or None)
     and ``variant``."""
     from firmware_sim.plants.params import params_class, plant_params
@@ -101,7 +101,7 @@ class CartPoleEnv(_TaskEnv):
         noise: bool = True,
         friction: bool = True,
         params: Any = None,
-        variant: int | None = None,
+        variant: int | str | None = None,
     ) -> None:
         self._noise, self._friction = noise, friction
         self.params = _resolve_params(CARTPOLE.name, params, variant)
@@ -128,7 +128,7 @@ class P3atEnv(_TaskEnv):
     start_option = "pose"
 
     def __init__(
-        self, *, noise: bool = True, params: Any = None, variant: int | None = None
+        self, *, noise: bool = True, params: Any = None, variant: int | str | None = None
     ) -> None:
         self._noise = noise
         self.params = _resolve_params(P3AT.name, params, variant)

@@ -22,12 +22,13 @@ class EmulatorError(RuntimeError):
     """The emulator did not start, or did not stop when asked."""
 
 
-def plant_args(variant: int | None, plant_params: Mapping[str, object] | None) -> list[str]:
-    """The ``--variant`` and ``--plant-param`` flags for ``variant`` and ``plant_params``.
-    Floats are written with ``repr``, so the emulator gets exactly the value given."""
+def plant_args(variant: int | str | None, plant_params: Mapping[str, object] | None) -> list[str]:
+    """The ``--variant`` and ``--plant-param`` flags for ``variant`` (a number, or a rig-like
+    variant's name "rN") and ``plant_params``. Floats are written with ``repr``, so the
+    emulator gets exactly the value given."""
     out: list[str] = []
     if variant is not None:
-        out += ["--variant", str(int(variant))]
+        out += ["--variant", variant if isinstance(variant, str) else str(int(variant))]
     for name, value in (plant_params or {}).items():
         if isinstance(value, str | int):  # a bool becomes "True", which the emulator refuses
             text = str(value)
@@ -55,7 +56,7 @@ class ServeProcess:
         *,
         env: Mapping[str, str] | None = None,
         ready_timeout: float = 20.0,
-        variant: int | None = None,
+        variant: int | str | None = None,
         plant_params: Mapping[str, object] | None = None,
     ) -> None:
         args = [*args, *plant_args(variant, plant_params)]
@@ -86,7 +87,7 @@ class ServeProcess:
         mode: str = "lockstep",
         seed: int = 0,
         bus_load: float | None = None,
-        variant: int | None = None,
+        variant: int | str | None = None,
         plant_params: Mapping[str, object] | None = None,
         noise: bool = True,
         hands: bool = False,

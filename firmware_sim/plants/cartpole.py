@@ -43,6 +43,25 @@ I theta'' = m g l sin(theta) - b_p theta'; the cart leaves the stop as soon as i
 acceleration (what it would be without the stop) points away from it, that is as soon as the
 stop would have to pull instead of push.
 
+The drive and dry friction
+--------------------------
+A bench rig's force is not the command. Four parameters of :class:`CartPoleParams`, all 0 on
+the nominal rig (then none of this runs), model its drive and the cart's dry friction:
+
+* ``input_delay``: a command takes effect that long after it arrives (the plant's time at
+  the :meth:`CartPole.step` that first carries it; in realtime the node steps the plant with a
+  command from when it arrives), rounded up to the next substep;
+* ``drive_dead_band`` d: a command u gives the force 0 for |u| <= d and u - d sign(u) beyond;
+* ``actuator_lag`` tau: the force follows that through a first-order lag,
+  tau F' = u - F (integrated exactly over each substep, the substep's mean force held);
+* ``cart_coulomb_friction`` F_c: while the cart moves, -F_c sign(x') joins the force on it;
+  a cart at rest stays at rest (the pole swinging about a fixed pivot, as at a stop) while the
+  push on it, the force the friction must hold, F + m l sin(theta) theta'^2 - m l cos(theta)
+  theta''_held with theta''_held the pole's acceleration about a fixed pivot, is within F_c.
+  A substep in which the friction reverses the cart's velocity ends with the cart at rest.
+
+The actuation noise is added to the drive's force, then the sum is saturated.
+
 Integration and noise
 ---------------------
 Classical Runge-Kutta (RK4) with fixed substeps of at most ``params.substep`` (1 ms: 50 per
@@ -64,135 +83,19 @@ count). The pole angle is reported wrapped to [-pi, pi).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from dataclasses import dataclass, fields, replace
-from typing import ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from firmware_sim.plants.base import NodePlant, PlantSpec
-from firmware_sim.plants.params import check_variant, log_uniform, with_overrides
-from hil.protocol import counts_per_turn, signal_scale
+from firmware_sim.plants.cartpole_params import (
+    CARTPOLE_RIG_VARIANT_SEED,
+    CARTPOLE_VARIANT_SEED,
+    CartPoleParams,
+)
 from hil.tasks import CARTPOLE
 
-__all__ = ["CARTPOLE_VARIANT_SEED", "CartPole", "CartPoleParams"]
-
-#: Variant n >= 1 is drawn from ``np.random.default_rng(CARTPOLE_VARIANT_SEED + n)``.
-CARTPOLE_VARIANT_SEED = 20_140_000
-
-
-@dataclass(frozen=True)
-class CartPoleParams:
-    """Physical constants of the rig (Quanser IP02 cart with the long single pendulum).
-
-    The translating mass is ``cart_mass + rotor_mass``: the motor rotor's inertia as seen at
-    the cart through the gearbox and pinion, Kg^2 Jm / r_mp^2 = 3.71^2 * 3.90e-7 / 6.35e-3^2.
-
-    Variants (:meth:`variant`): ``variant(0)`` is this nominal rig; ``variant(n)``, n >= 1, is
-    drawn from ``np.random.default_rng(CARTPOLE_VARIANT_SEED + n)``, in this order:
-
-    * ``cart_mass`` times a factor log-uniform in [0.5, 2] (another cart, extra weights);
-    * ``pole_mass`` times a factor k_m log-uniform in [0.5, 2];
-    * ``pole_com`` times a factor k_l uniform in [0.7, 1.3];
-    * ``pole_inertia`` times k_m k_l^2: J of a rigid body scales with mass x length^2, so the
-      variant is the nominal pole's shape, heavier or lighter and scaled in length, and
-      J / (m l^2) stays that of the nominal pole;
-    * ``cart_friction`` log-uniform in [0.1, 5] N s/m (a free-running to a sticky cart);
-    * ``force_noise_std`` uniform in [0.05, 0.3] N.
-
-    Everything else is the nominal rig's, in particular ``rotor_mass`` (the same motor and
-    gearbox), the track, the force limit and the encoders. :meth:`with_overrides` sets fields
-    by name (validated) on top; ``firmware-sim plants --plant cartpole --variants 10`` prints
-    the table of docs/plants.md.
-    """
-
-    #: How variant n >= 1 differs from the nominal rig, by field (the CLI's listing).
-    VARIATION: ClassVar[dict[str, str]] = {
-        "cart_mass": "x [0.5, 2], log-uniform",
-        "pole_mass": "x k_m, k_m in [0.5, 2], log-uniform",
-        "pole_com": "x k_l, k_l in [0.7, 1.3], uniform",
-        "pole_inertia": "x k_m k_l^2 (the same pole shape)",
-        "cart_friction": "[0.1, 5] N s/m, log-uniform",
-        "force_noise_std": "[0.05, 0.3] N, uniform",
-    }
-
-    cart_mass: float = 0.57  # kg, IP02 cart with its cable connectors, no extra weight
-    rotor_mass: float = 3.71**2 * 3.90e-7 / 6.35e-3**2  # kg, = 0.1331, reflected rotor inertia
-    pole_mass: float = 0.230  # kg, long pendulum with its T-fitting
-    pole_com: float = 0.3302  # m, pivot to the pole's centre of gravity
-    pole_inertia: float = 7.88e-3  # kg m^2, about the pole's centre of gravity
-    g: float = 9.81  # m/s^2
-    cart_friction: float = 4.3  # N/(m/s), IP02 equivalent viscous damping at the pinion
-    pivot_friction: float = 0.0024  # N m/(rad/s), viscous damping at the pendulum axis
-    track_limit: float = 0.5  # m, half-length of the travel: hard stops at +-track_limit
-    max_force: float = 10.0  # N, saturation (motor stall force at its 6 V nominal: 10.3 N)
-    substep: float = 1e-3  # s, largest RK4 substep (50 per 0.05 s control period)
-    # The encoders' resolutions are the CartPoleEncoders frame's, read from the DBC: the pole
-    # encoder has 1024 lines in quadrature (4096 counts a turn); the cart's 56-tooth pinion
-    # on a 6.01 teeth/cm rack turns a 4096-count encoder (2.2749e-5 m a count).
-    pole_counts_per_rev: int = counts_per_turn("CartPoleEncoders", "pole_angle")
-    cart_m_per_count: float = signal_scale("CartPoleEncoders", "cart_position")  # m/count
-    force_noise_std: float = 0.1  # N, Gaussian actuation noise (1 % of max_force)
-    noise_period: float = 0.05  # s, the noise is redrawn every noise_period of plant time
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if not isinstance(value, int | float) or not math.isfinite(value):
-                raise ValueError(f"CartPoleParams.{f.name} must be a finite number, got {value!r}")
-            may_be_zero = f.name in ("g", "cart_friction", "pivot_friction", "force_noise_std")
-            if value < 0 or (value == 0 and not may_be_zero):
-                bound = ">= 0" if may_be_zero else "> 0"
-                raise ValueError(f"CartPoleParams.{f.name} must be {bound}, got {value!r}")
-        if self.pole_counts_per_rev % 2:
-            raise ValueError(
-                f"CartPoleParams.pole_counts_per_rev must be even, got {self.pole_counts_per_rev}"
-            )
-
-    @classmethod
-    def variant(cls, n: int) -> CartPoleParams:
-        """Member ``n`` of the seeded family of rigs (see the class docstring): 0 is the
-        nominal rig, n >= 1 the same draw on every machine. ValueError for n < 0."""
-        n = check_variant(n)
-        nominal = cls()
-        if n == 0:
-            return nominal
-        rng = np.random.default_rng(CARTPOLE_VARIANT_SEED + n)
-        k_cart = log_uniform(rng, 0.5, 2.0)
-        k_m = log_uniform(rng, 0.5, 2.0)
-        k_l = float(rng.uniform(0.7, 1.3))
-        friction = log_uniform(rng, 0.1, 5.0)
-        noise_std = float(rng.uniform(0.05, 0.3))
-        return replace(
-            nominal,
-            cart_mass=nominal.cart_mass * k_cart,
-            pole_mass=nominal.pole_mass * k_m,
-            pole_com=nominal.pole_com * k_l,
-            pole_inertia=nominal.pole_inertia * k_m * k_l**2,
-            cart_friction=friction,
-            force_noise_std=noise_std,
-        )
-
-    def with_overrides(self, overrides: Mapping[str, object]) -> CartPoleParams:
-        """A copy with the named fields set (numbers or strings); ValueError for an unknown
-        name (listing the valid ones) or a bad value. Nothing else follows an override."""
-        return with_overrides(self, overrides)
-
-    @property
-    def total_cart_mass(self) -> float:
-        """M, everything that translates with the cart (kg)."""
-        return self.cart_mass + self.rotor_mass
-
-    @property
-    def pole_inertia_pivot(self) -> float:
-        """I = J + m l^2, the pole's inertia about the pivot (kg m^2)."""
-        return self.pole_inertia + self.pole_mass * self.pole_com**2
-
-    @property
-    def pole_rad_per_count(self) -> float:
-        """Pole encoder resolution (rad/count)."""
-        return 2.0 * math.pi / self.pole_counts_per_rev
+__all__ = ["CARTPOLE_RIG_VARIANT_SEED", "CARTPOLE_VARIANT_SEED", "CartPole", "CartPoleParams"]
 
 
 class CartPole:
@@ -250,6 +153,17 @@ class CartPole:
         self._noise_index = -1
         self._force_noise = 0.0
         self._applied = 0.0
+        # the drive (delay, dead band, lag) and the cart's dry friction; all off when 0
+        self._drive = bool(p.input_delay or p.drive_dead_band or p.actuator_lag)
+        self._fc = p.cart_coulomb_friction if self.friction else 0.0
+        self._reset_drive()
+
+    def _reset_drive(self) -> None:
+        self._pending: list[tuple[float, float]] = []  # (time it takes effect, command)
+        self._last_command = 0.0  # the last command queued
+        self._effective = 0.0  # the command in effect (after the delay)
+        self._lagged = 0.0  # the lagged drive force
+        self._stuck = False  # the cart held by its dry friction
 
     # -- state ------------------------------------------------------------------------------
 
@@ -299,6 +213,7 @@ class CartPole:
         self._noise_index = -1
         self._force_noise = 0.0
         self._applied = 0.0
+        self._reset_drive()
 
     # -- dynamics ---------------------------------------------------------------------------
 
@@ -369,6 +284,41 @@ class CartPole:
         ]
         self._pinned = side
 
+    def _drive_force(self, t: float, h: float) -> float:
+        """The drive's force over the substep from plant time ``t`` (before the noise): the
+        command in effect at ``t`` (``input_delay`` after it arrived), less the dead band,
+        through the first-order lag (its mean over the substep, exact for a held input)."""
+        p = self.params
+        pending = self._pending
+        while pending and pending[0][0] <= t + 1e-9:
+            self._effective = pending.pop(0)[1]
+        u = self._effective
+        band = p.drive_dead_band
+        if band:
+            u = 0.0 if abs(u) <= band else u - math.copysign(band, u)
+        tau = p.actuator_lag
+        if tau <= 0:
+            return u
+        decay = math.exp(-h / tau)
+        start = self._lagged
+        self._lagged = u + (start - u) * decay
+        return u + (start - u) * (1.0 - decay) * tau / h
+
+    def _dry_friction(self, applied: float) -> float:
+        """The cart's dry friction force over the next substep (N, signed), or NaN when it
+        holds the cart still (then ``_stuck``): a cart at rest stays so while the push on it,
+        the force the friction must hold, is within ``cart_coulomb_friction``."""
+        fc = self._fc
+        _, xd, th, thd = self._s
+        if xd != 0.0:
+            self._stuck = False
+            return -math.copysign(fc, xd)
+        xdd, _ = self._free_accel(0.0, th, thd, applied)
+        mlc = self._ml * math.cos(th)
+        push = xdd * (self._mass_inertia - mlc * mlc) / self._I
+        self._stuck = abs(push) <= fc
+        return math.nan if self._stuck else -math.copysign(fc, push)
+
     def step(self, force: float, dt: float) -> None:
         """Integrate ``dt`` seconds with the commanded ``force`` (N) held.
 
@@ -393,14 +343,18 @@ class CartPole:
         n = max(1, math.ceil(dt / p.substep - 1e-9))
         h = dt / n
         t_start = self._time
+        drive, fc = self._drive, self._fc
+        if drive and force != self._last_command:
+            self._pending.append((t_start + p.input_delay, force))
+            self._last_command = force
         for k in range(n):
-            command = force
+            command = self._drive_force(t_start + k * h, h) if drive else force
             if noisy:  # the noise of the substep's start on its time grid
                 index = math.floor((t_start + k * h) / p.noise_period + 1e-9)
                 if index != self._noise_index:
                     self._noise_index = index
                     self._force_noise = float(self._rng.normal(0.0, p.force_noise_std))
-                command = force + self._force_noise
+                command = command + self._force_noise
             applied = min(max(command, -max_force), max_force)
             self._applied = applied
             if self._pinned:
@@ -408,10 +362,17 @@ class CartPole:
                 xdd, _ = self._free_accel(0.0, self._s[2], self._s[3], applied)
                 if xdd * self._pinned < 0:
                     self._pinned = 0
-            if self._pinned:
+            dry = self._dry_friction(applied) if fc and not self._pinned else 0.0
+            if self._pinned or self._stuck:
                 self._rk4_pinned(h)
             else:
-                self._rk4_free(h, applied)
+                if fc:
+                    xd = self._s[1]
+                    self._rk4_free(h, applied + dry)
+                    if self._s[1] * xd < 0 or (xd == 0.0 and self._s[1] * dry > 0):
+                        self._s[1] = 0.0  # the friction stopped the cart within the substep
+                else:
+                    self._rk4_free(h, applied)
                 if abs(self._s[0]) >= limit:
                     self._hit_stop(1 if self._s[0] > 0 else -1)
         self._time = t_start + dt

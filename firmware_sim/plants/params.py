@@ -28,6 +28,7 @@ __all__ = [
     "params_class",
     "params_dict",
     "parse_assignment",
+    "parse_variant",
     "plant_params",
     "with_overrides",
 ]
@@ -65,6 +66,19 @@ def check_variant(n: object) -> int:
     if value < 0:
         raise ValueError(f"variant must be an integer >= 0, got {value}")
     return int(value)
+
+
+def parse_variant(text: str) -> int | str:
+    """A ``--variant`` argument: ``"N"`` (an integer >= 0) or ``"rN"`` (N >= 1, a rig-like
+    variant, of the plants whose params class has ``RIG_VARIATION``); ValueError otherwise."""
+    t = str(text).strip()
+    if t.isdigit():
+        return int(t)
+    if len(t) > 1 and t[0] == "r" and t[1:].isdigit() and int(t[1:]) >= 1:
+        return f"r{int(t[1:])}"
+    raise ValueError(
+        f"--variant must be an integer >= 0 or rN with N >= 1 (a rig-like variant), got {text!r}"
+    )
 
 
 def log_uniform(rng: Any, low: float, high: float) -> float:
@@ -136,7 +150,7 @@ def params_dict(params: object) -> dict[str, int | float]:
 
 
 def plant_params(
-    plant: str, variant: int = 0, overrides: Mapping[str, object] | None = None
+    plant: str, variant: int | str = 0, overrides: Mapping[str, object] | None = None
 ) -> Any:
     """``plant``'s ``Params.variant(variant)`` with ``overrides`` applied (validated). None
     for a plant without parameters (``PlantSpec.params_class`` None) when neither a variant
@@ -145,5 +159,14 @@ def plant_params(
 
     if get_plant(plant).params_class is None and not variant and not overrides:
         return None
-    base = params_class(plant).variant(variant)
+    cls = params_class(plant)
+    if isinstance(variant, str) and not hasattr(cls, "RIG_VARIATION"):
+        from firmware_sim.plants import PLANTS
+
+        rigs = [n for n, s in PLANTS.items() if hasattr(s.params_class, "RIG_VARIATION")]
+        raise ValueError(
+            f"plant {plant!r} has no rig-like variants ({variant}); give a number (rig-like "
+            f"variants r1, r2, ...: {', '.join(rigs)})"
+        )
+    base = cls.variant(variant)
     return with_overrides(base, overrides or {})

@@ -138,6 +138,22 @@ def test_serve_variant_and_plant_params_drive_the_plant(cli_env):
     assert np.max(np.abs(traj3 - traj0)) > 0.01
 
 
+def test_serve_rig_variant_drives_its_lagging_late_drive(cli_env):
+    # Rig-like variant r3 (lag 18 ms, delay 17 ms, dead band, dry friction) over the pty:
+    # the node runs exactly the in-process plant, commands taking effect late.
+    with ServeProcess.slcan("cartpole", seed=0, variant="r3", env=cli_env) as node:
+        ready = node.ready
+        traj = _lockstep_trajectory(node.channel, FORCES)
+    expected = CartPoleParams.variant("r3")
+    assert expected.input_delay > 0.01 and expected.actuator_lag > 0.01
+    assert ready["variant"] == "r3" and ready["plant_params"] == params_dict(expected)
+    np.testing.assert_allclose(traj, _replica(expected, 0, FORCES), rtol=0, atol=1e-6)
+    textbook = CartPoleParams.variant("r3").with_overrides(
+        {"input_delay": 0, "actuator_lag": 0, "drive_dead_band": 0, "cart_coulomb_friction": 0}
+    )
+    assert np.max(np.abs(traj - _replica(textbook, 0, FORCES))) > 0.005
+
+
 def test_serve_p3at_variant_reports_its_params(cli_env):
     with ServeProcess.slcan(
         "p3at", variant=2, plant_params={"slip_noise_std": "0"}, env=cli_env
@@ -158,7 +174,8 @@ def test_serve_p3at_variant_reports_its_params(cli_env):
         (["--plant-param", "=0.3"], "--plant-param must be NAME=VALUE"),
         (["--plant-param", "pole_counts_per_rev=4095"], "must be even"),
         (["--plant-param", "g=1", "--plant-param", "g=2"], "--plant-param g given twice"),
-        (["--variant", "-1"], "--variant must be >= 0"),
+        (["--variant", "-1"], "--variant must be an integer >= 0 or rN"),
+        (["--variant", "r0"], "--variant must be an integer >= 0 or rN"),
     ],
     ids=[
         "unknown-name",
@@ -170,6 +187,7 @@ def test_serve_p3at_variant_reports_its_params(cli_env):
         "odd-counts",
         "twice",
         "negative-variant",
+        "rig-variant-0",
     ],
 )
 def test_serve_bad_plant_arguments_exit_2_with_one_error_line(args, message, cli_env):
@@ -180,11 +198,17 @@ def test_serve_bad_plant_arguments_exit_2_with_one_error_line(args, message, cli
     assert line.startswith("error: ") and message in line
 
 
-def test_serve_variant_must_be_an_integer(cli_env):
+def test_serve_variant_must_be_a_number_or_a_rig_variant(cli_env):
     proc = _cli("serve", "--plant", "cartpole", "--variant", "two", env=cli_env)
-    assert proc.returncode == 2  # argparse's own error: usage, then one error line
-    assert proc.stderr.splitlines()[-1].startswith("firmware-sim serve: error: ")
-    assert "invalid int value: 'two'" in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.returncode == 2 and proc.stdout == ""
+    (line,) = proc.stderr.splitlines()
+    assert line == (
+        "error: --variant must be an integer >= 0 or rN with N >= 1 (a rig-like variant), got 'two'"
+    )
+    p3at = _cli("serve", "--plant", "p3at", "--variant", "r1", env=cli_env)
+    assert p3at.returncode == 2 and p3at.stdout == ""
+    (line,) = p3at.stderr.splitlines()
+    assert line.startswith("error: plant 'p3at' has no rig-like variants (r1)")
 
 
 def test_serve_unknown_name_error_lists_the_valid_names(cli_env):
@@ -198,7 +222,7 @@ def test_serve_unknown_name_error_lists_the_valid_names(cli_env):
 # ---------------------------------------------------------------- firmware-sim plants
 
 
-def _docs_table(repo_root, plant: str, n: int) -> str:
+def _docs_table(repo_root, plant: str, n: str) -> str:
     """The Markdown table under the line "`firmware-sim plants --plant P --variants N`:"."""
     lines = (repo_root / "docs" / "plants.md").read_text().splitlines()
     i = lines.index(f"`firmware-sim plants --plant {plant} --variants {n}`:") + 2
@@ -209,13 +233,16 @@ def _docs_table(repo_root, plant: str, n: int) -> str:
     return "\n".join(table) + "\n"
 
 
-@pytest.mark.parametrize("plant, n", [("cartpole", 10), ("p3at", 5)])
+@pytest.mark.parametrize("plant, n", [("cartpole", "10"), ("p3at", "5"), ("cartpole", "r20")])
 def test_plants_variants_table_is_the_one_in_docs(plant, n, cli_env, repo_root):
-    proc = _cli("plants", "--plant", plant, "--variants", str(n), env=cli_env)
+    proc = _cli("plants", "--plant", plant, "--variants", n, env=cli_env)
     assert proc.returncode == 0, proc.stderr
     rows = proc.stdout.splitlines()
-    assert len(rows) == n + 3  # header, rule, variants 0..n
-    assert rows[2].startswith("| 0 | ")
+    if n.startswith("r"):  # header, rule, r1..rN
+        assert len(rows) == int(n[1:]) + 2 and rows[2].startswith("| r1 | ")
+        assert "`actuator_lag`" in rows[0] and "`drive_dead_band`" in rows[0]
+    else:  # header, rule, variants 0..n
+        assert len(rows) == int(n) + 3 and rows[2].startswith("| 0 | ")
     assert proc.stdout == _docs_table(repo_root, plant, n)
 
 
@@ -252,6 +279,10 @@ def test_plants_lists_a_plants_parameters(cli_env):
         (["--plant", "cartpole", "--variants", "-1"], "--variants must be in [0, 100000]"),
         (["--plant", "cartpole", "--variant", "-2"], "variant must be an integer >= 0"),
         (["--plant", "cartpole", "--variant", "1", "--variants", "2"], "not allowed with"),
+        (["--plant", "cartpole", "--variants", "r0"], "--variants must be in [0, 100000]"),
+        (["--plant", "cartpole", "--variants", "rx"], "--variants must be in [0, 100000]"),
+        (["--plant", "p3at", "--variants", "r3"], "plant 'p3at' has no rig-like variants"),
+        (["--plant", "p3at", "--variant", "r3"], "plant 'p3at' has no rig-like variants"),
         (["--plant", "lspi-pendulum"], "invalid choice"),
     ],
 )
