@@ -55,11 +55,49 @@ CHECK_CYCLES = 10_000
 GOAL_CYCLES = 2000  # hil learn's default --goal-cycles: the length of an evaluation
 
 
-def cartpole_variant(n: int) -> Any:
-    """``CartPoleParams.variant(n)``: 0 is the nominal plant (docs/plants.md)."""
+def cartpole_variant(n: int | str) -> Any:
+    """``CartPoleParams.variant(n)``: 0 is the nominal plant, "rN" a rig-like one
+    (docs/plants.md)."""
     from firmware_sim.plants.cartpole import CartPoleParams
 
     return CartPoleParams.variant(n)
+
+
+def parse_variants(text: str) -> list[int | str]:
+    """``"1-10"``, ``"1,4,7"``; ``"r1-r10"`` or ``"r1-10"``, ``"r3,r5"``: the rig-like
+    variants (docs/plants.md). Numbered and rig-like ones may be mixed: ``"1-3,r1-r3"``."""
+    from benchmarks._report import parse_ranges
+
+    out: list[int | str] = []
+    for part in text.split(","):
+        if part.strip().startswith("r"):
+            out.extend(f"r{n}" for n in parse_ranges(part.replace("r", "")))
+        else:
+            out.extend(parse_ranges(part))
+    return out
+
+
+def variant_seed(variant: int | str) -> int:
+    """A number per variant for its generators: n for variant n, 500 + N for "rN"."""
+    return 500 + int(variant[1:]) if isinstance(variant, str) else int(variant)
+
+
+def git_commit() -> str | None:
+    """The commit this tree is at (None outside a git checkout), for the results JSON."""
+    import subprocess
+    from pathlib import Path
+
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except OSError:
+        return None
+    return out.stdout.strip() or None
 
 
 def person_start(rng: np.random.Generator) -> np.ndarray:
@@ -178,7 +216,7 @@ def check(policy: Any, params: Any, seed: int, cycles: int = CHECK_CYCLES) -> di
 
 
 def run_variant(
-    variant: int,
+    variant: int | str,
     method: str,
     seed: int,
     options: dict[str, Any],
@@ -189,7 +227,8 @@ def run_variant(
     from hil.tasks import CARTPOLE
 
     params = cartpole_variant(variant)
-    rig = SimRig(params, seed=1_000 * variant + seed)
+    vs = variant_seed(variant)
+    rig = SimRig(params, seed=1_000 * vs + seed)
     learner = make_learner(CARTPOLE, method=method, seed=seed, goal_cycles=GOAL_CYCLES, **options)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
@@ -204,13 +243,14 @@ def run_variant(
         "stopped": res.stopped,
         "best_iteration": res.best_iteration,
         "evaluations": [r["evaluation"]["cycles_balanced"] for r in res.rows],
+        "gate": [r["training"].get("model_gate", {}).get("passed") for r in res.rows],
         "learn_wall_s": round(wall, 1),
     }
     if res.goal_reached:
         out["resets_to_success"] = res.resets
         out["rig_seconds_to_success"] = round(res.rig_seconds, 2)
     if res.policy is not None:
-        out["check"] = check(res.policy, params, seed=900_000 + 1_000 * variant + seed)
+        out["check"] = check(res.policy, params, seed=900_000 + 1_000 * vs + seed)
     else:
         out["check"] = {"success": False, "balanced": 0}
     # The other methods on the same episodes: one fit on everything the run recorded (the
@@ -222,7 +262,7 @@ def run_variant(
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             pol, _ = lo.fit(last, res.episodes)
-        out["compare"][other] = check(pol, params, seed=900_000 + 1_000 * variant + seed)
+        out["compare"][other] = check(pol, params, seed=900_000 + 1_000 * vs + seed)
     return out
 
 
@@ -262,11 +302,14 @@ def _parse_options(items: list[str]) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from benchmarks._report import parse_ranges
-
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="variants 1-3, budget 20 resets")
-    ap.add_argument("--variants", default=None, help="e.g. 1-10 or 1,4,7 (default 1-10)")
+    ap.add_argument(
+        "--variants",
+        default=None,
+        help="e.g. 1-10 or 1,4,7 (default 1-10); r1-r10: the rig-like variants (r1-r10 tuned "
+        "on, r11-r20 held out: docs/RESULTS.md)",
+    )
     ap.add_argument("--method", default="crpi-kmeans")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--option", action="append", default=[], help="learner option key=JSON")
@@ -288,7 +331,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.report:
         print(report())
         return 0
-    variants = parse_ranges(args.variants or ("1-3" if args.quick else "1-10"))
+    variants = parse_variants(args.variants or ("1-3" if args.quick else "1-10"))
     options = _parse_options(args.option)
     budget = Budget(
         min(args.max_resets, 20) if args.quick else args.max_resets, args.max_rig_seconds
@@ -305,6 +348,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = {
         "command": "python -m benchmarks.learn_sim " + " ".join(argv or sys.argv[1:]),
         "seconds": round(time.perf_counter() - t0, 1),
+        "commit": git_commit(),
         "method": args.method,
         "options": options,
         "seed": args.seed,
