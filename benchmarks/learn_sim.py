@@ -95,9 +95,17 @@ def git_commit() -> str | None:
             text=True,
             timeout=10,
         )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
     except OSError:
         return None
-    return out.stdout.strip() or None
+    head = out.stdout.strip()
+    return (head + ("-dirty" if dirty.stdout.strip() else "")) or None
 
 
 def person_start(rng: np.random.Generator) -> np.ndarray:
@@ -336,6 +344,7 @@ def main(argv: list[str] | None = None) -> int:
     budget = Budget(
         min(args.max_resets, 20) if args.quick else args.max_resets, args.max_rig_seconds
     )
+    commit = git_commit()  # now: the code that runs is the code of this commit
     t0 = time.perf_counter()
     runs = []
     for v in variants:
@@ -348,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = {
         "command": "python -m benchmarks.learn_sim " + " ".join(argv or sys.argv[1:]),
         "seconds": round(time.perf_counter() - t0, 1),
-        "commit": git_commit(),
+        "commit": commit,
         "method": args.method,
         "options": options,
         "seed": args.seed,
