@@ -26,6 +26,7 @@ Every decision is a function of (seed, iteration, episodes): the generators are 
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -33,19 +34,20 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.learning.api import WARMUP_CYCLES, EpisodeRequest, EpisodeResult
-from hil.learning.cartpole_data import constants_spread, fit_models, real_samples
+from hil.learning.cartpole_data import constants_spread, fit_greybox, fit_models, real_samples
+from hil.learning.cartpole_gate import judge
 from hil.learning.cartpole_model import CartPoleConstants
 from hil.learning.cartpole_options import learner_options, recorded
 from hil.learning.cartpole_rank import Ranker, batch_plant, score_one, train_one
 from hil.learning.loop import RecordedEpisode
 from hil.learning.model import ArxModel, BatchFilter, filtered_episodes, synthetic_episodes
 from hil.learning.plain import warm_startable
-from hil.learning.policies import EpsilonPolicy, RandomPolicy
+from hil.learning.policies import EpsilonPolicy, HeldRandomPolicy, RandomPolicy
 
 __all__ = ["CartPoleLearner", "for_task"]
 
 # Purposes of the seeded generators (the third entry of the seed sequence).
-_EXPLORE, _DYNA, _SELECT, _TRAIN, _MODELS = 1, 2, 3, 4, 5
+_EXPLORE, _DYNA, _SELECT, _TRAIN, _MODELS, _GATE, _IDENTIFY = 1, 2, 3, 4, 5, 6, 7
 
 
 class CartPoleLearner:
@@ -69,6 +71,10 @@ class CartPoleLearner:
         self._subsamplers: dict[int, Any] = {}
         self.models: list[Any] = []
         self._filter: Any = None
+        self._gate_failed: dict[int, bool] = {}  # iteration -> its model failed the gate
+        #: Where the learner's lines go (the model's verdict each iteration): stderr unless
+        #: the caller sets another (``hil learn``: above its progress bar).
+        self.say: Callable[[str], None] = _stderr
 
     def recorded_options(self) -> dict[str, Any]:
         """The options as ``learn.json`` records them (:func:`recorded`)."""
@@ -188,6 +194,15 @@ class CartPoleLearner:
             return []  # the same policy again, from a new start
         champ = self._champion(episodes, iteration)
         out = []
+        if o["model_gate"] == "act" and self._gate_failed.get(iteration - 1):
+            out.append(
+                EpisodeRequest(
+                    "explore",
+                    HeldRandomPolicy(n_a, (self.seed, iteration, _IDENTIFY)),
+                    int(o["explore_steps"]),
+                    label=f"identify {iteration}",
+                )
+            )
         for i in range(int(o["explore"])):
             seed = (self.seed, iteration, _EXPLORE, i)
             policy: Any = (
@@ -216,7 +231,19 @@ class CartPoleLearner:
             real["rewards"] = self._reward(real["next_states"])
         info: dict[str, Any] = {"real_samples": len(real.get("actions", ()))}
         data = dict(real)
-        self.models = self._fit_models(iteration, episodes, real) if real else []
+        if real and o["model"] == "greybox":
+            self.models, gate = fit_greybox(
+                task, o, episodes, self._rng(iteration, _MODELS), self._rng(iteration, _GATE),
+                self._batch_filter().quanta,
+            )  # fmt: skip
+            self.models, verdict = judge(
+                iteration, self.models, gate, len(real["actions"]), act=o["model_gate"] == "act",
+                say=self.say,
+            )  # fmt: skip
+            self._gate_failed[iteration] = verdict.pop("failed")
+            info.update(verdict)
+        else:
+            self.models = self._fit_models(iteration, episodes, real) if real else []
         if self.models:
             info["models"] = [m.describe() for m in self.models[:1]]
             if len(self.models) > 1:
@@ -428,6 +455,10 @@ class CartPoleLearner:
 
     def score(self, result: EpisodeResult) -> float:
         return float(min(result.outcome.get("longest_balanced_run", result.steps), result.steps))
+
+
+def _stderr(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
 
 
 def for_task(

@@ -10,11 +10,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from crpi import SAMPLE_FIELDS
-from hil.learning.cartpole_model import CartPoleConstants, Trace, bootstrap_constants
+from hil.learning.cartpole_model import (
+    CartPoleConstants,
+    Trace,
+    bootstrap_constants,
+    fit_report,
+)
 from hil.learning.loop import RecordedEpisode
 from hil.learning.model import fit_arx_model, fit_linear_model
 
-__all__ = ["constants_spread", "encoder_traces", "fit_models", "real_samples"]
+__all__ = ["constants_spread", "encoder_traces", "fit_greybox", "fit_models", "real_samples"]
 
 
 def real_samples(episodes: Sequence[RecordedEpisode]) -> dict[str, NDArray[Any]]:
@@ -90,6 +95,42 @@ def fit_models(
             fit_linear_model(real["states"], u, real["next_states"], ridge=float(o["model_ridge"]))
         ]
     return []
+
+
+def fit_greybox(
+    task: Any,
+    o: dict[str, Any],
+    episodes: Sequence[RecordedEpisode],
+    rng: np.random.Generator,
+    gate_rng: np.random.Generator,
+    quanta: NDArray[np.float64],
+) -> tuple[list[CartPoleConstants], dict[str, Any]]:
+    """The grey-box models of the ``model_family`` option and the gate's report on them
+    (:func:`hil.learning.cartpole_family.choose_models`): for "textbook" the models are
+    exactly :func:`fit_models`' (``rng`` drawn from as there; the gate has ``gate_rng``); the
+    report says why there are none (``rejected``) when the fit was refused."""
+    from hil.learning.cartpole_family import choose_models
+
+    traces = encoder_traces(task, episodes)
+    family = str(o["model_family"])
+    if family == "rig":
+        models, report = choose_models(
+            traces, task.period, quanta, family="rig", n_models=int(o["models"]), rng=rng,
+            gate_rng=gate_rng, mix=bool(o["model_mix"]), ratio_limit=float(o["gate_ratio"]),
+        )  # fmt: skip
+        models = list(models or [])
+        if not models:
+            report["rejected"] = report.get("rejected_on_all") or "no structure fitted"
+        return models, report
+    refine = bool(o["model_refine"])
+    models = list(bootstrap_constants(traces, task.period, int(o["models"]), rng, refine=refine))
+    _, report = choose_models(
+        traces, task.period, quanta, family="textbook", n_models=1, rng=gate_rng,
+        gate_rng=gate_rng, ratio_limit=float(o["gate_ratio"]),
+    )  # fmt: skip
+    if not models:
+        report["rejected"] = fit_report(traces, task.period, refine=refine)[1]
+    return models, report
 
 
 def constants_spread(models: Sequence[CartPoleConstants]) -> dict[str, list[float]]:

@@ -14,13 +14,18 @@ distance of its centre of gravity from the pivot, ``I`` its inertia about the pi
 so they are fitted by least squares from the encoder readings (not from the filter's estimates,
 which carry the filter's nominal model): the velocities and accelerations are central
 differences of the positions, and the force is the commanded one (the forces of the two periods
-a second difference spans, averaged). The force scale fixes the scale of the constants. The
-fit is then refined on the positions themselves: short simulations from each reading, compared
-with the readings that followed (:func:`fit_constants`, ``refine``).
+a second difference spans, averaged). The force scale fixes the scale of the constants. That
+equation fit is the model. :func:`fit_constants` can also refine it on the positions
+themselves (``refine=True``: short simulations from each reading, compared with the readings
+that followed), but the learner leaves that off (its option ``model_refine``, False by
+default). :func:`fit_report` says why a fit was refused (too few readings, a non-physical
+constant), and :func:`friction_signs` which frictions came out negative.
 
 :class:`GreyBoxPlant` integrates many copies at once (RK4, per-row constants, the force held
 over each period plus a Gaussian force error redrawn each period), for the synthetic episodes
-and the candidates' rollouts (:func:`hil.learning.model.filtered_episodes`).
+and the candidates' rollouts (:func:`hil.learning.model.filtered_episodes`). Rows with the
+rig family's terms (:mod:`hil.learning.cartpole_family`: a lag and a delay of the drive, dry
+friction on the cart) integrate those too.
 """
 
 from __future__ import annotations
@@ -39,6 +44,9 @@ __all__ = [
     "Trace",
     "bootstrap_constants",
     "fit_constants",
+    "fit_report",
+    "friction_signs",
+    "unphysical",
 ]
 
 G = 9.81
@@ -72,12 +80,30 @@ class CartPoleConstants:
     cart_friction: float  # bc, N s/m
     pivot_friction: float  # bp, N m s/rad
     force_noise_std: float = 0.0  # N
+    # The drive and the dry friction (:mod:`hil.learning.cartpole_family`; 0: the textbook
+    # equations, integrated exactly as without these fields)
+    lag: float = 0.0  # s, the force's first-order lag behind the command
+    delay: float = 0.0  # s, from a command to its taking effect (at most a period)
+    dry_friction: float = 0.0  # N, Coulomb friction on the cart
+
+    @property
+    def has_drive(self) -> bool:
+        """Whether the model has a lag, a delay or dry friction (the rig family's terms)."""
+        return bool(self.lag or self.delay or self.dry_friction)
 
     def as_array(self) -> NDArray[np.float64]:
-        return np.array([getattr(self, f.name) for f in fields(self)], dtype=np.float64)
+        """The constants in field order: 6 numbers for the textbook equations, 9 with the
+        drive (the row :class:`GreyBoxPlant` takes)."""
+        names = [f.name for f in fields(self)]
+        if not self.has_drive:
+            names = names[:6]
+        return np.array([getattr(self, n) for n in names], dtype=np.float64)
 
     def describe(self) -> dict[str, float]:
-        return {f.name: round(float(getattr(self, f.name)), 6) for f in fields(self)}
+        names = [f.name for f in fields(self)]
+        if not self.has_drive:
+            names = names[:6]
+        return {n: round(float(getattr(self, n)), 6) for n in names}
 
     @classmethod
     def of_params(cls, params: Any) -> CartPoleConstants:
@@ -165,19 +191,65 @@ def fit_constants(
     with the forces that were commanded; this removes most of the bias the noisy second
     differences give the equation fit. The force error's std is the first equation's residual
     after the fit (the force errors of the two periods averaged, times sqrt 2)."""
+    return fit_report(traces, period, g=g, refine=refine, horizon=horizon)[0]
+
+
+def fit_report(
+    traces: Sequence[Trace],
+    period: float,
+    *,
+    g: float = G,
+    refine: bool = True,
+    horizon: int = 6,
+) -> tuple[CartPoleConstants | None, str]:
+    """:func:`fit_constants` and, when it gives None, why (one phrase; "" for a fit)."""
     d = _rows(traces, period)
     if d.th.size < 12:
-        return None
+        return None, f"too few readings ({d.th.size} interior readings, 12 needed)"
     p, r1 = _equation_fit(d, g)
-    if not _physical(p):
-        return None
+    why = unphysical(p)
+    if why:
+        return None, why
     if refine:
         q = _refine(traces, period, p, g, horizon)
         if q is not None and _physical(q):
             p = q
             r1 = _cart_residual_std(d, p)
     mt, ml, inertia, bc, bp = (float(v) for v in p)
-    return CartPoleConstants(mt, ml, inertia, bc, bp, force_noise_std=math.sqrt(2.0) * r1)
+    return CartPoleConstants(mt, ml, inertia, bc, bp, force_noise_std=math.sqrt(2.0) * r1), ""
+
+
+def unphysical(p: Sequence[float] | NDArray[np.float64]) -> str:
+    """Why the constants (Mt, ml, I, bc, bp, ...) are not a cart-pole ("" when they are one):
+    a mass, moment or inertia not positive, or a mass matrix that is not positive definite."""
+    mt, ml, inertia = (float(v) for v in p[:3])
+    if not np.all(np.isfinite(np.asarray(p[:5], dtype=np.float64))):
+        return "a constant is not finite (the pole's equation gave no length)"
+    if mt <= 0:
+        return f"non-physical: the moving mass came out {mt:.3g} kg (<= 0)"
+    if ml <= 0:
+        return f"non-physical: the pole's moment m l came out {ml:.3g} kg m (<= 0)"
+    if inertia <= 0:
+        return f"non-physical: the pole's inertia came out {inertia:.3g} kg m^2 (<= 0)"
+    if mt * inertia <= ml * ml:
+        return (
+            f"non-physical: Mt I = {mt * inertia:.3g} <= (m l)^2 = {ml * ml:.3g} (a mass "
+            "matrix that is not positive definite)"
+        )
+    return ""
+
+
+def friction_signs(c: CartPoleConstants) -> list[str]:
+    """The frictions of ``c`` that came out negative (each a phrase): a friction that feeds
+    energy in, which no rig has."""
+    out = []
+    if c.cart_friction < 0:
+        out.append(f"cart friction {c.cart_friction:.3g} N s/m < 0")
+    if c.pivot_friction < 0:
+        out.append(f"pivot friction {c.pivot_friction:.3g} N m s/rad < 0")
+    if c.dry_friction < 0:
+        out.append(f"dry friction {c.dry_friction:.3g} N < 0")
+    return out
 
 
 def _cart_residual_std(d: _Differences, p: NDArray[np.float64]) -> float:
@@ -286,12 +358,32 @@ def bootstrap_constants(
 
 
 # ------------------------------------------------------------------------------- simulation
+#: The smoothing speed of the dry friction in the models (m/s): -F_c tanh(x' / V_DRY), a
+#: Coulomb friction that RK4 can integrate at the rank's 25 ms substeps.
+V_DRY = 0.05
+
+
+def model_rows(models: Sequence[CartPoleConstants]) -> NDArray[np.float64]:
+    """The :class:`GreyBoxPlant` rows of ``models``: 6 columns, or 9 (the drive's zero for
+    the textbook members) when any of them has the drive's terms."""
+    rows = [m.as_array() for m in models]
+    width = max(len(r) for r in rows)
+    return np.array([np.pad(r, (0, width - len(r))) for r in rows])
+
+
 class GreyBoxPlant:
     """Many cart-poles at once, each with its own constants: ``constants`` (n, 6) rows of
-    :meth:`CartPoleConstants.as_array`. ``reset(s0)`` sets the states (n, 4) and returns the
-    positions; ``advance(u, idx, rng)`` integrates one period for the rows ``idx`` (None: all)
-    with the forces ``u`` plus each row's force error drawn from ``rng`` (None: no error), and
-    returns their new positions (x, theta)."""
+    :meth:`CartPoleConstants.as_array`, or (n, 9) with the drive (lag, delay, dry friction).
+    ``reset(s0)`` sets the states (n, 4) and returns the positions; ``advance(u, idx, rng)``
+    integrates one period for the rows ``idx`` (None: all) with the forces ``u`` plus each
+    row's force error drawn from ``rng`` (None: no error), and returns their new positions
+    (x, theta).
+
+    With the drive, a period's command takes effect ``delay`` after the period starts (each
+    substep gets the mean of the previous and the new command over its span), then follows
+    a first-order lag (exact over each substep, its mean held); the force error is added to
+    that. Dry friction is -F_c tanh(x' / :data:`V_DRY`). ``reset`` starts the drive at rest
+    (no command, no force), as after the rig's warm-up; ``drive_state`` sets it otherwise."""
 
     def __init__(
         self,
@@ -304,17 +396,29 @@ class GreyBoxPlant:
         max_force: float = 10.0,
     ) -> None:
         c = np.atleast_2d(np.asarray(constants, dtype=np.float64))
-        self.mt, self.ml, self.inertia, self.bc, self.bp, self.noise = c.T
+        self.mt, self.ml, self.inertia, self.bc, self.bp, self.noise = c.T[:6]
+        self.drive = c.shape[1] >= 9 and bool(np.any(c[:, 6:9] != 0))
+        if self.drive:
+            self.lag, self.delay, self.dry = c.T[6:9]
         self.g = g
         self.period = period
         self.substeps = int(substeps)
         self.noise_scale = float(noise_scale)
         self.max_force = max_force
         self.s = np.zeros((c.shape[0], 4))
+        self.prev = np.zeros(c.shape[0])  # the previous period's command
+        self.force = np.zeros(c.shape[0])  # the lagged force
 
     def reset(self, s0: NDArray[np.float64]) -> NDArray[np.float64]:
         self.s = np.array(s0, dtype=np.float64)
+        self.prev = np.zeros(self.s.shape[0])
+        self.force = np.zeros(self.s.shape[0])
         return self.s[:, [0, 2]].copy()
+
+    def drive_state(self, prev: NDArray[np.float64], force: NDArray[np.float64]) -> None:
+        """Set the drive: the command of the period before, and the lagged force now."""
+        self.prev = np.array(prev, dtype=np.float64)
+        self.force = np.array(force, dtype=np.float64)
 
     def _accel(
         self, s: NDArray[np.float64], f: NDArray[np.float64], idx: Any
@@ -324,6 +428,8 @@ class GreyBoxPlant:
         ml, inertia, mt = self.ml[idx], self.inertia[idx], self.mt[idx]
         mlc = ml * cs
         rx = f - self.bc[idx] * xd + ml * sn * thd * thd
+        if self.drive:
+            rx = rx - self.dry[idx] * np.tanh(xd / V_DRY)
         rt = ml * self.g * sn - self.bp[idx] * thd
         det = mt * inertia - mlc * mlc
         return (inertia * rx - mlc * rt) / det, (mt * rt - mlc * rx) / det
@@ -334,22 +440,45 @@ class GreyBoxPlant:
         a, b = self._accel(s, f, idx)
         return np.column_stack([s[:, 1], a, s[:, 3], b])
 
+    def _rk4(
+        self, s: NDArray[np.float64], f: NDArray[np.float64], sel: Any, h: float
+    ) -> NDArray[np.float64]:
+        k1 = self._deriv(s, f, sel)
+        k2 = self._deriv(s + 0.5 * h * k1, f, sel)
+        k3 = self._deriv(s + 0.5 * h * k2, f, sel)
+        k4 = self._deriv(s + h * k3, f, sel)
+        out: NDArray[np.float64] = s + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        return out
+
     def advance(
         self, u: NDArray[np.float64], idx: Any, rng: np.random.Generator | None
     ) -> NDArray[np.float64]:
         sel = slice(None) if idx is None else idx
         s = self.s[sel]
         f = np.asarray(u, dtype=np.float64).reshape(-1)
+        err = None
         if rng is not None and self.noise_scale > 0:
-            f = f + rng.standard_normal(f.shape) * self.noise[sel] * self.noise_scale
-        f = np.clip(f, -self.max_force, self.max_force)
+            err = rng.standard_normal(f.shape) * self.noise[sel] * self.noise_scale
         h = self.period / self.substeps
-        for _ in range(self.substeps):
-            k1 = self._deriv(s, f, sel)
-            k2 = self._deriv(s + 0.5 * h * k1, f, sel)
-            k3 = self._deriv(s + 0.5 * h * k2, f, sel)
-            k4 = self._deriv(s + h * k3, f, sel)
-            s = s + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        if not self.drive:
+            if err is not None:
+                f = f + err
+            f = np.clip(f, -self.max_force, self.max_force)
+            for _ in range(self.substeps):
+                s = self._rk4(s, f, sel, h)
+        else:
+            prev, force = self.prev[sel], self.force[sel]
+            delay, lag = self.delay[sel], self.lag[sel]
+            decay = np.exp(-h / np.maximum(lag, 1e-9))
+            mean_gain = np.where(lag > 0, (1.0 - decay) * lag / h, 1.0)
+            for k in range(self.substeps):
+                w = np.clip(((k + 1) * h - delay) / h, 0.0, 1.0)  # share of the new command
+                cmd = (1.0 - w) * prev + w * f
+                mean = cmd + (force - cmd) * mean_gain
+                force = cmd + (force - cmd) * np.where(lag > 0, decay, 0.0)
+                applied = mean if err is None else mean + err
+                s = self._rk4(s, np.clip(applied, -self.max_force, self.max_force), sel, h)
+            self.prev[sel], self.force[sel] = f, force
         self.s[sel] = s
         out: NDArray[np.float64] = s[:, [0, 2]].copy()
         return out

@@ -35,6 +35,19 @@ DEFAULTS: dict[str, Any] = {
     "model": "greybox",
     "models": 5,  # the bootstrap ensemble (the first is the fit on every episode)
     "model_refine": False,  # refine the grey-box fit on short simulations of the readings
+    # "textbook": the grey-box model is the cart-pole's equations; "rig": the rig family
+    # (hil.learning.cartpole_family): also a drive that lags and acts late and dry friction,
+    # the structure chosen by its error predicting episodes held back from the fit
+    "model_family": "textbook",
+    "model_mix": False,  # "rig": the ensemble also holds the other structures that predict
+    # within 1.5x of the best one's error (structural uncertainty in the ranking)
+    # The validation gate (hil.learning.cartpole_gate), every iteration. "report": say its
+    # verdict (stderr, learn.json) and learn as without it; "act": a model that fails it is
+    # not learned from (the iteration's policy is CRPI on the real samples, said as such)
+    # and the next iteration adds an episode of held random forces, which shows a drive's
+    # lag and delay
+    "model_gate": "report",
+    "gate_ratio": 2.0,  # the gate passes a model within this many times its noise floor
     "dyna_episodes": 3000,
     "dyna_steps": 200,
     # the synthetic episodes' starts: the task's exploration box with its velocities widened
@@ -72,6 +85,10 @@ def learner_options(options: dict[str, Any]) -> dict[str, Any]:
         raise ValueError(f"reward must be 'paper' or 'quadratic', got {o['reward']!r}")
     if o["model"] not in MODEL_KINDS:
         raise ValueError(f"model must be one of {', '.join(MODEL_KINDS)}, got {o['model']!r}")
+    if o["model_family"] not in ("textbook", "rig"):
+        raise ValueError(f"model_family must be 'textbook' or 'rig', got {o['model_family']!r}")
+    if o["model_gate"] not in ("report", "act"):
+        raise ValueError(f"model_gate must be 'report' or 'act', got {o['model_gate']!r}")
     return o
 
 

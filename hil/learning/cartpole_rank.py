@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.learning.api import WARMUP_CYCLES
-from hil.learning.cartpole_model import CartPoleConstants, GreyBoxPlant
+from hil.learning.cartpole_model import CartPoleConstants, GreyBoxPlant, model_rows
 from hil.learning.model import ArxPlant, BatchFilter, filtered_episodes
 
 __all__ = ["Ranker", "batch_plant", "score_one", "train_one"]
@@ -26,7 +26,7 @@ def batch_plant(
     (integrated in 2 substeps), or the first model's (ARX)."""
     m0 = models[0]
     if isinstance(m0, CartPoleConstants):
-        rows = np.array([m.as_array() for m in models])[which]
+        rows = model_rows(models)[which]
         return GreyBoxPlant(rows, period=period, noise_scale=noise_scale, substeps=2)
     return ArxPlant(m0, period=period, noise_scale=noise_scale)
 

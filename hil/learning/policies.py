@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["EpsilonPolicy", "FixedAction", "PerturbedPolicy", "RandomPolicy"]
+__all__ = ["EpsilonPolicy", "FixedAction", "HeldRandomPolicy", "PerturbedPolicy", "RandomPolicy"]
 
 
 class RandomPolicy:
@@ -63,3 +63,20 @@ class PerturbedPolicy:
         if self.start <= t < self.start + self.length:
             return int(self.action)
         return int(self.base.act(state))
+
+
+class HeldRandomPolicy:
+    """Random actions, each held for ``hold`` calls: forces held over several periods, whose
+    response shows a drive's lag and delay (a period's steps alone hide them in the noise).
+    One draw per ``hold`` calls, whatever the states are."""
+
+    def __init__(self, n_actions: int, seed: Sequence[int] | int, hold: int = 3) -> None:
+        self.n_actions, self.hold = int(n_actions), max(1, int(hold))
+        self.rng = np.random.default_rng(list(seed) if isinstance(seed, Sequence) else seed)
+        self.t, self.action = 0, 0
+
+    def act(self, state: Any) -> int:
+        if self.t % self.hold == 0:
+            self.action = int(self.rng.integers(self.n_actions))
+        self.t += 1
+        return self.action
