@@ -109,8 +109,8 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
     for r in rows:
         fam = "rig-like" if isinstance(r["variant"], str) else "textbook"
         key = f"{fam}, {r['episodes']} episodes"
-        s = out.setdefault(key, {"variants": 0, "chosen": {}, "textbook_passed": 0,
-                                 "chosen_passed": 0, "textbook_ratio": [], "chosen_ratio": []})  # fmt: skip
+        blank = {"variants": 0, "chosen": {}, "textbook_passed": 0, "chosen_passed": 0}
+        s = out.setdefault(key, {**blank, "textbook_ratio": [], "chosen_ratio": []})
         s["variants"] += 1
         s["chosen"][r["structure"]] = s["chosen"].get(r["structure"], 0) + 1
         tb = r["structures"]["textbook"]
