@@ -91,7 +91,10 @@ def _learner_for(args: argparse.Namespace, task: Any) -> Any:
     train.update({k: getattr(args, k) for k in _CRPI_KEYS if getattr(args, k, None) is not None})
     if args.no_constant:
         train["constant"] = False
-    return make_learner(task, args.method or "crpi-kmeans", seed=args.seed or 0, train=train)
+    family = getattr(args, "model_family", None) or "rig"
+    return make_learner(
+        task, args.method or "crpi-kmeans", seed=args.seed or 0, train=train, model_family=family
+    )
 
 
 def _train_with_learner(args: argparse.Namespace) -> int | None:
@@ -123,14 +126,27 @@ def _train_with_learner(args: argparse.Namespace) -> int | None:
         policy, info = learner.fit(0, records)
     for w in caught:
         print(f"warning: {w.message}", file=sys.stderr)
+    gate = info.get("model_gate")
+    validated = gate is None or info.get("trained_on") == "model"
+    if not validated and not getattr(args, "allow_unvalidated", False):
+        why = info.get("model_rejected") or (gate.get("gate") or {}).get("why", "no verdict")
+        raise ValueError(
+            f"no model of the rig passed the validation gate ({why}); no policy written "
+            "(--allow-unvalidated writes it anyway, as a policy learned in a model that failed "
+            "the gate or on the logs' samples alone)"
+        )
     policy.save(args.out)
     out = {
         "learner": "task",
         "method": learner.method,
         "task": task.name,
         "episodes": len(records),
-        **{k: v for k, v in info.items() if k != "models"},
+        **{k: v for k, v in info.items() if k not in ("models", "model_gate")},
         "model": (info.get("models") or [None])[0],
+        "validated": validated,
+        "model_gate": None
+        if gate is None
+        else {k: gate.get(k) for k in ("structure", "gate", "line", "rejected") if k in gate},
         "logs": {k: v for k, v in report.items() if k != "files"},
     }
     print(json.dumps(out, default=str))
@@ -200,6 +216,23 @@ def add_parsers(sub: Any) -> None:
         "it; the crpi options below override its CRPI settings); plain: crpi.train on the "
         "logs' samples alone. A task whose learner needs episodes of its own (the P3-AT) "
         "trains plain [task]",
+    )
+    tr.add_argument(
+        "--model-family",
+        choices=("textbook", "rig"),
+        default="rig",
+        help="--learner task, cart-pole: rig: the cart-pole's equations, or those with a drive "
+        "that lags and acts late and with dry friction, the structure chosen by its error "
+        "predicting logs held back from the fit; textbook: the equations only, as hil learn's "
+        "default [rig]",
+    )
+    tr.add_argument(
+        "--allow-unvalidated",
+        action="store_true",
+        help="--learner task: write the policy even when no model of the rig passes the "
+        "validation gate (it is then learned in a model that failed it, or on the logs' "
+        "samples alone; the JSON line says validated false). Without it that is an error "
+        "(exit 2)",
     )
     add_train_options(tr, task_defaults_help())
     tr.set_defaults(samples=None)

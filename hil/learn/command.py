@@ -170,6 +170,8 @@ def learn_command(args: argparse.Namespace) -> int:
         history = []
         lf = LearnFolder(root, settings)
     learner = make_learner_from(settings)  # bad settings fail here, before anything moves
+    if hasattr(learner, "say"):
+        learner.say = say  # its lines above the progress bar
     if args.resume is None and hasattr(learner, "recorded_options"):
         # every option, so that a rebuild or a resume uses these, not later defaults
         settings["learner"].update(learner.recorded_options())

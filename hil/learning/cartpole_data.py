@@ -110,6 +110,7 @@ def fit_greybox(
     exactly :func:`fit_models`' (``rng`` drawn from as there; the gate has ``gate_rng``); the
     report says why there are none (``rejected``) when the fit was refused."""
     from hil.learning.cartpole_family import choose_models
+    from hil.learning.cartpole_gate import with_signs
 
     traces = encoder_traces(task, episodes)
     family = str(o["model_family"])
@@ -121,6 +122,8 @@ def fit_greybox(
         models = list(models or [])
         if not models:
             report["rejected"] = report.get("rejected_on_all") or "no structure fitted"
+        elif report.get("gate"):
+            report["gate"] = with_signs(report["gate"], models[0])
         return models, report
     refine = bool(o["model_refine"])
     models = list(bootstrap_constants(traces, task.period, int(o["models"]), rng, refine=refine))
@@ -130,6 +133,8 @@ def fit_greybox(
     )  # fmt: skip
     if not models:
         report["rejected"] = fit_report(traces, task.period, refine=refine)[1]
+    elif report.get("gate"):
+        report["gate"] = with_signs(report["gate"], models[0])
     return models, report
 
 

@@ -253,7 +253,8 @@ def choose_models(
 ) -> tuple[list[CartPoleConstants] | None, dict[str, Any]]:
     """Every structure fitted on the traces kept for fitting and judged on the held-back
     ones (:func:`hil.learning.cartpole_gate.verdict`); for ``family`` "rig" the models of the
-    best (``n_models``: the fit on every trace, then a bootstrap), with ``mix`` also the fit
+    best (the smallest error among those without a friction of the wrong sign; ``n_models``:
+    the fit on every trace, then a bootstrap), with ``mix`` also the fit
     on every trace of each other structure that predicts within 1.5x of the best's error;
     for "textbook" None (the caller fits as before) and the textbook structure's verdict.
     Returns the models and the report (learn.json's ``model_gate``)."""
@@ -283,13 +284,19 @@ def choose_models(
         report["structures"][s] = {"constants": m.describe(), "gate": v.describe()}
     allowed = STRUCTURES if family == "rig" else ("textbook",)
 
-    def key(s: str) -> float:
+    def key(s: str) -> tuple[bool, float]:
+        """A structure whose frictions have the wrong sign ranks last, then by error."""
         r = verdicts[s].ratio
-        return float("inf") if r is None else r
+        return bool(verdicts[s].signs), float("inf") if r is None else r
 
     ranked = sorted((s for s in allowed if s in verdicts), key=key)
     if not ranked:
-        report["structure"] = None
+        refused = "; ".join(f"{s}: {report['structures'][s]['rejected']}" for s in allowed)
+        report["structure"] = allowed[0]
+        report["gate"] = {
+            "passed": False, "horizon": 0, "ratio": None, "windows": 0, "signs": [],
+            "why": f"no fit without the held-back episodes to judge ({refused})",
+        }  # fmt: skip
         return ([] if family == "rig" else None), report
     chosen = ranked[0]
     report["structure"] = chosen
@@ -305,7 +312,7 @@ def choose_models(
     if mix:
         best = key(chosen)
         for s in ranked[1:]:
-            if key(s) <= 1.5 * best:
+            if not key(s)[0] and key(s)[1] <= 1.5 * best[1]:
                 other, _ = full_table.fit(s)
                 if other is not None:
                     models.append(other)

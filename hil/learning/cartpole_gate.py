@@ -39,6 +39,7 @@ __all__ = [
     "model_line",
     "prediction_error",
     "verdict",
+    "with_signs",
 ]
 
 HORIZON = 20  # steps (1 s) ahead
@@ -214,6 +215,16 @@ def verdict(
         why.append(f"{h}-step error {ratio:.1f}x the noise floor (more than {ratio_limit:g}x)")
     why += signs
     return Verdict(not why, h, ratio, rms, floor, n, signs, "; ".join(why))
+
+
+def with_signs(v: dict[str, Any], model: CartPoleConstants) -> dict[str, Any]:
+    """The verdict ``v`` (:meth:`Verdict.describe`, of a fit without the held-back episodes)
+    for ``model``, the fit on every episode that is learned in: its error as judged, the
+    signs of its own frictions."""
+    signs = friction_signs(model)
+    why = [w for w in str(v.get("why", "")).split("; ") if w and "friction" not in w]
+    return {**v, "signs": signs, "passed": v.get("ratio") is not None and not why and not signs,
+            "why": "; ".join(why + signs)}  # fmt: skip
 
 
 def _ms(seconds: float) -> str:
