@@ -129,20 +129,33 @@ def _balanced(summary: dict[str, Any]) -> dict[str, Any]:
 
 TUNED = list(range(1, 11))
 HELD_OUT = list(range(11, 21))
+# The rig-like variants (docs/plants.md): r1-r10 tuned on, r11-r20 held out (docs/RESULTS.md)
+RIG_HELD_OUT = [f"r{n}" for n in range(11, 21)]
+SETS = ("tuned", "held-out", "rig-tuned", "rig-held-out")
+
+
+def variant_set(variant: int | str) -> str:
+    """The set a cart-pole variant belongs to: numbered or rig-like, tuned or held out."""
+    rig = "rig-" if isinstance(variant, str) else ""
+    return rig + ("held-out" if variant in HELD_OUT or variant in RIG_HELD_OUT else "tuned")
+
+
 CHECK_STARTS = 3
 
 
-def check_starts(variant: int) -> list[list[float]]:
+def check_starts(variant: int | str) -> list[list[float]]:
     """The 3 person-like starts of a variant's checks (new: no learning run starts there)."""
+    from benchmarks.learn_sim import variant_seed
     from hil.tasks import CARTPOLE
 
+    variant = variant_seed(variant)
     return [
         [float(v) for v in CARTPOLE.person_start(np.random.default_rng([5000, variant, i]))]
         for i in range(CHECK_STARTS)
     ]
 
 
-def _checks(channel: str, policy: Path, variant: int) -> dict[str, Any]:
+def _checks(channel: str, policy: Path, variant: int | str) -> dict[str, Any]:
     runs = [
         _balanced(_hil_run("cartpole", channel, policy, start, CHECK_CYCLES + 3))
         for start in check_starts(variant)
@@ -151,25 +164,27 @@ def _checks(channel: str, policy: Path, variant: int) -> dict[str, Any]:
 
 
 def cartpole_variant(
-    variant: int, work: Path, *, extra: list[str], methods: list[str]
+    variant: int | str, work: Path, *, extra: list[str], methods: list[str]
 ) -> dict[str, Any]:
     """``hil learn`` with each method on one variant, then its 3 checks."""
+    from benchmarks.learn_sim import variant_seed
     from hil.emulator import ServeProcess
 
+    number = variant_seed(variant)
     out: dict[str, Any] = {
         "variant": variant,
-        "set": "held-out" if variant in HELD_OUT else "tuned",
+        "set": variant_set(variant),
         "check_starts": check_starts(variant),
         "methods": {},
     }
     with ServeProcess.slcan(
-        "cartpole", mode="lockstep", seed=1000 + variant, env=_env(), variant=variant
+        "cartpole", mode="lockstep", seed=1000 + number, env=_env(), variant=variant
     ) as node:
         for method in methods:
             suffix = "" if method == "crpi-kmeans" else f"-{method}"
             folder = work / f"cartpole-v{variant}{suffix}"
             line, wall = _learn(
-                "cartpole", node.channel, folder, variant, [*extra, "--method", method]
+                "cartpole", node.channel, folder, number, [*extra, "--method", method]
             )
             row: dict[str, Any] = {"learn": {**line, "wall_seconds": round(wall, 1)}}
             row["check"] = _checks(node.channel, folder.with_suffix(".npz"), variant)
@@ -526,7 +541,7 @@ def cartpole_tables(rows: list[dict[str, Any]], from_logs: list[dict[str, Any]])
         )
     out += ["", "| set | method | variants passed | learning goal | resets: median / max | "
             "rig time (s): median / max |", "|---|---|---:|---:|---|---|"]  # fmt: skip
-    for name in ("tuned", "held-out"):
+    for name in SETS:
         part = [r for r in rows if r["set"] == name]
         for m in methods:
             sm = _summary(part, m)
@@ -558,7 +573,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tasks", default="cartpole,p3at")
     ap.add_argument(
         "--variants",
-        help="cart-pole variants [1-20: 1-10 tuned on, 11-20 held out]; p3at uses --p3at-variants",
+        help="cart-pole variants [1-20: 1-10 tuned on, 11-20 held out]; rig-like ones too: "
+        "r1-r10 tuned on, r11-r20 held out (e.g. 1-20,r1-r20); p3at uses --p3at-variants",
+    )
+    ap.add_argument(
+        "--learner-option",
+        action="append",
+        metavar="KEY=VALUE",
+        help="passed to every cart-pole hil learn (e.g. model_family=rig)",
     )
     ap.add_argument(
         "--methods",
@@ -594,12 +616,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     tasks = args.tasks.split(",")
-    cv = parse_ranges(args.variants or ("1,11" if args.quick else "1-20"))
+    from benchmarks.learn_sim import parse_variants
+
+    cv = parse_variants(args.variants or ("1,11" if args.quick else "1-20"))
     methods = args.methods.split(",")
     baseline_variants = set(parse_ranges(args.baseline_variants))
     pv = parse_ranges(args.p3at_variants or ("1-2" if args.quick else "1-5"))
     poses = 5 if args.quick else P3AT_POSES
     extra = ["--strategy", args.strategy] if args.strategy else []
+    for item in args.learner_option or ():
+        extra += ["--learner-option", item]
     out_path = args.out or RESULTS / ("learn-quick.json" if args.quick else "learn.json")
     global REUSE
     REUSE = bool(args.reuse)
@@ -624,7 +650,8 @@ def main(argv: list[str] | None = None) -> int:
             result["cartpole_seconds"] = round(time.perf_counter() - t0, 1)
             result["cartpole_summary"] = {
                 name: {m: _summary([r for r in rows if r["set"] == name], m) for m in methods}
-                for name in ("tuned", "held-out")
+                for name in SETS
+                if any(r["set"] == name for r in rows)
             }
         if args.from_logs:
             t1 = time.perf_counter()

@@ -108,7 +108,27 @@ RESUME_FIXED: dict[str, str | tuple[str, str]] = {
 }
 
 
+def _learner_options(items: Sequence[str] | None) -> dict[str, Any]:
+    """``--learner-option KEY=VALUE`` (VALUE JSON, else a string) as {KEY: value}."""
+    out: dict[str, Any] = {}
+    for item in items or ():
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key or key == "strategy":
+            raise LearnError(f"--learner-option must be KEY=VALUE (not strategy), got {item!r}")
+        try:
+            out[key] = json.loads(text)
+        except json.JSONDecodeError:
+            out[key] = text
+    return out
+
+
 def _resume_settings(args: argparse.Namespace, lf: LearnFolder, task: Task) -> dict[str, Any]:
+    if args.learner_option:
+        raise LearnError(
+            "--learner-option: a resumed run keeps the learner options it recorded (leave "
+            "--learner-option out)"
+        )
     settings = lf.settings
     if settings["task"] != task.name:
         raise LearnError(
@@ -165,7 +185,10 @@ def learn_command(args: argparse.Namespace) -> int:
             "manual_reset": bool(args.manual_reset),
             "interface": args.interface,
             "channel": args.channel,
-            "learner": {"strategy": args.strategy or DEFAULT_STRATEGY},
+            "learner": {
+                "strategy": args.strategy or DEFAULT_STRATEGY,
+                **_learner_options(args.learner_option),
+            },
         }
         history = []
         lf = LearnFolder(root, settings)
@@ -365,6 +388,15 @@ def add_parser(sub: Any) -> None:
         "learner (Task.learner_entry); plain = explore with the current policy plus random "
         "actions, retrain on the rig's samples alone (any task); dyna is another name for "
         f"task [{DEFAULT_STRATEGY}]",
+    )
+    p.add_argument(
+        "--learner-option",
+        action="append",
+        metavar="KEY=VALUE",
+        help="an option of the task's learner (repeatable; VALUE is JSON, else a string), "
+        "recorded in learn.json: e.g. the cart-pole's model_family=rig (a model with a drive "
+        "that lags and acts late and dry friction) or model_gate=act (docs/learn.md); an "
+        "unknown one is an error",
     )
     p.add_argument("--seed", type=int, help="seed of the learner (and of the drawn starts) [0]")
     p.add_argument("--record", help="the run folder [logs/<time>-<task>-learn/]")

@@ -71,3 +71,26 @@ def test_the_rig_family_finds_the_drive_and_passes(
     assert gate["structure"] in ("drive", "drive+dry") and gate["gate"]["passed"]
     assert gate["line"] in proc.stderr and "noise floor; gate passed" in gate["line"]
     assert 0.02 <= info["model"]["delay"] <= 0.05 and info["model"]["lag"] > 0.01
+
+
+def test_hil_learn_says_the_model_line_and_records_the_gate(
+    tmp_path: Path, cli_env: dict[str, str]
+) -> None:
+    # one iteration (8 exploration episodes, one evaluation) on rig-like r8 with the rig
+    # family: the line on stderr, the verdict and the options in learn.json
+    with ServeProcess.slcan("cartpole", seed=2, variant="r8", env=cli_env) as node:
+        proc = _cli(
+            "learn", "--task", "cartpole", "--interface", "slcan", "--channel", node.channel,
+            "--mode", "lockstep", "--max-resets", "9", "--goal-cycles", "100", "--quiet",
+            "--record", str(tmp_path / "run"), "--out", str(tmp_path / "p.npz"),
+            "--learner-option", "model_family=rig", "--learner-option", "model_gate=act",
+            env=cli_env,
+        )  # fmt: skip
+    assert proc.returncode in (0, 1), proc.stderr
+    doc = json.loads((tmp_path / "run" / "learn.json").read_text())
+    assert doc["settings"]["learner"]["model_family"] == "rig"
+    assert doc["settings"]["learner"]["model_gate"] == "act"
+    gate = doc["iterations"][0]["training"]["model_gate"]
+    assert gate["structure"] in ("textbook", "drive", "drive+dry")
+    assert gate["line"] in proc.stderr and "iteration 0: model: " in proc.stderr
+    assert ("gate passed" in gate["line"]) == gate["gate"]["passed"]
