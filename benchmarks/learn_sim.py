@@ -309,6 +309,48 @@ def _parse_options(items: list[str]) -> dict[str, Any]:
     return out
 
 
+def _summary(
+    args: argparse.Namespace, argv: list[str] | None, options: dict[str, Any],
+    variants: list[int | str], runs: list[dict[str, Any]], t0: float, commit: str | None,
+    partial: bool,
+) -> dict[str, Any]:  # fmt: skip
+    """The results JSON of the runs so far (``partial``: not every variant has run yet)."""
+    ok = [r for r in runs if r["check"]["success"]]
+    goal = [r for r in runs if r["goal"]]
+    summary: dict[str, Any] = {
+        "command": "python -m benchmarks.learn_sim " + " ".join(argv or sys.argv[1:]),
+        "seconds": round(time.perf_counter() - t0, 1),
+        "commit": commit,
+        "method": args.method,
+        "options": options,
+        "seed": args.seed,
+        "variants": variants,
+        "goal_reached": len(goal),
+        "check_success": len(ok),
+        "mean_resets_to_success": (
+            round(float(np.mean([r["resets_to_success"] for r in goal])), 1) if goal else None
+        ),
+        "mean_rig_seconds_to_success": (
+            round(float(np.mean([r["rig_seconds_to_success"] for r in goal])), 1) if goal else None
+        ),
+        "compare_check_success": {
+            m: sum(1 for r in runs if r["compare"].get(m, {}).get("success"))
+            for m in {m for r in runs for m in r["compare"]}
+        },
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "runs": runs,
+    }
+    if partial:
+        summary["partial"] = f"{len(runs)} of {len(variants)} variants run so far"
+    return summary
+
+
+def _save(name: str, summary: dict[str, Any]) -> None:
+    from benchmarks._report import machine, write_json
+
+    write_json(f"learn_sim-{name}", {**summary, "machine": machine()})
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="variants 1-3, budget 20 resets")
@@ -352,36 +394,12 @@ def main(argv: list[str] | None = None) -> int:
         r = run_variant(v, args.method, args.seed, options, budget, compare)
         runs.append(r)
         print(json.dumps(r), file=sys.stderr, flush=True)
-    ok = [r for r in runs if r["check"]["success"]]
-    goal = [r for r in runs if r["goal"]]
-    summary = {
-        "command": "python -m benchmarks.learn_sim " + " ".join(argv or sys.argv[1:]),
-        "seconds": round(time.perf_counter() - t0, 1),
-        "commit": commit,
-        "method": args.method,
-        "options": options,
-        "seed": args.seed,
-        "variants": variants,
-        "goal_reached": len(goal),
-        "check_success": len(ok),
-        "mean_resets_to_success": (
-            round(float(np.mean([r["resets_to_success"] for r in goal])), 1) if goal else None
-        ),
-        "mean_rig_seconds_to_success": (
-            round(float(np.mean([r["rig_seconds_to_success"] for r in goal])), 1) if goal else None
-        ),
-        "compare_check_success": {
-            m: sum(1 for r in runs if r["compare"].get(m, {}).get("success"))
-            for m in {m for r in runs for m in r["compare"]}
-        },
-        "wall_s": round(time.perf_counter() - t0, 1),
-        "runs": runs,
-    }
+        if args.save and len(runs) < len(variants):  # what is done so far, marked partial
+            _save(args.save, _summary(args, argv, options, variants, runs, t0, commit, True))
+    summary = _summary(args, argv, options, variants, runs, t0, commit, False)
     text = json.dumps(summary, indent=1)
     if args.save:
-        from benchmarks._report import machine, write_json
-
-        write_json(f"learn_sim-{args.save}", {**summary, "machine": machine()})
+        _save(args.save, summary)
     if args.out:
         with open(args.out, "w") as fh:
             fh.write(text + "\n")
