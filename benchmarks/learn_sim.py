@@ -251,7 +251,10 @@ def run_variant(
         "stopped": res.stopped,
         "best_iteration": res.best_iteration,
         "evaluations": [r["evaluation"]["cycles_balanced"] for r in res.rows],
-        "gate": [r["training"].get("model_gate", {}).get("passed") for r in res.rows],
+        "gate": [
+            (r["training"].get("model_gate") or {}).get("gate", {}).get("passed") for r in res.rows
+        ],
+        "trained_on": [r["training"].get("trained_on") for r in res.rows],
         "learn_wall_s": round(wall, 1),
     }
     if res.goal_reached:
