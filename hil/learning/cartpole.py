@@ -20,6 +20,13 @@ to the rig only where it ranks above the champion; otherwise the champion is eva
 from a new start. A policy that runs out an evaluation is confirmed from new starts
 (``confirm``); the written policy is the best confirmed one, or the best evaluated one.
 
+Every fit is judged by the validation gate (:mod:`hil.learning.cartpole_gate`: its error
+predicting held-back episodes against the noise floor, the signs of its frictions) and said
+in one line (``say``, stderr by default) and in ``learn.json``; the ``model_family`` option
+widens the model to a drive with a lag and a delay and dry friction
+(:mod:`hil.learning.cartpole_family`), ``model_gate`` says whether a failed model is still
+learned in (said so) or replaced by the real samples and an identification episode.
+
 Every decision is a function of (seed, iteration, episodes): the generators are seeded from
 ``(seed, iteration, purpose)``, so a resumed run replays the same fits.
 """
