@@ -1,0 +1,87 @@
+"""CRPI on an exact model of a rig-like cart-pole: does the policy learner cope with the drive?
+
+    python -m benchmarks.rig_policy [--variants r1,r3] [--seeds 0,1,2] [--save NAME]
+
+For each rig-like variant, CRPI is trained (as the cart-pole learner trains it:
+``hil.learning.cartpole``'s synthetic episodes through the loop's filter, its settings) on
+the variant's TRUE constants in two models: "textbook" (the equations without the drive)
+and "drive" (the same with the variant's true lag, delay and dry friction, as
+``hil.learning.cartpole_family`` models them). Each policy is then checked on the variant's
+in-process rig (``benchmarks.learn_sim.check``: 3 starts, 10,000 cycles). The model is then
+not in question: what differs is only whether the synthetic data holds the drive.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from typing import Any
+
+import numpy as np
+
+from benchmarks.learn_sim import cartpole_variant, check, git_commit, parse_variants, variant_seed
+
+
+def one(variant: int | str, seed: int, drive: bool) -> dict[str, Any]:
+    from dataclasses import replace
+
+    import crpi
+    from hil.learning import make_learner
+    from hil.learning.cartpole_model import CartPoleConstants
+    from hil.tasks import CARTPOLE
+
+    p = cartpole_variant(variant)
+    true = CartPoleConstants.of_params(p)
+    if drive:
+        true = replace(
+            true, lag=p.actuator_lag, delay=p.input_delay, dry_friction=p.cart_coulomb_friction
+        )
+    learner = make_learner(CARTPOLE, seed=seed, n_jobs=1)
+    learner.models = [true]
+    o = learner.options
+    rng = np.random.default_rng([seed, 77])
+    syn = learner._simulate([true], int(o["dyna_episodes"]), o["dyna_box"], rng,
+                            int(o["dyna_steps"]))  # fmt: skip
+    samples = crpi.Samples(**{k: v for k, v in syn.items() if k != "episode"}, n_actions=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        policy, _ = crpi.train(samples, "crpi-kmeans", seed=seed, task=CARTPOLE.name,
+                               **learner._train_kw())  # fmt: skip
+    res = check(policy, p, seed=700_000 + 1000 * variant_seed(variant) + seed)
+    return {"variant": variant, "seed": seed, "model": "drive" if drive else "textbook", **res}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--variants", default="r1,r3")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--save", metavar="NAME")
+    args = ap.parse_args(argv)
+    commit = git_commit()
+    t0 = time.perf_counter()
+    rows = []
+    for v in parse_variants(args.variants):
+        for s in (int(x) for x in args.seeds.split(",")):
+            for drive in (False, True):
+                row = one(v, s, drive)
+                rows.append(row)
+                print(json.dumps(row), file=sys.stderr, flush=True)
+    out = {
+        "command": "python -m benchmarks.rig_policy " + " ".join(argv or sys.argv[1:]),
+        "seconds": round(time.perf_counter() - t0, 1),
+        "commit": commit,
+        "rows": rows,
+    }
+    if args.save:
+        from benchmarks._report import machine, write_json
+
+        write_json(f"rig_policy-{args.save}", {**out, "machine": machine()})
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
