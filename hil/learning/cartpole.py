@@ -42,7 +42,7 @@ from numpy.typing import NDArray
 
 from hil.learning.api import WARMUP_CYCLES, EpisodeRequest, EpisodeResult
 from hil.learning.cartpole_data import constants_spread, fit_greybox, fit_models, real_samples
-from hil.learning.cartpole_gate import judge
+from hil.learning.cartpole_gate import dyna_models, judge
 from hil.learning.cartpole_model import CartPoleConstants
 from hil.learning.cartpole_options import learner_options, recorded
 from hil.learning.cartpole_rank import Ranker, batch_plant, score_one, train_one
@@ -258,8 +258,8 @@ class CartPoleLearner:
             if int(o["dyna_episodes"]) > 0:
                 box = task.start_spread if o["dyna_box"] is None else o["dyna_box"]
                 syn = self._simulate(
-                    self.models, int(o["dyna_episodes"]), box, self._rng(iteration, _DYNA),
-                    int(o["dyna_steps"]),
+                    dyna_models(self.models, bool(o["dyna_drive"])), int(o["dyna_episodes"]),
+                    box, self._rng(iteration, _DYNA), int(o["dyna_steps"]),
                 )  # fmt: skip
                 info["synthetic_samples"] = len(syn["actions"])
                 base = int(real["episode"].max()) + 1

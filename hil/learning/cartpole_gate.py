@@ -35,6 +35,7 @@ __all__ = [
     "GATE_RATIO",
     "HORIZON",
     "Verdict",
+    "dyna_models",
     "judge",
     "model_line",
     "prediction_error",
@@ -281,3 +282,18 @@ def judge(
         "comes from a model that FAILED the gate"
     )
     return models, {"model_gate": gate, "trained_on": "model (failed the gate)", "failed": True}
+
+
+def dyna_models(models: list[Any], drive: bool) -> list[Any]:
+    """The models the synthetic episodes run through: ``models``, or (``drive`` False) the
+    same without the drive's lag and delay (dry friction kept). The policy sees the loop's
+    4-number state, which does not hold the drive's own (the command still to take effect,
+    the lagged force): data with the drive is not Markov in it, and CRPI learns worse from it
+    (``python -m benchmarks.rig_policy``); the ranking keeps the drive."""
+    from dataclasses import replace
+
+    if drive:
+        return list(models)
+    return [
+        replace(m, lag=0.0, delay=0.0) if isinstance(m, CartPoleConstants) else m for m in models
+    ]

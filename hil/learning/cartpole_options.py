@@ -47,6 +47,9 @@ DEFAULTS: dict[str, Any] = {
     # and the next iteration adds an episode of held random forces, which shows a drive's
     # lag and delay
     "model_gate": "report",
+    # the synthetic episodes through the models with their drive's lag and delay (True), or
+    # without them (False: the policy's 4-number state does not hold the drive's own)
+    "dyna_drive": False,
     "gate_ratio": 2.0,  # the gate passes a model within this many times its noise floor
     "dyna_episodes": 3000,
     "dyna_steps": 200,
