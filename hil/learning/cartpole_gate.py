@@ -288,8 +288,10 @@ def dyna_models(models: list[Any], drive: bool) -> list[Any]:
     """The models the synthetic episodes run through: ``models``, or (``drive`` False) the
     same without the drive's lag and delay (dry friction kept). The policy sees the loop's
     4-number state, which does not hold the drive's own (the command still to take effect,
-    the lagged force): data with the drive is not Markov in it, and CRPI learns worse from it
-    (``python -m benchmarks.rig_policy``); the ranking keeps the drive."""
+    the lagged force): data with the drive is not Markov in it. On rig-like r1 CRPI trained on
+    the exact drive model fell within 113 cycles, on the same constants without the drive it
+    balanced 10,000 (``benchmarks/results/rig_policy-exact.json``; on r3 both fell). The
+    ranking keeps the drive."""
     from dataclasses import replace
 
     if drive:
