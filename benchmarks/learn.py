@@ -145,20 +145,35 @@ def _balanced(summary: dict[str, Any], cycles: int = CHECK_CYCLES) -> dict[str, 
 
 TUNED = list(range(1, 11))
 HELD_OUT = list(range(11, 21))
+# The rig-like variants (docs/plants.md): r1-r10 tuned on, r11-r20 held out (docs/RESULTS.md)
+RIG_HELD_OUT = [f"r{n}" for n in range(11, 21)]
+SETS = ("tuned", "held-out", "rig-tuned", "rig-held-out")
+
+
+def variant_set(variant: int | str) -> str:
+    """The set a cart-pole variant belongs to: numbered or rig-like, tuned or held out."""
+    rig = "rig-" if isinstance(variant, str) else ""
+    return rig + ("held-out" if variant in HELD_OUT or variant in RIG_HELD_OUT else "tuned")
+
+
 CHECK_STARTS = 3
 
 
-def check_starts(variant: int) -> list[list[float]]:
+def check_starts(variant: int | str) -> list[list[float]]:
     """The 3 person-like starts of a variant's checks (new: no learning run starts there)."""
+    from benchmarks.learn_sim import variant_seed
     from hil.tasks import CARTPOLE
 
+    variant = variant_seed(variant)
     return [
         [float(v) for v in CARTPOLE.person_start(np.random.default_rng([5000, variant, i]))]
         for i in range(CHECK_STARTS)
     ]
 
 
-def _checks(channel: str, policy: Path, variant: int, cycles: int = CHECK_CYCLES) -> dict[str, Any]:
+def _checks(
+    channel: str, policy: Path, variant: int | str, cycles: int = CHECK_CYCLES
+) -> dict[str, Any]:
     runs = [
         _balanced(_hil_run("cartpole", channel, policy, start, cycles + 3), cycles)
         for start in check_starts(variant)
@@ -167,14 +182,17 @@ def _checks(channel: str, policy: Path, variant: int, cycles: int = CHECK_CYCLES
 
 
 def cartpole_variant(
-    variant: int, work: Path | None, *, extra: list[str], methods: list[str],
+    variant: int | str, work: Path | None, *, extra: list[str], methods: list[str],
     mode: str = "lockstep", check_cycles: int = CHECK_CYCLES, reuse: bool = False,
 ) -> dict[str, Any]:  # fmt: skip
-    """``hil learn`` with each method on one variant, then its 3 checks: one task with its
-    own emulator and pty (and its own temporary folder when ``work`` is None). ``mode``
-    "realtime": ``hil learn --mode realtime`` against ``firmware-sim serve --mode realtime``
-    (the command applied when it arrives); the checks run in lockstep all the same, on an
-    emulator of their own, so that they are the lockstep rows' checks."""
+    """``hil learn`` with each method on one variant (a number, or ``rN`` of the rig-like
+    family), then its 3 checks: one task with its own emulator and pty (and its own temporary
+    folder when ``work`` is None). ``mode`` "realtime": ``hil learn --mode realtime`` against
+    ``firmware-sim serve --mode realtime`` (the command applied when it arrives); the checks
+    run in lockstep all the same, on an emulator of their own, so that they are the lockstep
+    rows' checks."""
+    from benchmarks.learn_sim import variant_seed
+
     if work is None:
         with tempfile.TemporaryDirectory() as tmp:
             return cartpole_variant(
@@ -183,9 +201,10 @@ def cartpole_variant(
             )  # fmt: skip
     from hil.emulator import ServeProcess
 
+    number = variant_seed(variant)
     out: dict[str, Any] = {
         "variant": variant,
-        "set": "held-out" if variant in HELD_OUT else "tuned",
+        "set": variant_set(variant),
         "check_starts": check_starts(variant),
         "methods": {},
     }
@@ -196,7 +215,7 @@ def cartpole_variant(
 
     def emulator(m: str) -> Any:
         return ServeProcess.slcan(
-            "cartpole", mode=m, seed=1000 + variant, env=_env(), variant=variant
+            "cartpole", mode=m, seed=1000 + number, env=_env(), variant=variant
         )
 
     with emulator(mode) as node:
@@ -204,7 +223,7 @@ def cartpole_variant(
             suffix = "" if method == "crpi-kmeans" else f"-{method}"
             folder = work / f"cartpole-v{variant}{suffix}{tag}"
             line, wall = _learn(
-                "cartpole", node.channel, folder, variant, [*extra, "--method", method], reuse
+                "cartpole", node.channel, folder, number, [*extra, "--method", method], reuse
             )
             row: dict[str, Any] = {"learn": {**line, "wall_seconds": round(wall, 1)}}
             if mode == "lockstep":
@@ -619,7 +638,7 @@ def cartpole_tables(
         )
     out += ["", "| set | method | variants passed | learning goal | resets: median / max | "
             "rig time (s): median / max |", "|---|---|---:|---:|---|---|"]  # fmt: skip
-    for name in ("tuned", "held-out"):
+    for name in SETS:
         part = [r for r in rows if r["set"] == name]
         for m in methods:
             sm = _summary(part, m)
@@ -692,7 +711,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tasks", default="cartpole,p3at")
     ap.add_argument(
         "--variants",
-        help="cart-pole variants [1-20: 1-10 tuned on, 11-20 held out]; p3at uses --p3at-variants",
+        help="cart-pole variants [1-20: 1-10 tuned on, 11-20 held out]; rig-like ones too: "
+        "r1-r10 tuned on, r11-r20 held out (e.g. 1-20,r1-r20); p3at uses --p3at-variants",
+    )
+    ap.add_argument(
+        "--learner-option",
+        action="append",
+        metavar="KEY=VALUE",
+        help="passed to every cart-pole hil learn (e.g. model_family=rig)",
     )
     ap.add_argument(
         "--methods",
@@ -757,11 +783,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-figures", action="store_true", help="do not redraw docs/figures")
     args = ap.parse_args(argv)
     tasks = args.tasks.split(",")
+    from benchmarks.learn_sim import parse_variants
+
     try:
-        cv = parse_ranges(args.variants or ("1,11" if args.quick else "1-20"))
+        cv = parse_variants(args.variants or ("1,11" if args.quick else "1-20"))
         baseline_variants = set(parse_ranges(args.baseline_variants))
         pv = parse_ranges(args.p3at_variants or ("1-2" if args.quick else "1-5"))
-        rv = parse_ranges(args.realtime_variants) if args.realtime_variants else []
+        rv = parse_variants(args.realtime_variants) if args.realtime_variants else []
     except ValueError as exc:
         ap.error(f"a list of variants: {exc}")
     if args.workers < 1 or args.check_cycles < 1:
@@ -770,6 +798,8 @@ def main(argv: list[str] | None = None) -> int:
     poses = 5 if args.quick else P3AT_POSES
     extra = ["--strategy", args.strategy] if args.strategy else []
     extra += args.hil_learn_args.split()
+    for item in args.learner_option or ():
+        extra += ["--learner-option", item]
     out_path = args.out or RESULTS / ("learn-quick.json" if args.quick else "learn.json")
     if args.report:
         done = json.loads(out_path.read_text())
@@ -829,7 +859,8 @@ def main(argv: list[str] | None = None) -> int:
         result["cartpole_seconds"] = seconds[0]
         result["cartpole_summary"] = {
             name: {m: _summary([r for r in rows if r["set"] == name], m) for m in methods}
-            for name in ("tuned", "held-out")
+            for name in SETS
+            if any(r["set"] == name for r in rows)
         }
         if rv:
             result["cartpole_realtime"] = rt_rows

@@ -55,11 +55,31 @@ CHECK_CYCLES = 10_000
 GOAL_CYCLES = 2000  # hil learn's default --goal-cycles: the length of an evaluation
 
 
-def cartpole_variant(n: int) -> Any:
-    """``CartPoleParams.variant(n)``: 0 is the nominal plant (docs/plants.md)."""
+def cartpole_variant(n: int | str) -> Any:
+    """``CartPoleParams.variant(n)``: 0 is the nominal plant, "rN" a rig-like one
+    (docs/plants.md)."""
     from firmware_sim.plants.cartpole import CartPoleParams
 
     return CartPoleParams.variant(n)
+
+
+def parse_variants(text: str) -> list[int | str]:
+    """``"1-10"``, ``"1,4,7"``; ``"r1-r10"`` or ``"r1-10"``, ``"r3,r5"``: the rig-like
+    variants (docs/plants.md). Numbered and rig-like ones may be mixed: ``"1-3,r1-r3"``."""
+    from benchmarks._report import parse_ranges
+
+    out: list[int | str] = []
+    for part in text.split(","):
+        if part.strip().startswith("r"):
+            out.extend(f"r{n}" for n in parse_ranges(part.replace("r", "")))
+        else:
+            out.extend(parse_ranges(part))
+    return out
+
+
+def variant_seed(variant: int | str) -> int:
+    """A number per variant for its generators: n for variant n, 500 + N for "rN"."""
+    return 500 + int(variant[1:]) if isinstance(variant, str) else int(variant)
 
 
 def person_start(rng: np.random.Generator) -> np.ndarray:
@@ -178,7 +198,7 @@ def check(policy: Any, params: Any, seed: int, cycles: int = CHECK_CYCLES) -> di
 
 
 def run_variant(
-    variant: int,
+    variant: int | str,
     method: str,
     seed: int,
     options: dict[str, Any],
@@ -189,7 +209,8 @@ def run_variant(
     from hil.tasks import CARTPOLE
 
     params = cartpole_variant(variant)
-    rig = SimRig(params, seed=1_000 * variant + seed)
+    vs = variant_seed(variant)
+    rig = SimRig(params, seed=1_000 * vs + seed)
     learner = make_learner(CARTPOLE, method=method, seed=seed, goal_cycles=GOAL_CYCLES, **options)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
@@ -204,13 +225,17 @@ def run_variant(
         "stopped": res.stopped,
         "best_iteration": res.best_iteration,
         "evaluations": [r["evaluation"]["cycles_balanced"] for r in res.rows],
+        "gate": [
+            (r["training"].get("model_gate") or {}).get("gate", {}).get("passed") for r in res.rows
+        ],
+        "trained_on": [r["training"].get("trained_on") for r in res.rows],
         "learn_wall_s": round(wall, 1),
     }
     if res.goal_reached:
         out["resets_to_success"] = res.resets
         out["rig_seconds_to_success"] = round(res.rig_seconds, 2)
     if res.policy is not None:
-        out["check"] = check(res.policy, params, seed=900_000 + 1_000 * variant + seed)
+        out["check"] = check(res.policy, params, seed=900_000 + 1_000 * vs + seed)
     else:
         out["check"] = {"success": False, "balanced": 0}
     # The other methods on the same episodes: one fit on everything the run recorded (the
@@ -222,7 +247,7 @@ def run_variant(
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             pol, _ = lo.fit(last, res.episodes)
-        out["compare"][other] = check(pol, params, seed=900_000 + 1_000 * variant + seed)
+        out["compare"][other] = check(pol, params, seed=900_000 + 1_000 * vs + seed)
     return out
 
 
@@ -261,48 +286,15 @@ def _parse_options(items: list[str]) -> dict[str, Any]:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    from benchmarks._report import parse_ranges
-
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="variants 1-3, budget 20 resets")
-    ap.add_argument("--variants", default=None, help="e.g. 1-10 or 1,4,7 (default 1-10)")
-    ap.add_argument("--method", default="crpi-kmeans")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--option", action="append", default=[], help="learner option key=JSON")
-    ap.add_argument("--max-resets", type=int, default=50)
-    ap.add_argument("--max-rig-seconds", type=float, default=600.0)
-    ap.add_argument("--out", default=None)
-    ap.add_argument(
-        "--save",
-        metavar="NAME",
-        help="also write benchmarks/results/learn_sim-NAME.json (with the command and seconds)",
-    )
-    ap.add_argument(
-        "--compare",
-        default="",
-        help="methods refitted on the same episodes, e.g. rpi-random,lspi-rbf",
-    )
-    ap.add_argument("--report", action="store_true", help="print the ablation table and stop")
-    args = ap.parse_args(argv)
-    if args.report:
-        print(report())
-        return 0
-    variants = parse_ranges(args.variants or ("1-3" if args.quick else "1-10"))
-    options = _parse_options(args.option)
-    budget = Budget(
-        min(args.max_resets, 20) if args.quick else args.max_resets, args.max_rig_seconds
-    )
-    t0 = time.perf_counter()
-    runs = []
-    for v in variants:
-        compare = tuple(m for m in args.compare.split(",") if m)
-        r = run_variant(v, args.method, args.seed, options, budget, compare)
-        runs.append(r)
-        print(json.dumps(r), file=sys.stderr, flush=True)
+def _summary(
+    args: argparse.Namespace, argv: list[str] | None, options: dict[str, Any],
+    variants: list[int | str], runs: list[dict[str, Any]], t0: float,
+    partial: bool,
+) -> dict[str, Any]:  # fmt: skip
+    """The results JSON of the runs so far (``partial``: not every variant has run yet)."""
     ok = [r for r in runs if r["check"]["success"]]
     goal = [r for r in runs if r["goal"]]
-    summary = {
+    summary: dict[str, Any] = {
         "command": "python -m benchmarks.learn_sim " + " ".join(argv or sys.argv[1:]),
         "seconds": round(time.perf_counter() - t0, 1),
         "method": args.method,
@@ -324,12 +316,66 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": round(time.perf_counter() - t0, 1),
         "runs": runs,
     }
+    if partial:
+        summary["partial"] = f"{len(runs)} of {len(variants)} variants run so far"
+    return summary
+
+
+def _save(name: str, summary: dict[str, Any]) -> None:
+    """The results JSON, with the commit this process started at (``benchmarks._report``)."""
     from benchmarks._report import machine, stamped, write_json
 
-    summary = stamped(summary)
+    write_json(f"learn_sim-{name}", {**stamped(summary), "machine": machine()})
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="variants 1-3, budget 20 resets")
+    ap.add_argument(
+        "--variants",
+        default=None,
+        help="e.g. 1-10 or 1,4,7 (default 1-10); r1-r10: the rig-like variants (r1-r10 tuned "
+        "on, r11-r20 held out: docs/RESULTS.md)",
+    )
+    ap.add_argument("--method", default="crpi-kmeans")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--option", action="append", default=[], help="learner option key=JSON")
+    ap.add_argument("--max-resets", type=int, default=50)
+    ap.add_argument("--max-rig-seconds", type=float, default=600.0)
+    ap.add_argument("--out", default=None)
+    ap.add_argument(
+        "--save",
+        metavar="NAME",
+        help="also write benchmarks/results/learn_sim-NAME.json (with the command and seconds)",
+    )
+    ap.add_argument(
+        "--compare",
+        default="",
+        help="methods refitted on the same episodes, e.g. rpi-random,lspi-rbf",
+    )
+    ap.add_argument("--report", action="store_true", help="print the ablation table and stop")
+    args = ap.parse_args(argv)
+    if args.report:
+        print(report())
+        return 0
+    variants = parse_variants(args.variants or ("1-3" if args.quick else "1-10"))
+    options = _parse_options(args.option)
+    budget = Budget(
+        min(args.max_resets, 20) if args.quick else args.max_resets, args.max_rig_seconds
+    )
+    t0 = time.perf_counter()
+    runs = []
+    for v in variants:
+        compare = tuple(m for m in args.compare.split(",") if m)
+        r = run_variant(v, args.method, args.seed, options, budget, compare)
+        runs.append(r)
+        print(json.dumps(r), file=sys.stderr, flush=True)
+        if args.save and len(runs) < len(variants):  # what is done so far, marked partial
+            _save(args.save, _summary(args, argv, options, variants, runs, t0, True))
+    summary = _summary(args, argv, options, variants, runs, t0, False)
     text = json.dumps(summary, indent=1)
     if args.save:
-        write_json(f"learn_sim-{args.save}", {**summary, "machine": machine()})
+        _save(args.save, summary)
     if args.out:
         with open(args.out, "w") as fh:
             fh.write(text + "\n")

@@ -24,12 +24,20 @@ evaluation, and says so (``instead`` in the iteration's training info). A policy
 out an evaluation is confirmed from new starts (``confirm``); the written policy is the
 confirmed one with the best record, else the champion.
 
+Every fit is judged by the validation gate (:mod:`hil.learning.cartpole_gate`: its error
+predicting held-back episodes against the noise floor, the signs of its frictions) and said
+in one line (``say``, stderr by default) and in ``learn.json``; the ``model_family`` option
+widens the model to a drive with a lag and a delay and dry friction
+(:mod:`hil.learning.cartpole_family`), ``model_gate`` says whether a failed model is still
+learned in (said so) or replaced by the real samples and an identification episode.
+
 Every decision is a function of (seed, iteration, episodes): the generators are seeded from
 ``(seed, iteration, purpose)``, so a resumed run replays the same fits.
 """
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -37,20 +45,21 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.learning.api import WARMUP_CYCLES, EpisodeRequest, EpisodeResult
-from hil.learning.cartpole_data import constants_spread, fit_models, real_samples
+from hil.learning.cartpole_data import constants_spread, fit_greybox, fit_models, real_samples
+from hil.learning.cartpole_gate import dyna_models, judge
 from hil.learning.cartpole_model import CartPoleConstants
 from hil.learning.cartpole_options import learner_options, recorded
-from hil.learning.cartpole_rank import Ranker, batch_plant, score_one, train_one
+from hil.learning.cartpole_rank import Ranker, batch_plant, choose, train_candidates
 from hil.learning.loop import RecordedEpisode
 from hil.learning.model import ArxModel, BatchFilter, filtered_episodes, synthetic_episodes
 from hil.learning.plain import warm_startable
-from hil.learning.policies import EpsilonPolicy, RandomPolicy
-from hil.learning.record import RigRecord, best_record
+from hil.learning.policies import EpsilonPolicy, HeldRandomPolicy, RandomPolicy
+from hil.learning.record import RigRecord, best_record, evaluations_by_origin, records_of
 
 __all__ = ["CartPoleLearner", "for_task"]
 
 # Purposes of the seeded generators (the third entry of the seed sequence).
-_EXPLORE, _DYNA, _SELECT, _TRAIN, _MODELS = 1, 2, 3, 4, 5
+_EXPLORE, _DYNA, _SELECT, _TRAIN, _MODELS, _GATE, _IDENTIFY = 1, 2, 3, 4, 5, 6, 7
 
 
 class CartPoleLearner:
@@ -79,6 +88,10 @@ class CartPoleLearner:
         self._instead: dict[int, str] = {}  # iteration -> why it explores instead
         self.models: list[Any] = []
         self._filter: Any = None
+        self._gate_failed: dict[int, bool] = {}  # iteration -> its model failed the gate
+        #: Where the learner's lines go (the model's verdict each iteration): stderr unless
+        #: the caller sets another (``hil learn``: above its progress bar).
+        self.say: Callable[[str], None] = _stderr
 
     def recorded_options(self) -> dict[str, Any]:
         """The options as ``learn.json`` records them (:func:`recorded`)."""
@@ -138,25 +151,12 @@ class CartPoleLearner:
     def _evaluations(
         self, episodes: Sequence[RecordedEpisode], before: int
     ) -> dict[int, list[EpisodeResult]]:
-        """The evaluations of each trained policy (by the iteration that trained it) in the
-        iterations before ``before``."""
-        out: dict[int, list[EpisodeResult]] = {}
-        for e in episodes:
-            if e.kind == "evaluate" and e.iteration < before and e.iteration in self._origin:
-                out.setdefault(self._origin[e.iteration], []).append(e.result)
-        return out
+        return evaluations_by_origin(episodes, before, self._origin)
 
     def records(self, episodes: Sequence[RecordedEpisode], before: int) -> dict[int, RigRecord]:
-        """Each trained policy's record on the rig (:mod:`hil.learning.record`): its passed
-        evaluations, and the mean of the cycles they balanced (each capped at its cap)."""
-        return {
-            k: RigRecord(
-                sum(self._passed(r) for r in rs),
-                len(rs),
-                float(np.mean([self.score(r) for r in rs])),
-            )
-            for k, rs in self._evaluations(episodes, before).items()
-        }
+        """Each trained policy's record on the rig: its passed evaluations, and the mean of
+        the cycles they balanced (each capped at its cap)."""
+        return records_of(self._evaluations(episodes, before), self._passed, self.score)
 
     def _champion(self, episodes: Sequence[RecordedEpisode], before: int) -> int | None:
         """The trained policy (its training iteration) with the best record so far
@@ -202,6 +202,15 @@ class CartPoleLearner:
             return []  # the same policy again, from a new start
         champ = self._champion(episodes, iteration)
         out = []
+        if o["model_gate"] == "act" and self._gate_failed.get(iteration - 1):
+            out.append(
+                EpisodeRequest(
+                    "explore",
+                    HeldRandomPolicy(n_a, (self.seed, iteration, _IDENTIFY)),
+                    int(o["explore_steps"]),
+                    label=f"identify {iteration}",
+                )
+            )
         for i in range(int(o["explore"])):
             seed = (self.seed, iteration, _EXPLORE, i)
             policy: Any = (
@@ -232,7 +241,19 @@ class CartPoleLearner:
         info: dict[str, Any] = {"real_samples": len(real.get("actions", ()))}
         data = dict(real)
         self._say(f"fitting the model on {len(episodes)} episodes ({info['real_samples']} samples)")
-        self.models = self._fit_models(iteration, episodes, real) if real else []
+        if real and o["model"] == "greybox":
+            self.models, gate = fit_greybox(
+                task, o, episodes, self._rng(iteration, _MODELS), self._rng(iteration, _GATE),
+                self._batch_filter().quanta,
+            )  # fmt: skip
+            self.models, verdict = judge(
+                iteration, self.models, gate, len(real["actions"]), act=o["model_gate"] == "act",
+                say=self.say,
+            )  # fmt: skip
+            self._gate_failed[iteration] = verdict.pop("failed")
+            info.update(verdict)
+        else:
+            self.models = self._fit_models(iteration, episodes, real) if real else []
         if self.models:
             info["models"] = [m.describe() for m in self.models[:1]]
             if len(self.models) > 1:
@@ -241,8 +262,8 @@ class CartPoleLearner:
                 box = task.start_spread if o["dyna_box"] is None else o["dyna_box"]
                 self._say(f"simulating {int(o['dyna_episodes']):,} synthetic episodes")
                 syn = self._simulate(
-                    self.models, int(o["dyna_episodes"]), box, self._rng(iteration, _DYNA),
-                    int(o["dyna_steps"]),
+                    dyna_models(self.models, bool(o["dyna_drive"])), int(o["dyna_episodes"]),
+                    box, self._rng(iteration, _DYNA), int(o["dyna_steps"]),
                 )  # fmt: skip
                 info["synthetic_samples"] = len(syn["actions"])
                 base = int(real["episode"].max()) + 1
@@ -410,22 +431,11 @@ class CartPoleLearner:
         ranker = self.ranker() if rollable else None
         starts = self._select_starts(iteration) if rollable else None
         champ_policy = self._policies[champion] if champion is not None and rollable else None
-        work: list[tuple[Callable[..., Any], tuple[Any, ...]]] = [
-            (train_one, (samples, self.method, tseed, sub, task.name, kw, ranker, starts,
-                          self._select_seed(iteration, c)))
-            for c, (tseed, sub) in enumerate(jobs)
-        ]  # fmt: skip
-        if champ_policy is not None:
-            work.append(
-                (score_one, (ranker, champ_policy, starts, self._select_seed(iteration, n_cand)))
-            )
-        n_jobs = max(1, min(int(o["n_jobs"]), len(work)))
-        if n_jobs > 1 and not o["warm_start"]:
-            from joblib import Parallel, delayed
-
-            done = Parallel(n_jobs=n_jobs)(delayed(f)(*a) for f, a in work)
-        else:
-            done = [f(*a) for f, a in work]
+        seeds = [self._select_seed(iteration, c) for c in range(n_cand + 1)]
+        done = train_candidates(
+            samples, self.method, task.name, kw, jobs, ranker, starts, seeds, champ_policy,
+            n_jobs=int(o["n_jobs"]), parallel=not o["warm_start"],
+        )  # fmt: skip
         cands = [
             (policy, tinfo, tseed)
             for (policy, tinfo, _), (tseed, _) in zip(done[:n_cand], jobs, strict=True)
@@ -436,12 +446,11 @@ class CartPoleLearner:
         scores = [d[2] for d in done[:n_cand]] + (
             [done[n_cand]] if champ_policy is not None else []
         )
-        values = [sc["score"] for sc in scores]
-        best = int(np.argmax(values[:n_cand]))
-        floor = o["model_floor"]
-        below = floor is not None and values[best] < float(floor)
-        if champion is not None and (values[-1] >= values[best] or below):
+        best = choose(scores, n_cand, champ_policy is not None, o["model_floor"])
+        if best == "champion":
+            assert champion is not None
             return "champion", self._policies[champion], {}, -1, scores
+        assert isinstance(best, int)
         policy, tinfo, tseed = cands[best]
         return best, policy, tinfo, tseed, scores
 
@@ -474,6 +483,10 @@ class CartPoleLearner:
 
     def score(self, result: EpisodeResult) -> float:
         return float(min(result.outcome.get("longest_balanced_run", result.steps), result.steps))
+
+
+def _stderr(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
 
 
 def for_task(

@@ -13,10 +13,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.learning.api import WARMUP_CYCLES
-from hil.learning.cartpole_model import CartPoleConstants, GreyBoxPlant
+from hil.learning.cartpole_model import CartPoleConstants, GreyBoxPlant, model_rows
 from hil.learning.model import ArxPlant, BatchFilter, filtered_episodes
 
-__all__ = ["Ranker", "batch_plant", "score_one", "train_one"]
+__all__ = ["Ranker", "batch_plant", "choose", "score_one", "train_candidates", "train_one"]
 
 
 def batch_plant(
@@ -26,7 +26,7 @@ def batch_plant(
     (integrated in 2 substeps), or the first model's (ARX)."""
     m0 = models[0]
     if isinstance(m0, CartPoleConstants):
-        rows = np.array([m.as_array() for m in models])[which]
+        rows = model_rows(models)[which]
         return GreyBoxPlant(rows, period=period, noise_scale=noise_scale, substeps=2)
     return ArxPlant(m0, period=period, noise_scale=noise_scale)
 
@@ -90,3 +90,41 @@ def train_one(
 
 def score_one(ranker: Ranker, policy: Any, starts: Any, seed: Sequence[int]) -> dict[str, Any]:
     return ranker.score(policy, starts, seed)
+
+
+def train_candidates(
+    samples: Any, method: str, task_name: str, kw: dict[str, Any],
+    jobs: Sequence[tuple[int, Any]], ranker: Ranker | None, starts: Any,
+    seeds: Sequence[Sequence[int]], champion: Any, *, n_jobs: int, parallel: bool,
+) -> list[Any]:  # fmt: skip
+    """Train one candidate per ``(train seed, subsampler)`` of ``jobs``, each ranked by
+    ``ranker`` from ``starts`` (``seeds[c]``: candidate c's rollout seed), and score the
+    ``champion`` policy too when one is given (``seeds[len(jobs)]``): in ``n_jobs`` worker
+    processes when ``parallel``, else one after another. Returns :func:`train_one`'s result
+    per candidate, then :func:`score_one`'s for the champion."""
+    work: list[tuple[Any, tuple[Any, ...]]] = [
+        (train_one, (samples, method, tseed, sub, task_name, kw, ranker, starts, seeds[c]))
+        for c, (tseed, sub) in enumerate(jobs)
+    ]
+    if champion is not None:
+        work.append((score_one, (ranker, champion, starts, seeds[len(jobs)])))
+    n = max(1, min(n_jobs, len(work)))
+    if n > 1 and parallel:
+        from joblib import Parallel, delayed
+
+        return list(Parallel(n_jobs=n)(delayed(f)(*a) for f, a in work))
+    return [f(*a) for f, a in work]
+
+
+def choose(
+    scores: Sequence[dict[str, Any]], n_cand: int, with_champion: bool, floor: float | None
+) -> int | str:
+    """The candidate the models rank best (its index), or "champion" when the champion's
+    score (the last of ``scores``, ``with_champion``) is at least as good, or the best
+    candidate is below the ``floor`` of model score."""
+    values = [float(sc["score"]) for sc in scores]
+    best = int(np.argmax(values[:n_cand]))
+    below = floor is not None and values[best] < float(floor)
+    if with_champion and (values[-1] >= values[best] or below):
+        return "champion"
+    return best

@@ -13,11 +13,13 @@ leads.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import Any, TypeVar
 
-__all__ = ["RigRecord", "best_record"]
+import numpy as np
+
+__all__ = ["RigRecord", "best_record", "evaluations_by_origin", "records_of"]
 
 K = TypeVar("K")
 
@@ -48,3 +50,29 @@ def best_record(records: Mapping[K, RigRecord], among: Iterable[K] | None = None
     if not keys:
         return None
     return max(keys, key=lambda k: (records[k].key(), k))
+
+
+def evaluations_by_origin(
+    episodes: Sequence[Any], before: int, origin: Mapping[int, int]
+) -> dict[int, list[Any]]:
+    """The evaluations (``EpisodeResult``) of each trained policy, by the iteration that
+    trained it (``origin``: iteration -> that iteration), in the iterations before
+    ``before``."""
+    out: dict[int, list[Any]] = {}
+    for e in episodes:
+        if e.kind == "evaluate" and e.iteration < before and e.iteration in origin:
+            out.setdefault(origin[e.iteration], []).append(e.result)
+    return out
+
+
+def records_of(
+    evaluations: Mapping[int, Sequence[Any]],
+    passed: Callable[[Any], bool],
+    shown: Callable[[Any], float],
+) -> dict[int, RigRecord]:
+    """Each policy's :class:`RigRecord` from its evaluations: how many ``passed``, and the
+    mean of what each ``shown``."""
+    return {
+        k: RigRecord(sum(passed(r) for r in rs), len(rs), float(np.mean([shown(r) for r in rs])))
+        for k, rs in evaluations.items()
+    }
