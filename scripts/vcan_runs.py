@@ -147,6 +147,18 @@ def _tool(name: str) -> str:
     return path
 
 
+def cangen_ok(rc: int, stopped_by_us: bool, stderr: str) -> bool:
+    """Whether cangen kept sending for as long as it should: it ran out its ``-n`` frames
+    (exit 0), or it was still sending when this script stopped it (SIGINT), whatever it
+    exited with then. Its exit after our stop is not a verdict on the load: older can-utils
+    wait in poll() for room in a full socket queue (``-p``), poll() is not restarted after a
+    signal, and a stop that lands there makes cangen print "poll: Interrupted system call"
+    and exit 1; newer ones exit 128 + 2. ``stderr`` is kept in the run's record all the same.
+    What it sent is checked frame by frame on its own."""
+    del stderr  # recorded beside the verdict, not part of it
+    return rc == 0 or stopped_by_us
+
+
 def _stop(proc: subprocess.Popen[Any], sig: int = signal.SIGINT, timeout: float = 30) -> int:
     if proc.poll() is None:
         proc.send_signal(sig)
@@ -347,8 +359,12 @@ def cli_run(task: Task, folder: Path, env: dict[str, str], *, mode: str, load: b
                 limit = SECONDS - 3 if mode == "realtime" else 900
                 _wait_for(lambda: hil.poll() is not None or cangen.poll() is not None, limit)
                 stopped = time.time()
-                load_info = {"argv": argv, "started": started, "stopped": stopped,
-                             "rc": _stop(cangen)}  # fmt: skip
+                ours = cangen.poll() is None  # still sending: this script stops it
+                rc = _stop(cangen)
+                err = cangen.stderr.read() if cangen.stderr is not None else ""
+                load_info = {"argv": argv, "started": started, "stopped": stopped, "rc": rc,
+                             "stopped_by_us": ours, "stderr": err[-2000:],
+                             "ok": cangen_ok(rc, ours, err)}  # fmt: skip
             out, err = hil.communicate(timeout=SECONDS + 900)
             seconds["until_run_ended"] = time.monotonic() - t0
         finally:

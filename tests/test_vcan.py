@@ -351,7 +351,7 @@ def test_every_cangen_frame_is_counted(
                 strict=False,
             )
         )
-    assert r.load is not None and r.load["rc"] == 0, r.load
+    assert r.load is not None and r.load.get("ok", r.load["rc"] == 0), r.load
     dump = by_kernel_time([ln for ln in read_lines(r.candump) if ln.can_id == LOAD_ID])
     ours = by_kernel_time([ln for ln in read_lines(r.can_log) if ln.can_id == LOAD_ID])
     sent = [counter_of(ln) for ln in dump]

@@ -23,7 +23,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 from vcan_peers import MARKER_ID, behind, describe, drain
-from vcan_runs import CANDUMP_OPTIONS, CHANNEL, CONTROLLER_IDS, Run, lagging, read_lines
+from vcan_runs import CANDUMP_OPTIONS, CHANNEL, CONTROLLER_IDS, Run, cangen_ok, lagging, read_lines
 
 FRAMES = 500  # queued while candump is held back: well inside its 8 MiB queue
 
@@ -145,3 +145,19 @@ def test_behind_names_the_logger_and_counts_the_frames_its_log_lacks(tmp_path: P
     # a candump that read its marker and holds every frame: nothing to say
     whole = _run(tmp_path / "whole", cut=0, drained_read=True)
     assert lagging(whole) == [] and describe(behind(whole.folder, CONTROLLER_IDS, read_lines)) == []
+
+
+@pytest.mark.parametrize(
+    ("rc", "ours", "stderr", "ok"),
+    [
+        (0, False, "", True),  # ran out its -n frames
+        (0, True, "", True),
+        (1, True, "poll: Interrupted system call\n", True),  # our stop, in its poll()
+        (130, True, "", True),  # our stop, newer can-utils
+        (1, False, "poll: Interrupted system call\n", False),  # it died before our stop
+        (1, False, "write: No buffer space available\n", False),
+        (130, False, "", False),
+    ],
+)
+def test_cangen_ends_well_on_its_own_or_on_our_stop(rc, ours, stderr, ok) -> None:
+    assert cangen_ok(rc, ours, stderr) is ok
