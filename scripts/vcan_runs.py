@@ -150,11 +150,10 @@ def _tool(name: str) -> str:
 def cangen_ok(rc: int, stopped_by_us: bool, stderr: str) -> bool:
     """Whether cangen kept sending for as long as it should: it ran out its ``-n`` frames
     (exit 0), or it was still sending when this script stopped it (SIGINT), whatever it
-    exited with then. Its exit after our stop is not a verdict on the load: older can-utils
-    wait in poll() for room in a full socket queue (``-p``), poll() is not restarted after a
-    signal, and a stop that lands there makes cangen print "poll: Interrupted system call"
-    and exit 1; newer ones exit 128 + 2. ``stderr`` is kept in the run's record all the same.
-    What it sent is checked frame by frame on its own."""
+    exited with then. Its exit after our stop is no verdict on the load: the VM's cangen
+    (Debian's can-utils) exited 0 on one such stop and 1, with nothing on stderr, on two
+    others; newer can-utils exit 128 + 2. ``stderr`` is kept in the run's record all the
+    same. What it sent is checked frame by frame on its own."""
     del stderr  # recorded beside the verdict, not part of it
     return rc == 0 or stopped_by_us
 

@@ -152,9 +152,9 @@ def test_behind_names_the_logger_and_counts_the_frames_its_log_lacks(tmp_path: P
     [
         (0, False, "", True),  # ran out its -n frames
         (0, True, "", True),
-        (1, True, "poll: Interrupted system call\n", True),  # our stop, in its poll()
+        (1, True, "", True),  # our stop: the VM's cangen, seen
         (130, True, "", True),  # our stop, newer can-utils
-        (1, False, "poll: Interrupted system call\n", False),  # it died before our stop
+        (1, False, "", False),  # it died before our stop
         (1, False, "write: No buffer space available\n", False),
         (130, False, "", False),
     ],
