@@ -36,6 +36,7 @@ from hil.learning.cartpole_model import (
     CartPoleConstants,
     G,
     Trace,
+    central_differences,
     fit_report,
     unphysical,
 )
@@ -100,10 +101,7 @@ def _rows(traces: Sequence[Trace], period: float) -> dict[str, Any]:
         q, u = tr.q, tr.u
         if q.shape[0] < 3:
             continue
-        ok = np.all(np.isfinite(q[:-2]) & np.isfinite(q[1:-1]) & np.isfinite(q[2:]), axis=1)
-        ok &= np.isfinite(u[:-1]) & np.isfinite(u[1:])
-        v = (q[2:] - q[:-2]) / (2 * period)
-        a = (q[2:] - 2 * q[1:-1] + q[:-2]) / period**2
+        ok, v, a = central_differences(q, u, period)
         t = np.arange(1, q.shape[0] - 1)
         for k, col in zip(
             ("th", "vx", "om", "ax", "at", "tr", "t"),

@@ -131,6 +131,19 @@ class _Differences:
     f: NDArray[np.float64]  # the force, averaged over the two periods
 
 
+def central_differences(
+    q: NDArray[np.float64], u: NDArray[np.float64], period: float
+) -> tuple[NDArray[np.bool_], NDArray[np.float64], NDArray[np.float64]]:
+    """(ok, v, a) at the interior readings of one trace (at least 3 readings): where the
+    readings around it and the commands are finite, and the central first and second
+    differences of the readings."""
+    ok = np.all(np.isfinite(q[:-2]) & np.isfinite(q[1:-1]) & np.isfinite(q[2:]), axis=1)
+    ok &= np.isfinite(u[:-1]) & np.isfinite(u[1:])
+    v = (q[2:] - q[:-2]) / (2 * period)
+    a = (q[2:] - 2 * q[1:-1] + q[:-2]) / period**2
+    return ok, v, a
+
+
 def _rows(traces: Sequence[Trace], period: float) -> _Differences:
     """Central differences at every interior reading: (theta, v_x, omega, a_x, a_theta, F)."""
     cols: list[list[NDArray[np.float64]]] = [[] for _ in range(6)]
@@ -138,10 +151,7 @@ def _rows(traces: Sequence[Trace], period: float) -> _Differences:
         q, u = tr.q, tr.u
         if q.shape[0] < 3:
             continue
-        ok = np.all(np.isfinite(q[:-2]) & np.isfinite(q[1:-1]) & np.isfinite(q[2:]), axis=1)
-        ok &= np.isfinite(u[:-1]) & np.isfinite(u[1:])
-        v = (q[2:] - q[:-2]) / (2 * period)
-        a = (q[2:] - 2 * q[1:-1] + q[:-2]) / period**2
+        ok, v, a = central_differences(q, u, period)
         f = 0.5 * (u[:-1] + u[1:])
         for c, col in zip(cols, (q[1:-1, 1], v[:, 0], v[:, 1], a[:, 0], a[:, 1], f), strict=True):
             c.append(col[ok])
