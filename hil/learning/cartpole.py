@@ -3,33 +3,28 @@
 Every episode starts where a person can put the rig (cart near the centre, pole near
 upright, at rest). Random-action episodes from there last ~10-20 steps and never see the
 track limits, so the policy is not learned from them directly. They fit a **model of the
-rig** from its raw encoder readings and the commanded forces: by default the cart-pole's own
-equations with their five constants fitted by least squares
-(:mod:`hil.learning.cartpole_model`), several times over episodes drawn with replacement (a
-bootstrap ensemble: the constants the data allows). CRPI learns from thousands of synthetic
-random episodes through the ensemble from the task's wide exploration box, seen through the
-encoders' rounding and the loop's own Kalman filter with its nominal constants (what the
-policy will see on the rig), together with every real transition.
+rig** from its raw encoder readings and the commanded forces (the cart-pole's equations,
+:mod:`hil.learning.cartpole_model`, or the rig family, :mod:`hil.learning.cartpole_family`),
+several times over episodes drawn with replacement (a bootstrap ensemble). CRPI learns from
+thousands of synthetic random episodes through the ensemble, seen through the encoders'
+rounding and the loop's own Kalman filter (what the policy will see on the rig), together
+with every real transition.
 
 Several CRPI candidates (seeds) are trained each iteration. Each, and the **champion** (the
-policy with the best record on the rig so far, :mod:`hil.learning.record`: the most passed
-evaluations, then the most cycles balanced on average), is rolled out in every model of the
-ensemble from person-like starts for ``select_steps`` (10,000) steps, and scored by a graded
-score (the share of the steps it stays inside, less a margin term for how near the track
-limit the cart comes); a candidate's score is its worst over the models. A new candidate goes
-to the rig only where it ranks above the champion and scores at least ``model_floor``;
-otherwise the champion is evaluated again from a new start, or, with no champion yet, the
-best candidate runs an exploration episode (with ``epsilon`` random actions) instead of an
-evaluation, and says so (``instead`` in the iteration's training info). A policy that runs
-out an evaluation is confirmed from new starts (``confirm``); the written policy is the
-confirmed one with the best record, else the champion.
+policy with the best record on the rig so far, :mod:`hil.learning.record`), is rolled out
+in every model from person-like starts for ``select_steps`` steps and scored by its worst
+model (:class:`hil.learning.cartpole_rank.Ranker`). A new candidate goes to the rig only where
+it ranks above the champion and scores at least ``model_floor``; otherwise the champion is
+evaluated again, or, with no champion yet, the best candidate runs an exploration episode
+instead, and says so (``instead``). A policy that runs out an evaluation is confirmed from
+new starts (``confirm``); the written policy is the confirmed one with the best record.
 
-Every fit is judged by the validation gate (:mod:`hil.learning.cartpole_gate`: its error
-predicting held-back episodes against the noise floor, the signs of its frictions) and said
-in one line (``say``, stderr by default) and in ``learn.json``; the ``model_family`` option
-widens the model to a drive with a lag and a delay and dry friction
-(:mod:`hil.learning.cartpole_family`), ``model_gate`` says whether a failed model is still
-learned in (said so) or replaced by the real samples and an identification episode.
+Every fit is judged by the validation gate (:mod:`hil.learning.cartpole_gate`) and said in
+one line (``say``, stderr by default) and in ``learn.json``; ``model_gate`` says whether a
+failed model is still learned in (said so) or replaced by the real samples and an
+identification episode. After every evaluation the models' word is checked against the
+rig's (:mod:`hil.learning.cartpole_rigcheck`): a far disagreement is said, and widens the
+next fit.
 
 Every decision is a function of (seed, iteration, episodes): the generators are seeded from
 ``(seed, iteration, purpose)``, so a resumed run replays the same fits.
@@ -37,7 +32,6 @@ Every decision is a function of (seed, iteration, episodes): the generators are 
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -50,6 +44,7 @@ from hil.learning.cartpole_gate import dyna_models, judge
 from hil.learning.cartpole_model import CartPoleConstants
 from hil.learning.cartpole_options import learner_options, recorded
 from hil.learning.cartpole_rank import Ranker, batch_plant, choose, train_candidates
+from hil.learning.cartpole_rigcheck import RigChecks, stderr_line
 from hil.learning.loop import RecordedEpisode
 from hil.learning.model import ArxModel, BatchFilter, filtered_episodes, synthetic_episodes
 from hil.learning.plain import warm_startable
@@ -89,9 +84,10 @@ class CartPoleLearner:
         self.models: list[Any] = []
         self._filter: Any = None
         self._gate_failed: dict[int, bool] = {}  # iteration -> its model failed the gate
+        self.rig_checks = RigChecks(self)  # the models' word against the rig's
         #: Where the learner's lines go (the model's verdict each iteration): stderr unless
         #: the caller sets another (``hil learn``: above its progress bar).
-        self.say: Callable[[str], None] = _stderr
+        self.say: Callable[[str], None] = stderr_line
 
     def recorded_options(self) -> dict[str, Any]:
         """The options as ``learn.json`` records them (:func:`recorded`)."""
@@ -229,16 +225,20 @@ class CartPoleLearner:
         self, iteration: int, episodes: Sequence[RecordedEpisode]
     ) -> tuple[Any, dict[str, Any]]:
         self._instead.pop(iteration, None)
+        checked, widen = self.rig_checks.check(iteration, episodes)
         pending = self._pending_confirmation(episodes, iteration)
         if pending is not None:
             n = len(self._evaluations(episodes, iteration)[pending])
             self._keep(iteration, pending)
-            return self._policies[iteration], {"confirmation": n, "of_iteration": pending}
-        o, task = self.options, self.task
+            self.rig_checks.carry(iteration, pending)
+            return self._policies[iteration], {
+                "confirmation": n, "of_iteration": pending, **checked,
+            }  # fmt: skip
+        o, task = {**self.options, **widen}, self.task
         real = real_samples(episodes)
         if real:
             real["rewards"] = self._reward(real["next_states"])
-        info: dict[str, Any] = {"real_samples": len(real.get("actions", ()))}
+        info: dict[str, Any] = {"real_samples": len(real.get("actions", ())), **checked}
         data = dict(real)
         self._say(f"fitting the model on {len(episodes)} episodes ({info['real_samples']} samples)")
         if real and o["model"] == "greybox":
@@ -282,6 +282,7 @@ class CartPoleLearner:
             f"{len(data['actions']):,} samples{rank}"
         )
         chosen, policy, tinfo, tseed, scores = self._train_select(iteration, data, champ)
+        self.rig_checks.said_for(iteration, scores, chosen)
         if chosen == "champion":
             assert champ is not None
             self._keep(iteration, champ)
@@ -375,7 +376,7 @@ class CartPoleLearner:
             action_input=self.action_input,
             limits=(float(t.position_limit), float(t.angle_limit)),
             steps=int(o["select_steps"]),
-            noise_scale=float(o["select_noise"]),
+            noise_scale=float(o["select_noise"]) * self.rig_checks.noise_factor,
             margin_weight=float(o["margin_weight"]),
             period=float(t.period),
         )
@@ -483,10 +484,6 @@ class CartPoleLearner:
 
     def score(self, result: EpisodeResult) -> float:
         return float(min(result.outcome.get("longest_balanced_run", result.steps), result.steps))
-
-
-def _stderr(text: str) -> None:
-    print(text, file=sys.stderr, flush=True)
 
 
 def for_task(

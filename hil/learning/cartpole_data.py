@@ -117,7 +117,8 @@ def fit_greybox(
     if family == "rig":
         models, report = choose_models(
             traces, task.period, quanta, family="rig", n_models=int(o["models"]), rng=rng,
-            gate_rng=gate_rng, mix=bool(o["model_mix"]), ratio_limit=float(o["gate_ratio"]),
+            gate_rng=gate_rng, mix=bool(o["model_mix"]), mix_ratio=float(o.get("mix_ratio", 1.5)),
+            ratio_limit=float(o["gate_ratio"]),
         )  # fmt: skip
         models = list(models or [])
         if not models:

@@ -247,13 +247,14 @@ def choose_models(
     rng: np.random.Generator,
     gate_rng: np.random.Generator,
     mix: bool = False,
+    mix_ratio: float = 1.5,
     ratio_limit: float | None = None,
 ) -> tuple[list[CartPoleConstants] | None, dict[str, Any]]:
     """Every structure fitted on the traces kept for fitting and judged on the held-back
     ones (:func:`hil.learning.cartpole_gate.verdict`); for ``family`` "rig" the models of the
     best (the smallest error among those without a friction of the wrong sign; ``n_models``:
     the fit on every trace, then a bootstrap), with ``mix`` also the fit
-    on every trace of each other structure that predicts within 1.5x of the best's error;
+    on every trace of each other structure that predicts within ``mix_ratio`` x the best's error;
     for "textbook" None (the caller fits as before) and the textbook structure's verdict.
     Returns the models and the report (learn.json's ``model_gate``)."""
     from hil.learning.cartpole_gate import GATE_RATIO, verdict
@@ -310,7 +311,7 @@ def choose_models(
     if mix:
         best = key(chosen)
         for s in ranked[1:]:
-            if not key(s)[0] and key(s)[1] <= 1.5 * best[1]:
+            if not key(s)[0] and key(s)[1] <= float(mix_ratio) * best[1]:
                 other, _ = full_table.fit(s)
                 if other is not None:
                     models.append(other)

@@ -37,7 +37,7 @@ class Ranker:
     ``steps`` steps as the rig runs them (the readings through the loop's filter, 3 periods
     at rest first). A rollout's share is the steps it stays inside / ``steps``, less
     ``margin_weight * max |x| / x_lim``; per model the mean over the starts; ``score`` is the
-    worst model's."""
+    worst model's, ``cycles`` the worst model's median of the cycles balanced."""
 
     models: list[Any]
     filt: BatchFilter
@@ -65,8 +65,12 @@ class Ranker:
         )  # fmt: skip
         share = balanced / self.steps - self.margin_weight * reach / self.limits[0]
         per_model = share.reshape(n_m, n_s).mean(axis=1)
+        cycles = np.median(balanced.reshape(n_m, n_s), axis=1)
         return {
             "score": round(float(per_model.min()), 5),
+            # the worst model's median of the cycles balanced: what the models say the policy
+            # will balance on the rig (hil.learning.cartpole_rigcheck)
+            "cycles": int(cycles.min()),
             "per_model": np.round(per_model, 4).tolist(),
             "survived": int((balanced >= self.steps).sum()),
             "rollouts": int(balanced.size),

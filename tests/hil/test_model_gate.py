@@ -105,7 +105,9 @@ def test_a_run_on_a_rig_outside_the_model_family_says_so_and_learns_no_policy_in
     params,
 ):
     res, lines, _ = _learn("act", params)
-    by_iteration = {int(ln.split(":")[0].split()[1]): ln for ln in lines}
+    by_iteration = {
+        int(ln.split(":")[0].split()[1]): ln for ln in lines if ln.startswith("iteration ")
+    }
     fitted = [r for r in res.rows if "trained_on" in r["training"]]
     rows = [r["training"] for r in fitted]
     assert rows and all(r["iteration"] in by_iteration for r in fitted)
