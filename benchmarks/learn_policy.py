@@ -9,7 +9,7 @@ exactly as the learner makes them (the encoders' rounding, the loop's Kalman fil
 nominal constants, 3 periods at rest), and one CRPI fit is scored by rollouts in that same
 model from 20 person-like starts for 10,000 steps. What is left is the policy learner: its
 data and its representation. Each config changes one learner option from the defaults of
-``hil.learning.cartpole_options.DEFAULTS``; ``old`` is the learner's settings before issue 20 (the
+``hil.learning.cartpole.options.DEFAULTS``; ``old`` is the learner's settings before issue 20 (the
 task's exploration box, 100 PVFs).
 
 Prints one JSON object and writes ``benchmarks/results/learn_policy.json``.
@@ -29,7 +29,7 @@ import numpy as np
 CHECK_STEPS = 10_000
 STARTS = 20
 
-#: name -> learner options (over hil.learning.cartpole_options.DEFAULTS)
+#: name -> learner options (over hil.learning.cartpole.options.DEFAULTS)
 CONFIGS: dict[str, dict[str, Any]] = {
     "default": {},
     "old": {
@@ -52,8 +52,8 @@ def run(variant: int, options: dict[str, Any], seed: int) -> dict[str, Any]:
     from firmware_sim.plants.cartpole import CartPoleParams
     from hil.learning.api import WARMUP_CYCLES
     from hil.learning.cartpole import CartPoleLearner
-    from hil.learning.cartpole_model import CartPoleConstants
-    from hil.learning.cartpole_options import DEFAULTS
+    from hil.learning.cartpole.model import CartPoleConstants
+    from hil.learning.cartpole.options import DEFAULTS
     from hil.learning.model import filtered_episodes
     from hil.tasks import CARTPOLE
 

@@ -23,7 +23,7 @@ start for 10,000 cycles, counting the cycles the TRUE state stays inside |theta|
 methods on the same recorded episodes (same model, same synthetic data) and checks them.
 
 Measured (2026-12-16, one core, ``CartPoleParams.variant(1..10)``, seed 0, defaults of
-``hil.learning.cartpole_options.DEFAULTS``): ``--variants 1-10 --compare rpi-random,lspi-rbf``:
+``hil.learning.cartpole.options.DEFAULTS``): ``--variants 1-10 --compare rpi-random,lspi-rbf``:
 the goal (a 1,000-step evaluation run out) in 9/10 variants, 11.2 resets and 61 s of rig
 time on average (9 resets, 54 s in 7 of them); the 10,000-cycle check 5/10 for crpi-kmeans,
 0/10 for rpi-random and 8/10 for lspi-rbf on the same episodes (``--option warm_start=true``:

@@ -6,9 +6,9 @@
 For each variant (``benchmarks.learn_sim.parse_variants``: numbered and rig-like), random-
 action episodes from person-like starts on the in-process rig (``benchmarks.learn_sim.SimRig``:
 the variant's plant, its encoders, the loop's filter), as ``hil learn``'s first iteration
-records them. On them: every structure of ``hil.learning.cartpole_family`` fitted on the
+records them. On them: every structure of ``hil.learning.cartpole.family`` fitted on the
 episodes kept for fitting, its error predicting the held-back ones 20 steps ahead over its
-noise floor (``hil.learning.cartpole_gate``), the structure chosen, and its lag, delay and dry
+noise floor (``hil.learning.cartpole.gate``), the structure chosen, and its lag, delay and dry
 friction beside the plant's. Prints one JSON object (and with ``--save NAME`` writes
 ``benchmarks/results/model_gate-NAME.json``, with the command, the seconds and the commit).
 """
@@ -48,7 +48,7 @@ def one(variant: int | str, n: int, seed: int) -> dict[str, Any]:
 
     p = cartpole_variant(variant)
     eps = episodes_of(variant, n, seed)
-    from hil.learning.cartpole_data import fit_greybox
+    from hil.learning.cartpole.data import fit_greybox
 
     learner = make_learner(CARTPOLE, seed=seed, model_family="rig", models=1)
     with warnings.catch_warnings():

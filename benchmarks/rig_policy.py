@@ -6,7 +6,7 @@ For each rig-like variant, CRPI is trained (as the cart-pole learner trains it:
 ``hil.learning.cartpole``'s synthetic episodes through the loop's filter, its settings) on
 the variant's TRUE constants in two models: "textbook" (the equations without the drive)
 and "drive" (the same with the variant's true lag, delay and dry friction, as
-``hil.learning.cartpole_family`` models them). Each policy is then checked on the variant's
+``hil.learning.cartpole.family`` models them). Each policy is then checked on the variant's
 in-process rig (``benchmarks.learn_sim.check``: 3 starts, 10,000 cycles). The model is then
 not in question: what differs is only whether the synthetic data holds the drive.
 """
@@ -30,7 +30,7 @@ def one(variant: int | str, seed: int, drive: bool) -> dict[str, Any]:
 
     import crpi
     from hil.learning import make_learner
-    from hil.learning.cartpole_model import CartPoleConstants
+    from hil.learning.cartpole.model import CartPoleConstants
     from hil.tasks import CARTPOLE
 
     p = cartpole_variant(variant)

@@ -54,7 +54,7 @@ def make_learner(
     seed : every random choice of the learner derives from (seed, iteration, purpose)
     goal_cycles : ``hil learn --goal-cycles`` (None: the learner's own; a task whose goal is
         not a number of cycles ignores it)
-    options : the keys of ``hil.learning.cartpole_options.DEFAULTS`` (cart-pole), the fields of
+    options : the keys of ``hil.learning.cartpole.options.DEFAULTS`` (cart-pole), the fields of
         ``hil.learning.p3at_options.P3atLearnerOptions`` (P3-AT), the keywords of
         ``hil.learning.plain.PlainLearner`` (plain)
     """

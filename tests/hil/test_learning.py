@@ -441,7 +441,7 @@ def test_the_model_is_fitted_to_the_encoder_readings_not_the_filters_estimates(v
     come from the encoder readings, near the plant's own; the filter's states (which carry
     its nominal model) do not enter the fit at all."""
     from firmware_sim.plants.cartpole import CartPoleParams
-    from hil.learning.cartpole_model import CartPoleConstants
+    from hil.learning.cartpole.model import CartPoleConstants
 
     true = CartPoleConstants.of_params(CartPoleParams.variant(variant))
     episodes = _plant_episodes(variant, 8, seed=variant)

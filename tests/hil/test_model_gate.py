@@ -1,5 +1,5 @@
 """The cart-pole learner's rig family of models and its validation gate
-(``hil.learning.cartpole_family``, ``hil.learning.cartpole_gate``): on a rig whose drive lags
+(``hil.learning.cartpole.family``, ``hil.learning.cartpole.gate``): on a rig whose drive lags
 and acts late the textbook equations fail the gate, loudly, and the learner does not learn a
 policy in them without saying so; the rig family finds the lag and the delay and passes.
 
@@ -19,7 +19,7 @@ from benchmarks.learn_sim import SimRig
 from firmware_sim.plants.cartpole import CartPoleParams
 from hil.learning import Budget, RecordedEpisode, learn, make_learner
 from hil.learning.api import EpisodeRequest
-from hil.learning.cartpole_data import fit_greybox
+from hil.learning.cartpole.data import fit_greybox
 from hil.learning.policies import RandomPolicy
 from hil.tasks import CARTPOLE
 

@@ -37,12 +37,12 @@ DEFAULTS: dict[str, Any] = {
     "models": 5,  # the bootstrap ensemble (the first is the fit on every episode)
     "model_refine": False,  # refine the grey-box fit on short simulations of the readings
     # "textbook": the grey-box model is the cart-pole's equations; "rig": the rig family
-    # (hil.learning.cartpole_family): also a drive that lags and acts late and dry friction,
+    # (hil.learning.cartpole.family): also a drive that lags and acts late and dry friction,
     # the structure chosen by its error predicting episodes held back from the fit
     "model_family": "textbook",
     "model_mix": False,  # "rig": the ensemble also holds the other structures that predict
     # within 1.5x of the best one's error (structural uncertainty in the ranking)
-    # The validation gate (hil.learning.cartpole_gate), every iteration. "report": say its
+    # The validation gate (hil.learning.cartpole.gate), every iteration. "report": say its
     # verdict (stderr, learn.json) and learn as without it; "act": a model that fails it is
     # not learned from (the iteration's policy is CRPI on the real samples, said as such)
     # and the next iteration adds an episode of held random forces, which shows a drive's

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.learning.api import WARMUP_CYCLES
-from hil.learning.cartpole_model import CartPoleConstants, GreyBoxPlant, model_rows
+from hil.learning.cartpole.model import CartPoleConstants, GreyBoxPlant, model_rows
 from hil.learning.model import ArxPlant, BatchFilter, filtered_episodes
 
 __all__ = ["Ranker", "batch_plant", "choose", "score_one", "train_candidates", "train_one"]

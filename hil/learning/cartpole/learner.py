@@ -5,7 +5,7 @@ upright, at rest). Random-action episodes from there last ~10-20 steps and never
 track limits, so the policy is not learned from them directly. They fit a **model of the
 rig** from its raw encoder readings and the commanded forces: by default the cart-pole's own
 equations with their five constants fitted by least squares
-(:mod:`hil.learning.cartpole_model`), several times over episodes drawn with replacement (a
+(:mod:`hil.learning.cartpole.model`), several times over episodes drawn with replacement (a
 bootstrap ensemble: the constants the data allows). CRPI learns from thousands of synthetic
 random episodes through the ensemble from the task's wide exploration box, seen through the
 encoders' rounding and the loop's own Kalman filter with its nominal constants (what the
@@ -24,11 +24,11 @@ evaluation, and says so (``instead`` in the iteration's training info). A policy
 out an evaluation is confirmed from new starts (``confirm``); the written policy is the
 confirmed one with the best record, else the champion.
 
-Every fit is judged by the validation gate (:mod:`hil.learning.cartpole_gate`: its error
+Every fit is judged by the validation gate (:mod:`hil.learning.cartpole.gate`: its error
 predicting held-back episodes against the noise floor, the signs of its frictions) and said
 in one line (``say``, stderr by default) and in ``learn.json``; the ``model_family`` option
 widens the model to a drive with a lag and a delay and dry friction
-(:mod:`hil.learning.cartpole_family`), ``model_gate`` says whether a failed model is still
+(:mod:`hil.learning.cartpole.family`), ``model_gate`` says whether a failed model is still
 learned in (said so) or replaced by the real samples and an identification episode.
 
 Every decision is a function of (seed, iteration, episodes): the generators are seeded from
@@ -45,11 +45,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.learning.api import WARMUP_CYCLES, EpisodeRequest, EpisodeResult
-from hil.learning.cartpole_data import constants_spread, fit_greybox, fit_models, real_samples
-from hil.learning.cartpole_gate import dyna_models, judge
-from hil.learning.cartpole_model import CartPoleConstants
-from hil.learning.cartpole_options import learner_options, recorded
-from hil.learning.cartpole_rank import Ranker, batch_plant, choose, train_candidates
+from hil.learning.cartpole.data import constants_spread, fit_greybox, fit_models, real_samples
+from hil.learning.cartpole.gate import dyna_models, judge
+from hil.learning.cartpole.model import CartPoleConstants
+from hil.learning.cartpole.options import learner_options, recorded
+from hil.learning.cartpole.rank import Ranker, batch_plant, choose, train_candidates
 from hil.learning.loop import RecordedEpisode
 from hil.learning.model import ArxModel, BatchFilter, filtered_episodes, synthetic_episodes
 from hil.learning.plain import warm_startable
@@ -65,7 +65,7 @@ _EXPLORE, _DYNA, _SELECT, _TRAIN, _MODELS, _GATE, _IDENTIFY = 1, 2, 3, 4, 5, 6, 
 class CartPoleLearner:
     """The :class:`hil.learning.loop.Learner` of the cart-pole (see the module docstring).
 
-    ``options`` are the keys of :data:`hil.learning.cartpole_options.DEFAULTS`.
+    ``options`` are the keys of :data:`hil.learning.cartpole.options.DEFAULTS`.
     """
 
     #: ``hil train --from-logs`` may fit it on any logs' episodes (it needs no episodes of a

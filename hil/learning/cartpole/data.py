@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from crpi import SAMPLE_FIELDS
-from hil.learning.cartpole_model import (
+from hil.learning.cartpole.model import (
     CartPoleConstants,
     Trace,
     bootstrap_constants,
@@ -106,11 +106,11 @@ def fit_greybox(
     quanta: NDArray[np.float64],
 ) -> tuple[list[CartPoleConstants], dict[str, Any]]:
     """The grey-box models of the ``model_family`` option and the gate's report on them
-    (:func:`hil.learning.cartpole_family.choose_models`): for "textbook" the models are
+    (:func:`hil.learning.cartpole.family.choose_models`): for "textbook" the models are
     exactly :func:`fit_models`' (``rng`` drawn from as there; the gate has ``gate_rng``); the
     report says why there are none (``rejected``) when the fit was refused."""
-    from hil.learning.cartpole_family import choose_models
-    from hil.learning.cartpole_gate import with_signs
+    from hil.learning.cartpole.family import choose_models
+    from hil.learning.cartpole.gate import with_signs
 
     traces = encoder_traces(task, episodes)
     family = str(o["model_family"])
