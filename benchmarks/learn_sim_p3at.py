@@ -344,7 +344,7 @@ def repeated_runs(
     """``run(policy, pose) -> cycles | None`` ``n_runs`` times per policy and pose, except
     that a fixed set ("fixed ..." names) whose first run from a pose missed the path or took
     more than 1.5 times the fastest first run of the fixed sets there is run once (as
-    ``hil.learning.p3at.runs_needed`` does for the goal's number): it cannot be the best
+    ``hil.learning.p3at.goal.runs_needed`` does for the goal's number): it cannot be the best
     median. Returns ``out[name][pose]`` the list of cycles."""
     out: dict[str, list[list[int | None]]] = {k: [] for k in policies}
     for pose in poses:
@@ -432,7 +432,7 @@ def _model_check(learner: Any, params: P3atParams, feasible: dict[str, Any]) -> 
     """The learner's last grey-box model against the variant: its lag against the robot's,
     and its noise-free times to the path of each fixed set from the box poses against the
     noise-free emulator's (``feasible``)."""
-    from hil.learning.p3at_data import model_times
+    from hil.learning.p3at.data import model_times
 
     plant = learner.plant
     if plant is None:
@@ -468,7 +468,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--options",
         default="",
-        help="JSON of the P3-AT learner's options (hil.learning.p3at_options)",
+        help="JSON of the P3-AT learner's options (hil.learning.p3at.options)",
     )
     ap.add_argument("--quick", action="store_true", help="variant 0 only, 5 poses")
     ap.add_argument("--out", default="")

@@ -253,12 +253,12 @@ def test_no_import_circle() -> None:
 
 
 def test_the_circle_check_sees_a_circle_through_a_type_checking_import() -> None:
-    path = ROOT / "hil" / "learning" / "p3at_data.py"
+    path = ROOT / "hil" / "learning" / "p3at" / "data.py"
     source = path.read_text(encoding="utf-8") + (
-        "\nif TYPE_CHECKING:\n    from hil.learning.p3at import P3atLearner\n"
+        "\nif TYPE_CHECKING:\n    from hil.learning.p3at.learner import P3atLearner\n"
     )
-    found = circles(import_graph({"hil.learning.p3at_data": source}))
-    assert ["hil.learning.p3at", "hil.learning.p3at_data"] in found, found
+    found = circles(import_graph({"hil.learning.p3at.data": source}))
+    assert ["hil.learning.p3at.data", "hil.learning.p3at.learner"] in found, found
 
 
 def test_a_new_hil_module_gets_no_floor_unasked() -> None:

@@ -55,7 +55,7 @@ def make_learner(
     goal_cycles : ``hil learn --goal-cycles`` (None: the learner's own; a task whose goal is
         not a number of cycles ignores it)
     options : the keys of ``hil.learning.cartpole.options.DEFAULTS`` (cart-pole), the fields of
-        ``hil.learning.p3at_options.P3atLearnerOptions`` (P3-AT), the keywords of
+        ``hil.learning.p3at.options.P3atLearnerOptions`` (P3-AT), the keywords of
         ``hil.learning.plain.PlainLearner`` (plain)
     """
     from hil.tasks import get_task

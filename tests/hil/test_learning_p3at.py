@@ -16,8 +16,8 @@ import pytest
 
 from hil.learning import Budget, EpisodeRequest, EpisodeResult, RecordedEpisode, learn, make_learner
 from hil.learning.p3at import P3atLearner
-from hil.learning.p3at_goal import fixed_runs, fixed_target, verdict
-from hil.learning.p3at_model import (
+from hil.learning.p3at.goal import fixed_runs, fixed_target, verdict
+from hil.learning.p3at.model import (
     P3atConstants,
     P3atOdometryModel,
     fit_constants,

@@ -13,13 +13,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.learning.loop import RecordedEpisode
-from hil.learning.p3at_model import P3atOdometryModel, time_to_path
-from hil.learning.p3at_model import absorbing as in_band
+from hil.learning.p3at.model import P3atOdometryModel, time_to_path
+from hil.learning.p3at.model import absorbing as in_band
 from hil.protocol.units import wrap_angle
 from hil.tasks import P3AT
 
 if TYPE_CHECKING:
-    from hil.learning.p3at_options import P3atLearnerOptions
+    from hil.learning.p3at.options import P3atLearnerOptions
 
 __all__ = [
     "Grid",

@@ -1,6 +1,6 @@
 """The P3-AT gain-schedule learner's settings (:class:`P3atLearnerOptions`), apart from the
-learner (``hil.learning.p3at``) so that its data helpers (``hil.learning.p3at_data``) can name
-them without importing the learner back."""
+learner (``hil.learning.p3at.learner``) so that its data helpers (``hil.learning.p3at.data``)
+can name them without importing the learner back."""
 
 from __future__ import annotations
 
