@@ -9,7 +9,8 @@ The toy is a puck on a rail (``puck``): state (x, x_dot), three force levels, ke
   in ``hil/protocol/crpi_hil.dbc``;
 - plant: ``firmware_sim/plants/puck.py`` and its line in ``firmware_sim.plants.PLANTS``;
 - filter: ``hil/estimation/puck.py`` (the task names it by ``estimator_entry``);
-- learner: ``hil/learning/puck.py`` (the task names it by ``learner_entry``);
+- learner: the package ``hil/learning/puck/``, ``learner.py`` and the face ``__init__.py``
+  that hands on its ``for_task`` (the task names it by ``learner_entry``);
 - subsampler: a class appended to ``crpi/subsampling.py`` and its ``SUBSAMPLERS`` line;
 - transport: a python-can interface plugin outside the tree (a module and its entry point in
   the ``can.interface`` group): nothing of ours.
@@ -190,6 +191,15 @@ class PuckEstimator(Estimator):
         return self.state
 '''
 
+LEARNER_FACE = '''
+"""The puck's learner (``Task.learner_entry``): ``learner``, one iteration of random
+exploration, then retrain on everything."""
+
+from hil.learning.puck.learner import PuckLearner, for_task
+
+__all__ = ["PuckLearner", "for_task"]
+'''
+
 LEARNER = '''
 """The puck's learner: one iteration of random exploration, then retrain on everything."""
 
@@ -323,7 +333,9 @@ def add_the_toys(tree: Path, plugins: Path) -> None:
     replace_once(plants, "(cartpole, p3at, pendulum)}", "(cartpole, p3at, pendulum, puck)}")
     # filter and learner, named by the task's entry points
     w("hil/estimation/puck.py", FILTER)
-    w("hil/learning/puck.py", LEARNER)
+    (tree / "hil/learning/puck").mkdir()
+    w("hil/learning/puck/__init__.py", LEARNER_FACE)
+    w("hil/learning/puck/learner.py", LEARNER)
     # subsampler
     with (tree / "crpi/subsampling.py").open("a") as fh:
         fh.write(SUBSAMPLER)

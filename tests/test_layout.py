@@ -11,7 +11,10 @@
 - no import circle, on a floor or across floors: counting imports inside functions and
   under ``if TYPE_CHECKING:`` (a circle that an import inside a function hides is still one
   that a reader has to untie);
-- no module of ``crpi``, ``hil`` or ``firmware_sim`` is over 500 lines.
+- no module of ``crpi``, ``hil`` or ``firmware_sim`` is over 500 lines;
+- a learner of several modules is a package of ``hil.learning`` (``hil/learning/cartpole/``,
+  ``hil/learning/p3at/``) that imports no other learner's package, and the shared modules
+  beside them (``hil/learning/*.py``) import none.
 """
 
 from __future__ import annotations
@@ -259,6 +262,22 @@ def test_the_circle_check_sees_a_circle_through_a_type_checking_import() -> None
     )
     found = circles(import_graph({"hil.learning.p3at.data": source}))
     assert ["hil.learning.p3at.data", "hil.learning.p3at.learner"] in found, found
+
+
+def test_the_learners_packages_stand_apart_beside_the_shared_parts() -> None:
+    learning = ROOT / "hil" / "learning"
+    packages = {p.parent.name for p in learning.glob("*/__init__.py")}
+    assert {"cartpole", "p3at"} <= packages, packages
+    bad = []
+    for path in sorted(learning.rglob("*.py")):
+        inner = path.relative_to(learning).parts
+        home = inner[0] if len(inner) > 1 else None  # None: a shared module
+        for line, target in imports(path):
+            parts = target.split(".")
+            if parts[:2] == ["hil", "learning"] and len(parts) > 2:
+                if parts[2] in packages and parts[2] != home:
+                    bad.append(f"{path.relative_to(ROOT)}:{line} imports {target}")
+    assert not bad, "a learner's package imported from beside it:\n" + "\n".join(bad)
 
 
 def test_a_new_hil_module_gets_no_floor_unasked() -> None:
