@@ -4,7 +4,7 @@ Every episode starts where a person can put the rig (cart near the centre, pole 
 upright, at rest). Random-action episodes from there last ~10-20 steps and never see the
 track limits, so the policy is not learned from them directly. They fit a **model of the
 rig** from its raw encoder readings and the commanded forces (the cart-pole's equations,
-:mod:`hil.learning.cartpole_model`, or the rig family, :mod:`hil.learning.cartpole_family`),
+:mod:`hil.learning.cartpole.model`, or the rig family, :mod:`hil.learning.cartpole.family`),
 several times over episodes drawn with replacement (a bootstrap ensemble). CRPI learns from
 thousands of synthetic random episodes through the ensemble, seen through the encoders'
 rounding and the loop's own Kalman filter (what the policy will see on the rig), together
@@ -13,17 +13,17 @@ with every real transition.
 Several CRPI candidates (seeds) are trained each iteration. Each, and the **champion** (the
 policy with the best record on the rig so far, :mod:`hil.learning.record`), is rolled out
 in every model from person-like starts for ``select_steps`` steps and scored by its worst
-model (:class:`hil.learning.cartpole_rank.Ranker`). A new candidate goes to the rig only where
+model (:class:`hil.learning.cartpole.rank.Ranker`). A new candidate goes to the rig only where
 it ranks above the champion and scores at least ``model_floor``; otherwise the champion is
 evaluated again, or, with no champion yet, the best candidate runs an exploration episode
 instead, and says so (``instead``). A policy that runs out an evaluation is confirmed from
 new starts (``confirm``); the written policy is the confirmed one with the best record.
 
-Every fit is judged by the validation gate (:mod:`hil.learning.cartpole_gate`) and said in
+Every fit is judged by the validation gate (:mod:`hil.learning.cartpole.gate`) and said in
 one line (``say``, stderr by default) and in ``learn.json``; ``model_gate`` says whether a
 failed model is still learned in (said so) or replaced by the real samples and an
 identification episode. After every evaluation the models' word is checked against the
-rig's (:mod:`hil.learning.cartpole_rigcheck`): a far disagreement is said, and widens the
+rig's (:mod:`hil.learning.cartpole.rigcheck`): a far disagreement is said, and widens the
 next fit.
 
 Every decision is a function of (seed, iteration, episodes): the generators are seeded from
@@ -39,12 +39,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.learning.api import WARMUP_CYCLES, EpisodeRequest, EpisodeResult
-from hil.learning.cartpole_data import constants_spread, fit_greybox, fit_models, real_samples
-from hil.learning.cartpole_gate import dyna_models, judge
-from hil.learning.cartpole_model import CartPoleConstants
-from hil.learning.cartpole_options import learner_options, recorded
-from hil.learning.cartpole_rank import Ranker, batch_plant, choose, train_candidates
-from hil.learning.cartpole_rigcheck import RigChecks, stderr_line
+from hil.learning.cartpole.data import constants_spread, fit_greybox, fit_models, real_samples
+from hil.learning.cartpole.gate import dyna_models, judge
+from hil.learning.cartpole.model import CartPoleConstants
+from hil.learning.cartpole.options import learner_options, recorded
+from hil.learning.cartpole.rank import Ranker, batch_plant, choose, train_candidates
+from hil.learning.cartpole.rigcheck import RigChecks, stderr_line
 from hil.learning.loop import RecordedEpisode
 from hil.learning.model import ArxModel, BatchFilter, filtered_episodes, synthetic_episodes
 from hil.learning.plain import warm_startable
@@ -60,7 +60,7 @@ _EXPLORE, _DYNA, _SELECT, _TRAIN, _MODELS, _GATE, _IDENTIFY = 1, 2, 3, 4, 5, 6, 
 class CartPoleLearner:
     """The :class:`hil.learning.loop.Learner` of the cart-pole (see the module docstring).
 
-    ``options`` are the keys of :data:`hil.learning.cartpole_options.DEFAULTS`.
+    ``options`` are the keys of :data:`hil.learning.cartpole.options.DEFAULTS`.
     """
 
     #: ``hil train --from-logs`` may fit it on any logs' episodes (it needs no episodes of a

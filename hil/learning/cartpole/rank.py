@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.learning.api import WARMUP_CYCLES
-from hil.learning.cartpole_model import CartPoleConstants, GreyBoxPlant, model_rows
+from hil.learning.cartpole.model import CartPoleConstants, GreyBoxPlant, model_rows
 from hil.learning.model import ArxPlant, BatchFilter, filtered_episodes
 
 __all__ = ["Ranker", "batch_plant", "choose", "score_one", "train_candidates", "train_one"]
@@ -69,7 +69,7 @@ class Ranker:
         return {
             "score": round(float(per_model.min()), 5),
             # the worst model's median of the cycles balanced: what the models say the policy
-            # will balance on the rig (hil.learning.cartpole_rigcheck)
+            # will balance on the rig (hil.learning.cartpole.rigcheck)
             "cycles": int(cycles.min()),
             "per_model": np.round(per_model, 4).tolist(),
             "survived": int((balanced >= self.steps).sum()),

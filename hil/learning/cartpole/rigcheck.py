@@ -1,20 +1,21 @@
 """The model-against-rig check: after each evaluation, how long the models said the policy
 would balance against how long it did on the rig.
 
-Every policy sent to the rig was ranked in the models first (:class:`hil.learning.
-cartpole_rank.Ranker`): ``cycles`` is the worst model's median of the cycles its rollouts
-balanced. After the evaluation, that figure (capped at the evaluation's cap) is put beside
-the cycles the rig balanced. They **disagree** when the rig showed less than 1/:data:`FAR` of
-what the models said and at least :data:`MIN_GAP` cycles fewer: the models are sure and wrong
-(a structure that misses something of the rig, a bias every member of the ensemble shares).
+Every policy sent to the rig was ranked in the models first
+(:class:`hil.learning.cartpole.rank.Ranker`): ``cycles`` is the worst model's median of the
+cycles its rollouts balanced. After the evaluation, that figure (capped at the evaluation's
+cap) is put beside the cycles the rig balanced. They **disagree** when the rig showed less
+than 1/:data:`FAR` of what the models said and at least :data:`MIN_GAP` cycles fewer: the
+models are sure and wrong (a structure that misses something of the rig, a bias every
+member of the ensemble shares). A rig that does better than the models said is not flagged:
+the models then only cost the learner a candidate it did not send.
 
 A disagreement is said in one line and recorded in ``learn.json`` (``rig_check``), and the
 next fit is **widened** (:func:`widening`), more with each disagreement in a row: the ensemble
 takes in every other structure of the rig family that predicts the held-back episodes within
 ``1.5 x 2**n`` of the best's error (n disagreements in a row), and the ranking's rollouts
 run with the models' force error times ``2**n`` (n at most :data:`MAX_WIDEN`). A policy
-that balances in all of them is one the models are less sure of for the wrong reasons. One
-agreement resets n.
+must then balance in models that are less sure. One agreement resets n.
 """
 
 from __future__ import annotations
