@@ -458,3 +458,18 @@ def test_the_model_is_fitted_to_the_encoder_readings_not_the_filters_estimates(v
         e.result.samples["next_states"] = e.result.samples["next_states"] * 3.0 + 1.0
     (again,) = learner._fit_models(0, episodes, real)
     assert again == fit
+
+
+def test_a_further_synthetic_round_adds_episodes_of_the_best_policy_and_replays() -> None:
+    eps = _episodes(n=6)
+    infos = []
+    for rounds in (1, 2, 2):
+        learner = make_learner(CARTPOLE, seed=0, n_jobs=1, synthetic_rounds=rounds, **SMALL)
+        infos.append(learner.fit(1, eps)[1])
+    one, two, again = infos
+    # the second round's episodes come on top of the first's (the same random ones)
+    assert two["synthetic_samples"] > one["synthetic_samples"] > 0
+    assert two["samples"] - one["samples"] == two["synthetic_samples"] - one["synthetic_samples"]
+    # and every draw is seeded: the same fit again gives the same data and choice
+    assert again["synthetic_samples"] == two["synthetic_samples"]
+    assert again["model_scores"] == two["model_scores"]

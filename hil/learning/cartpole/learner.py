@@ -38,15 +38,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hil.learning.api import WARMUP_CYCLES, EpisodeRequest, EpisodeResult
+from hil.learning.api import EpisodeRequest, EpisodeResult
 from hil.learning.cartpole.data import constants_spread, fit_greybox, fit_models, real_samples
 from hil.learning.cartpole.gate import dyna_models, judge
 from hil.learning.cartpole.model import CartPoleConstants
 from hil.learning.cartpole.options import learner_options, recorded
 from hil.learning.cartpole.rank import Ranker, batch_plant, choose, train_candidates
 from hil.learning.cartpole.rigcheck import RigChecks, stderr_line
+from hil.learning.cartpole.synthetic import joined, simulate
 from hil.learning.loop import RecordedEpisode
-from hil.learning.model import ArxModel, BatchFilter, filtered_episodes, synthetic_episodes
+from hil.learning.model import ArxModel, BatchFilter
 from hil.learning.plain import warm_startable
 from hil.learning.policies import EpsilonPolicy, HeldRandomPolicy, RandomPolicy
 from hil.learning.record import RigRecord, best_record, evaluations_by_origin, records_of
@@ -266,11 +267,7 @@ class CartPoleLearner:
                     box, self._rng(iteration, _DYNA), int(o["dyna_steps"]),
                 )  # fmt: skip
                 info["synthetic_samples"] = len(syn["actions"])
-                base = int(real["episode"].max()) + 1
-                data = {
-                    k: np.concatenate([real[k], syn[k] + (base if k == "episode" else 0)])
-                    for k in real
-                }
+                data = joined(real, syn)
         champ = self._champion(episodes, iteration) if o["champion"] else None
         rank = (
             f", ranking each over {int(o['select_steps']):,} model steps"
@@ -282,6 +279,16 @@ class CartPoleLearner:
             f"{len(data['actions']):,} samples{rank}"
         )
         chosen, policy, tinfo, tseed, scores = self._train_select(iteration, data, champ)
+        for r in range(1, int(o["synthetic_rounds"]) if info.get("synthetic_samples") else 1):
+            guide = self._policies[champ] if chosen == "champion" and champ is not None else policy
+            self._say(f"round {r + 1}: {int(o['dyna_episodes']):,} episodes of the best policy")
+            more = self._simulate(
+                dyna_models(self.models, bool(o["dyna_drive"])), int(o["dyna_episodes"]), box,
+                self._rng(iteration, _DYNA, r), int(o["dyna_steps"]), guide, float(o["epsilon"]),
+            )  # fmt: skip
+            data = joined(data, more)
+            info["synthetic_samples"] += len(more["actions"])
+            chosen, policy, tinfo, tseed, scores = self._train_select(iteration, data, champ)
         self.rig_checks.said_for(iteration, scores, chosen)
         if chosen == "champion":
             assert champ is not None
@@ -344,28 +351,13 @@ class CartPoleLearner:
         models: Sequence[Any],
         n: int,
         box: Sequence[float],
-        rng: np.random.Generator,
+        rng: Any,
         steps: int,
         policy: Any = None,
         epsilon: float = 1.0,
-    ) -> dict[str, NDArray[Any]]:
-        """Synthetic episodes through the models (each episode through one of them, drawn at
-        random): ``crpi.Samples`` arrays."""
-        s0 = self._draw(box, rng, n)
-        if not self._rollable():
-            return synthetic_episodes(  # the linear model of the filtered states
-                models[0], n_episodes=n, starts=lambda r, k: s0, action_input=self.action_input,
-                reward=self._reward, absorbing=self._absorbing, rng=rng, max_steps=steps,
-                act_batch=policy, epsilon=epsilon,
-            )  # fmt: skip
-        which = rng.integers(len(models), size=n)
-        plant = self._plant(models, which, 1.0)
-        out: dict[str, NDArray[Any]] = filtered_episodes(
-            plant, self._batch_filter(), s0, action_input=self.action_input,
-            reward=self._reward, absorbing=self._absorbing, rng=rng, max_steps=steps,
-            warmup=WARMUP_CYCLES, act_batch=policy, epsilon=epsilon,
-        )  # fmt: skip
-        return out
+    ) -> dict[str, Any]:
+        """:func:`hil.learning.cartpole.synthetic.simulate` of this learner."""
+        return simulate(self, models, n, box, rng, steps, policy, epsilon)
 
     def ranker(self) -> Ranker:
         """What scores a policy in the models (a small object a worker process can take)."""

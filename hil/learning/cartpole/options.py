@@ -53,6 +53,10 @@ DEFAULTS: dict[str, Any] = {
     "dyna_drive": False,
     "gate_ratio": 2.0,  # the gate passes a model within this many times its noise floor
     "dyna_episodes": 3000,
+    # training rounds per fit: the first on random-action synthetic episodes, each further
+    # one adds dyna_episodes episodes of the round's best policy with epsilon random actions
+    # (hil.learning.cartpole.synthetic)
+    "synthetic_rounds": 1,
     "dyna_steps": 200,
     # the synthetic episodes' starts: the task's exploration box with its velocities widened
     # from 0.3 to 0.8 (m/s, rad/s). A balancing policy kicks the cart by 0.45 m/s a period
