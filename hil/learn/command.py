@@ -352,6 +352,13 @@ def learn_command(args: argparse.Namespace) -> int:
         wrote = str(args.out)
     lf.write()
     last = lf.iterations[-1]["evaluation"] if lf.iterations else None
+    trained_on = lf.trained_on(lf.best_iteration) if wrote else None
+    if trained_on not in (None, "model"):
+        say(
+            f"hil learn: the written policy (iteration {lf.best_iteration}) was learned in "
+            f"{'a model that FAILED the validation gate' if 'failed' in trained_on else trained_on}"
+            "; its record on the rig is what vouches for it (learn.json)"
+        )
     line = {
         "task": task.name,
         "resets": len(lf.episodes),
@@ -363,6 +370,7 @@ def learn_command(args: argparse.Namespace) -> int:
         "status": lf.status,
         "best_iteration": lf.best_iteration,
         "policy": wrote,
+        "trained_on": trained_on,
         "last_evaluation": last,
         "record": str(root),
         "exit_code": exit_code,

@@ -95,6 +95,21 @@ class LearnFolder:
             },
         )
 
+    def trained_on(self, iteration: int | None) -> str | None:
+        """What the policy of ``iteration`` was learned from (its ``training.trained_on``,
+        through a confirmation to the iteration that trained it): "model", "model (failed
+        the gate)", "real samples", or None where the learner does not say (P3-AT, plain)."""
+        rows = {int(r["iteration"]): r.get("training") or {} for r in self.iterations}
+        seen: set[int] = set()
+        while iteration is not None and iteration in rows and iteration not in seen:
+            seen.add(iteration)
+            t = rows[iteration]
+            if "of_iteration" in t and "trained_on" not in t:
+                iteration = t["of_iteration"]
+                continue
+            return t.get("trained_on")
+        return None
+
     @classmethod
     def load(cls, root: Path) -> tuple[LearnFolder, list[RecordedEpisode]]:
         """A stopped run: its settings, rows and episodes (samples replayed from the logs)."""

@@ -80,6 +80,14 @@ def test_learn_records_every_episode_and_rebuilds_its_policy(tmp_path, env):
     assert line["rig_seconds"] == pytest.approx(sum(e["rig_seconds"] for e in doc["episodes"]))
     assert line["samples"] == sum(e["samples"] for e in doc["episodes"])
     assert len(doc["iterations"]) == line["iterations"] >= 1
+    # The line says what the written policy was learned from, and says it aloud when that
+    # was not a model that passed the gate.
+    best = doc["iterations"][doc["best_iteration"]]["training"]
+    if "of_iteration" in best:
+        best = doc["iterations"][best["of_iteration"]]["training"]
+    assert line["trained_on"] == best.get("trained_on")  # None: this learner does not say
+    said = "the written policy (iteration" in proc.stderr
+    assert said == (line["trained_on"] not in (None, "model"))
     # The policy written is the best one, and the folder alone rebuilds it exactly.
     saved = load_policy(out)
     rebuilt, info = rebuild(root)
@@ -393,3 +401,20 @@ def test_a_resume_keeps_the_recorded_mode_and_bus_unless_given_and_says_a_change
     assert settings["mode"] == "realtime"
     assert "--mode realtime differs from the run being resumed (lockstep)" in err, err
     assert "the bus differs from the run being resumed" in err and "/dev/pts/9" in err, err
+
+
+def test_the_written_policys_source_is_followed_through_its_confirmations(tmp_path):
+    from hil.learn import LearnFolder
+
+    lf = LearnFolder(tmp_path, {"task": "cartpole"})
+    lf.iterations = [
+        {"iteration": 0, "training": {"trained_on": "real samples"}},
+        {"iteration": 1, "training": {"trained_on": "model (failed the gate)"}},
+        {"iteration": 2, "training": {"confirmation": 1, "of_iteration": 1}},
+        {"iteration": 3, "training": {"trained_on": "model"}},
+        {"iteration": 4, "training": {}},  # a learner that does not say (P3-AT, plain)
+    ]
+    assert [lf.trained_on(k) for k in (0, 1, 2, 3, 4, None, 9)] == [
+        "real samples", "model (failed the gate)", "model (failed the gate)", "model", None,
+        None, None,
+    ]  # fmt: skip
