@@ -151,16 +151,25 @@ class LearnFolder:
 
 def make_learner_from(settings: dict[str, Any]) -> Any:
     """The learner a run's settings describe (``settings["learner"]``: its ``strategy``, an
-    alias included, and its options)."""
+    alias included, and its options; an option the settings do not hold takes the learner's
+    ``unrecorded`` value where it has one, else its default)."""
     from hil.learning import make_learner
 
     options = dict(settings.get("learner") or {})
     strategy = options.pop("strategy", DEFAULT_STRATEGY)
-    try:
+
+    def make(opts: dict[str, Any]) -> Any:
         return make_learner(
             settings["task"], settings["method"], seed=int(settings["seed"]),
-            goal_cycles=int(settings["goal_cycles"]), strategy=strategy, **options,
+            goal_cycles=int(settings["goal_cycles"]), strategy=strategy, **opts,
         )  # fmt: skip
+
+    try:
+        learner = make(options)
+        # A run recorded before an option existed ran with what that option's absence meant
+        # then (the learner's ``unrecorded``), not with today's default.
+        then = {k: v for k, v in getattr(learner, "unrecorded", {}).items() if k not in options}
+        return make({**then, **options}) if then else learner
     except ValueError as exc:
         raise LearnError(str(exc)) from None
 

@@ -42,7 +42,7 @@ from hil.learning.api import EpisodeRequest, EpisodeResult
 from hil.learning.cartpole.data import constants_spread, fit_greybox, fit_models, real_samples
 from hil.learning.cartpole.gate import dyna_models, judge
 from hil.learning.cartpole.model import CartPoleConstants
-from hil.learning.cartpole.options import learner_options, recorded
+from hil.learning.cartpole.options import UNRECORDED, learner_options, recorded
 from hil.learning.cartpole.rank import Ranker, batch_plant, choose, train_candidates
 from hil.learning.cartpole.rigcheck import RigChecks, stderr_line
 from hil.learning.cartpole.synthetic import joined, simulate
@@ -67,6 +67,9 @@ class CartPoleLearner:
     #: ``hil train --from-logs`` may fit it on any logs' episodes (it needs no episodes of a
     #: kind of its own): it fits its model to their readings.
     fits_logs = True
+
+    #: Options a run recorded before they existed ran with (:data:`UNRECORDED`).
+    unrecorded = UNRECORDED
 
     #: Told what a fit is doing, one phrase at a time (``hil learn``, ``hil train``); None:
     #: nothing is said.

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["DEFAULTS", "MODEL_KINDS", "learner_options", "recorded"]
+__all__ = ["DEFAULTS", "MODEL_KINDS", "UNRECORDED", "learner_options", "recorded"]
 
 DEFAULTS: dict[str, Any] = {
     # the policy learner
@@ -38,8 +38,10 @@ DEFAULTS: dict[str, Any] = {
     "model_refine": False,  # refine the grey-box fit on short simulations of the readings
     # "textbook": the grey-box model is the cart-pole's equations; "rig": the rig family
     # (hil.learning.cartpole.family): also a drive that lags and acts late and dry friction,
-    # the structure chosen by its error predicting episodes held back from the fit
-    "model_family": "textbook",
+    # the structure chosen by its error predicting episodes held back from the fit (the
+    # default: on the tuned rig-like variants r1-r10 the textbook equations reached the goal
+    # on 3, docs/RESULTS.md)
+    "model_family": "rig",
     "model_mix": False,  # "rig": the ensemble also holds the other structures that predict
     # within 1.5x of the best one's error (structural uncertainty in the ranking)
     # The validation gate (hil.learning.cartpole.gate), every iteration. "report": say its
@@ -49,14 +51,17 @@ DEFAULTS: dict[str, Any] = {
     # lag and delay
     "model_gate": "report",
     # the synthetic episodes through the models with their drive's lag and delay (True), or
-    # without them (False: the policy's 4-number state does not hold the drive's own)
-    "dyna_drive": False,
+    # without them (False). The policy's 4-number state does not hold the drive's own, so
+    # random-action data with the drive teach CRPI little (rig_policy-exact.json); with
+    # further synthetic rounds of its own policy (synthetic_rounds) they do
+    "dyna_drive": True,
     "gate_ratio": 2.0,  # the gate passes a model within this many times its noise floor
     "dyna_episodes": 3000,
     # training rounds per fit: the first on random-action synthetic episodes, each further
     # one adds dyna_episodes episodes of the round's best policy with epsilon random actions
-    # (hil.learning.cartpole.synthetic)
-    "synthetic_rounds": 1,
+    # (hil.learning.cartpole.synthetic). 3: on the exact models of tuned rig-like variants
+    # it took CRPI from falling within 60 cycles to balancing (docs/RESULTS.md)
+    "synthetic_rounds": 3,
     "dyna_steps": 200,
     # the synthetic episodes' starts: the task's exploration box with its velocities widened
     # from 0.3 to 0.8 (m/s, rad/s). A balancing policy kicks the cart by 0.45 m/s a period
@@ -80,6 +85,16 @@ DEFAULTS: dict[str, Any] = {
     # 10,000 cycles from another.
     "confirm": 1,
     "person_box": (0.1, 0.0, 0.05, 0.0),  # |x|, |x_dot|, |theta|, |theta_dot| of a person's start
+}
+
+#: What a ``learn.json`` that does not record an option ran with: it was written before the
+#: option existed, when the learner behaved as this value does (``hil learn --resume``,
+#: ``hil train --from-logs`` and the rebuild of a run replay its fits with it; the shipped
+#: example runs in logs/examples rebuild bit for bit).
+UNRECORDED: dict[str, Any] = {
+    "model_family": "textbook",
+    "dyna_drive": False,
+    "synthetic_rounds": 1,
 }
 
 #: The kinds of model of the ``model`` option.
