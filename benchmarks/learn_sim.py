@@ -224,7 +224,7 @@ def run_variant(
         "goal": res.goal_reached,
         "stopped": res.stopped,
         "best_iteration": res.best_iteration,
-        "evaluations": [r["evaluation"]["cycles_balanced"] for r in res.rows],
+        "evaluations": [(r["evaluation"] or {}).get("cycles_balanced") for r in res.rows],
         "gate": [
             (r["training"].get("model_gate") or {}).get("gate", {}).get("passed") for r in res.rows
         ],

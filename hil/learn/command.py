@@ -231,7 +231,8 @@ def learn_command(args: argparse.Namespace) -> int:
         }
         history = []
         lf = LearnFolder(root, settings)
-    learner = make_learner_from(settings)  # bad settings fail here, before anything moves
+    # bad settings fail here, before anything moves
+    learner = make_learner_from(settings, recorded=args.resume is not None)
     if hasattr(learner, "say"):
         learner.say = say  # the model's verdict each iteration, above the progress bar
     if not args.quiet and hasattr(learner, "progress"):  # what a training does, above the bar

@@ -149,10 +149,12 @@ class LearnFolder:
         return lf, history
 
 
-def make_learner_from(settings: dict[str, Any]) -> Any:
+def make_learner_from(settings: dict[str, Any], *, recorded: bool = True) -> Any:
     """The learner a run's settings describe (``settings["learner"]``: its ``strategy``, an
-    alias included, and its options; an option the settings do not hold takes the learner's
-    ``unrecorded`` value where it has one, else its default)."""
+    alias included, and its options). An option the settings do not hold takes its default;
+    in a ``recorded`` run's settings (a ``learn.json``: resumed or rebuilt), the learner's
+    ``unrecorded`` value where it has one: the run was recorded before the option existed.
+    A new run (``recorded=False``) gets today's defaults."""
     from hil.learning import make_learner
 
     options = dict(settings.get("learner") or {})
@@ -168,7 +170,11 @@ def make_learner_from(settings: dict[str, Any]) -> Any:
         learner = make(options)
         # A run recorded before an option existed ran with what that option's absence meant
         # then (the learner's ``unrecorded``), not with today's default.
-        then = {k: v for k, v in getattr(learner, "unrecorded", {}).items() if k not in options}
+        then = {
+            k: v
+            for k, v in (getattr(learner, "unrecorded", {}) if recorded else {}).items()
+            if k not in options
+        }
         return make({**then, **options}) if then else learner
     except ValueError as exc:
         raise LearnError(str(exc)) from None

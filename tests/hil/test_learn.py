@@ -418,3 +418,32 @@ def test_the_written_policys_source_is_followed_through_its_confirmations(tmp_pa
         "real samples", "model (failed the gate)", "model (failed the gate)", "model", None,
         None, None,
     ]  # fmt: skip
+
+
+def test_a_new_run_gets_todays_defaults_and_a_recorded_one_what_it_ran_with(tmp_path, env):
+    from hil.learn import LearnFolder, make_learner_from
+    from hil.learning.cartpole.options import DEFAULTS, UNRECORDED
+
+    assert all(DEFAULTS[k] != v for k, v in UNRECORDED.items())
+    # a new hil learn records today's defaults (the rig family, the drive, the rounds) ...
+    root = tmp_path / "run"
+    with ServeProcess.slcan("cartpole", seed=3, env=env) as node:
+        proc = subprocess.run(
+            hil_learn("cartpole", node.channel, "--max-resets", "1", "--record", str(root),
+                      "--out", str(tmp_path / "p.npz"), "--quiet", "--strategy", "task"),
+            capture_output=True, text=True, env=env, timeout=240,
+        )  # fmt: skip
+    assert proc.returncode == 1, proc.stderr
+    recorded = json.loads((root / "learn.json").read_text())["settings"]
+    assert {k: recorded["learner"][k] for k in UNRECORDED} == {k: DEFAULTS[k] for k in UNRECORDED}
+    lf, _ = LearnFolder.load(root)
+    resumed = make_learner_from(lf.settings)
+    assert {k: resumed.options[k] for k in UNRECORDED} == {k: DEFAULTS[k] for k in UNRECORDED}
+    # ... and the same settings without those keys (a run recorded before they existed) are
+    # replayed with what their absence meant then; as new settings, with today's defaults
+    for k in UNRECORDED:
+        del recorded["learner"][k]
+    old = make_learner_from(recorded)
+    assert {k: old.options[k] for k in UNRECORDED} == UNRECORDED
+    new = make_learner_from(recorded, recorded=False)
+    assert {k: new.options[k] for k in UNRECORDED} == {k: DEFAULTS[k] for k in UNRECORDED}
