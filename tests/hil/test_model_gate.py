@@ -153,3 +153,21 @@ def test_the_report_mode_learns_in_the_failed_model_but_says_it_did():
 def test_bad_gate_options_are_refused(bad):
     with pytest.raises(ValueError, match="must be"):
         make_learner(CARTPOLE, **bad)
+
+
+def test_the_spread_of_an_ensemble_whose_members_differ_in_their_drive_terms():
+    # the fit on every episode found no drive (lag, delay and dry friction 0: the textbook's
+    # 6 numbers), a bootstrap member found one (9): learn.json's spread takes both (a
+    # textbook variant 7 run crashed here at iteration 0 before)
+    from dataclasses import replace
+
+    from hil.learning.cartpole.data import constants_spread
+    from hil.learning.cartpole.model import CartPoleConstants
+
+    plain = CartPoleConstants.of_params(CartPoleParams.variant(7))
+    late = replace(plain, lag=0.01, delay=0.005, cart_friction=plain.cart_friction + 0.5)
+    assert not plain.has_drive and late.has_drive
+    spread = constants_spread([plain, late])
+    lo, hi = spread["cart_friction"]
+    assert lo == pytest.approx(plain.cart_friction, abs=1e-5)
+    assert hi == pytest.approx(plain.cart_friction + 0.5, abs=1e-5)

@@ -15,6 +15,7 @@ from hil.learning.cartpole.model import (
     Trace,
     bootstrap_constants,
     fit_report,
+    model_rows,
 )
 from hil.learning.loop import RecordedEpisode
 from hil.learning.model import fit_arx_model, fit_linear_model
@@ -141,7 +142,7 @@ def fit_greybox(
 
 def constants_spread(models: Sequence[CartPoleConstants]) -> dict[str, list[float]]:
     """The range of each constant over a grey-box ensemble."""
-    arr = np.array([m.as_array() for m in models])
+    arr = model_rows(models)  # members with and without the drive's terms side by side
     names = ("total_mass", "pole_moment", "pole_inertia", "cart_friction", "pivot_friction")
     return {
         n: [round(float(arr[:, i].min()), 5), round(float(arr[:, i].max()), 5)]

@@ -5,9 +5,8 @@ random policy falls within 10-20 steps, so those episodes cover the states a bal
 policy passes through only thinly; each further round (``synthetic_rounds``) adds as many
 episodes of the best policy of the round before, with ``epsilon`` random actions, and CRPI
 is trained again on all of them (:func:`joined`): the data then lies where the policy goes.
-In the exact model of tuned rig-like variants r3 and r4, CRPI trained on random episodes
-alone fell within 60 cycles on the rig, after one such round it balanced 10,000 from 3 of 3
-starts (``python -m benchmarks.synthetic_rounds``, docs/RESULTS.md).
+With 3 rounds through the drive models the learner reached the goal on tuned rig-like r4 and
+r10 in 10 resets, where random-action synthetic data alone spent 50 (docs/RESULTS.md).
 """
 
 from __future__ import annotations
