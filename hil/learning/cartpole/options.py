@@ -59,8 +59,8 @@ DEFAULTS: dict[str, Any] = {
     "dyna_episodes": 3000,
     # training rounds per fit: the first on random-action synthetic episodes, each further
     # one adds dyna_episodes episodes of the round's best policy with epsilon random actions
-    # (hil.learning.cartpole.synthetic). 3: on the exact models of tuned rig-like variants
-    # it took CRPI from falling within 60 cycles to balancing (docs/RESULTS.md)
+    # (hil.learning.cartpole.synthetic). 3: with it tuned rig-like r4 and r10 reached the
+    # goal in 10 resets, where 1 round spent 50 (docs/RESULTS.md; held out it did not carry)
     "synthetic_rounds": 3,
     "dyna_steps": 200,
     # the synthetic episodes' starts: the task's exploration box with its velocities widened
