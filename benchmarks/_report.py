@@ -109,3 +109,24 @@ def emit(payload: dict[str, Any]) -> None:
     json.dump(payload, sys.stdout, sort_keys=True)
     sys.stdout.write("\n")
     sys.stdout.flush()
+
+
+def rows_result(
+    name: str, argv: list[str] | None, started: float, rows: list[Any], save: str | None,
+    **extra: Any,
+) -> dict[str, Any]:  # fmt: skip
+    """The JSON of a benchmark that prints a row per case (``python -m benchmarks.NAME``): its
+    command, its seconds since ``started`` (``time.perf_counter()``), its rows and ``extra``;
+    with ``save``, also written as ``results/NAME-SAVE.json``, stamped with the commit and
+    the machine."""
+    import time
+
+    out = {
+        "command": f"python -m benchmarks.{name} " + " ".join(argv or sys.argv[1:]),
+        "seconds": round(time.perf_counter() - started, 1),
+        "rows": rows,
+        **extra,
+    }
+    if save:
+        write_json(f"{name}-{save}", {**stamped(out), "machine": machine()})
+    return out

@@ -86,16 +86,9 @@ def main(argv: list[str] | None = None) -> int:
             row = one(v, n, args.seed)
             rows.append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)
-    out = {
-        "command": "python -m benchmarks.model_gate " + " ".join(argv or sys.argv[1:]),
-        "seconds": round(time.perf_counter() - t0, 1),
-        "rows": rows,
-        "summary": summary(rows),
-    }
-    if args.save:
-        from benchmarks._report import machine, stamped, write_json
+    from benchmarks._report import rows_result
 
-        write_json(f"model_gate-{args.save}", {**stamped(out), "machine": machine()})
+    out = rows_result("model_gate", argv, t0, rows, args.save, summary=summary(rows))
     print(json.dumps(out["summary"], indent=1))
     return 0
 

@@ -116,15 +116,9 @@ def main(argv: list[str] | None = None) -> int:
             row = reach(v, memory, args.steps, args.generations)
             rows.append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)
-    out = {
-        "command": "python -m benchmarks.rig_reach " + " ".join(argv or sys.argv[1:]),
-        "seconds": round(time.perf_counter() - t0, 1),
-        "rows": rows,
-    }
-    if args.save:
-        from benchmarks._report import machine, stamped, write_json
+    from benchmarks._report import rows_result
 
-        write_json(f"rig_reach-{args.save}", {**stamped(out), "machine": machine()})
+    out = rows_result("rig_reach", argv, t0, rows, args.save)
     print(json.dumps(out, indent=1))
     return 0
 
